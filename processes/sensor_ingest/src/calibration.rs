@@ -1,0 +1,83 @@
+//! Per-sensor calibration: native reading → concentration.
+
+use serde::{Deserialize, Serialize};
+
+/// Why a reading could not be calibrated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum CalibrationError {
+    /// The reading is NaN or infinite.
+    #[error("non-finite reading")]
+    NonFinite,
+    /// The reading or the concentration is outside the configured range.
+    #[error("reading out of range")]
+    OutOfRange,
+}
+
+/// `concentration = gain · (raw − offset)^exponent`, with the power law applied to
+/// `max(raw − offset, 0)` when `exponent ≠ 1` (a MOX sensor's Rs/R0 law, He et al. 2019); with
+/// `exponent = 1` it is linear and noise below the offset stays signed (unbiased).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Calibration {
+    /// Smallest plausible native reading (native unit); below it the sensor is broken.
+    pub raw_min: f64,
+    /// Largest plausible native reading (native unit).
+    pub raw_max: f64,
+    /// Native reading in clean air (native unit).
+    pub offset: f64,
+    /// Concentration per native unit (after the power law).
+    pub gain: f64,
+    /// Power-law exponent (1 = linear).
+    pub exponent: f64,
+    /// Largest plausible |concentration| (calibrated unit); beyond it the sample is rejected.
+    pub max_concentration: f64,
+}
+
+impl Default for Calibration {
+    /// Identity: the simulator publishes readings already in concentration units. The ranges
+    /// are wide sanity bounds (±10^6), not physics; set them per sensor from its data sheet.
+    fn default() -> Self {
+        Self { raw_min: -1e6, raw_max: 1e6, offset: 0.0, gain: 1.0, exponent: 1.0, max_concentration: 1e6 }
+    }
+}
+
+impl Calibration {
+    /// Calibrate one reading.
+    pub fn apply(&self, raw: f64) -> Result<f64, CalibrationError> {
+        if !raw.is_finite() {
+            return Err(CalibrationError::NonFinite);
+        }
+        // written so that a NaN bound also rejects
+        if !(raw >= self.raw_min && raw <= self.raw_max) {
+            return Err(CalibrationError::OutOfRange);
+        }
+        let shifted = raw - self.offset;
+        let value = if self.exponent == 1.0 { self.gain * shifted } else { self.gain * shifted.max(0.0).powf(self.exponent) };
+        if !value.is_finite() {
+            return Err(CalibrationError::NonFinite);
+        }
+        if !(value.abs() <= self.max_concentration) {
+            return Err(CalibrationError::OutOfRange);
+        }
+        Ok(value)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn linear_and_power() {
+        let lin = Calibration { offset: 0.5, gain: 4.0, ..Calibration::default() };
+        assert_eq!(lin.apply(1.0), Ok(2.0));
+        assert_eq!(lin.apply(0.0), Ok(-2.0));
+        let pow = Calibration { offset: 1.0, gain: 2.0, exponent: 2.0, ..Calibration::default() };
+        assert_eq!(pow.apply(4.0), Ok(18.0));
+        assert_eq!(pow.apply(0.0), Ok(0.0));
+        assert_eq!(lin.apply(f64::NAN), Err(CalibrationError::NonFinite));
+        assert_eq!(lin.apply(2e6), Err(CalibrationError::OutOfRange));
+        let tight = Calibration { max_concentration: 1.0, ..lin };
+        assert_eq!(tight.apply(1.0), Err(CalibrationError::OutOfRange));
+    }
+}

@@ -1,0 +1,206 @@
+//! Sensor ingest stage: serial gas-sensor drivers, calibration, MOX warm-up, hysteresis
+//! compensation (eq 10 inverted) and the robot position at each sample.
+//!
+//! * [`protocol`]: the documented serial line format and its total decoder.
+//! * [`driver`]: the port state machine (silence, port loss and return) and sensor clock mapping.
+//! * [`serial`]: the thin serialport adapter.
+//! * [`calibration`], [`compensation`], [`pose`]: the signal path.
+//! * [`SensorIngest`]: the stage, pure, time injected: lines or simulator samples in,
+//!   [`Measurement`]s out.
+#![warn(missing_docs)]
+
+pub mod bench;
+pub mod calibration;
+pub mod compensation;
+pub mod driver;
+pub mod pose;
+pub mod protocol;
+pub mod serial;
+mod stage;
+
+pub use stage::{IngestCounters, Measurement, SampleRejected, SensorIngest};
+
+use calibration::Calibration;
+use driver::DriverConfig;
+use gas_model::SensorLag;
+use serde::{Deserialize, Serialize};
+
+/// The two gas sensors of the paper.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum SensorKind {
+    /// Metal-oxide sensor: slow, hysteretic, needs a warm-up.
+    Mox,
+    /// NevadaNano MEMS Molecular Property Spectrometer: one reading every 2 s.
+    Mps,
+}
+
+impl SensorKind {
+    /// Wire code (radio format).
+    pub fn code(self) -> u8 {
+        match self {
+            SensorKind::Mox => 0,
+            SensorKind::Mps => 1,
+        }
+    }
+
+    /// From a wire code.
+    pub fn from_code(code: u8) -> Option<Self> {
+        match code {
+            0 => Some(SensorKind::Mox),
+            1 => Some(SensorKind::Mps),
+            _ => None,
+        }
+    }
+
+    /// All kinds, in channel order.
+    pub const ALL: [SensorKind; 2] = [SensorKind::Mox, SensorKind::Mps];
+}
+
+/// One sensor's settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SensorConfig {
+    /// Whether this sensor is fitted.
+    pub enabled: bool,
+    /// Id the sensor puts in its lines (0–255).
+    pub sensor_id: u8,
+    /// Serial device path (empty in simulation).
+    pub serial_port: String,
+    /// Serial baud rate (bit/s).
+    pub baud_rate: u32,
+    /// Published rate f_s (Hz); faster sensor output is decimated, the filter sees every sample.
+    pub sample_rate_hz: f64,
+    /// Warm-up after power-up (s) during which nothing is published.
+    pub warm_up_s: f64,
+    /// Native reading → concentration.
+    pub calibration: Calibration,
+    /// Rise / recovery time constants of eq 10 (s).
+    pub lag: SensorLag,
+    /// Time constant T of the two low-pass stages of the compensator (s); cut-off 1/(2πT).
+    pub filter_time_constant_s: f64,
+    /// A gap between samples longer than this (s) restarts the compensator.
+    pub max_gap_s: f64,
+    /// ε switches only when the filtered derivative leaves ±this band (unit/s); 0 = the literal
+    /// sign switch of eq 10.
+    pub switch_deadband_per_s: f64,
+}
+
+impl SensorConfig {
+    /// MOX defaults.
+    pub fn mox() -> Self {
+        Self {
+            enabled: true,
+            sensor_id: 1,
+            serial_port: String::new(),
+            // 9600 bit/s: ~30-byte lines at 2 Hz use 6 % of it; the common default of these boards
+            baud_rate: 9600,
+            // the paper samples the MOX at 2 Hz
+            sample_rate_hz: 2.0,
+            // the paper's 5-minute warm-up
+            warm_up_s: 300.0,
+            calibration: Calibration::default(),
+            // Not published in the paper (MOX constants "can reach up to 60 s"): 10 s rise and
+            // 30 s recovery are placeholders to be replaced by a bench step test of the sensor.
+            lag: SensorLag { rise_time_constant_s: 10.0, recovery_time_constant_s: 30.0 },
+            // T = 1.5 s (f_c = 0.106 Hz): a step is within 10 % after ≤ 7 s (theory 3.89 T =
+            // 5.8 s; raw: 23 s), white reading noise comes out ×3.6 in std (tests/compensation.rs).
+            filter_time_constant_s: 1.5,
+            // 4 missed samples at 2 Hz: beyond that the derivative across the gap is meaningless
+            max_gap_s: 2.0,
+            // 0: the literal eq 10 switch. Set it ~2× the derivative noise once the sensor's noise
+            // is known (the tests show the bias it removes).
+            switch_deadband_per_s: 0.0,
+        }
+    }
+
+    /// MPS defaults.
+    pub fn mps() -> Self {
+        Self {
+            enabled: true,
+            sensor_id: 2,
+            serial_port: String::new(),
+            baud_rate: 9600,
+            // one reading every 2 s (paper)
+            sample_rate_hz: 0.5,
+            // the MPS needs no warm-up in the paper
+            warm_up_s: 0.0,
+            calibration: Calibration::default(),
+            // "response time of 2 s" read as a 90 % time: ε = 2 / ln 10 = 0.87 s both ways
+            lag: SensorLag { rise_time_constant_s: 0.87, recovery_time_constant_s: 0.87 },
+            // T = 0.5 s: smaller than the 2 s sample interval, so it adds little lag; the sensor
+            // has nearly settled between samples anyway (e^{-2/0.87} = 0.10 left)
+            filter_time_constant_s: 0.5,
+            // two missed readings
+            max_gap_s: 6.5,
+            // ε_rise = ε_rec: the switch does nothing
+            switch_deadband_per_s: 0.0,
+        }
+    }
+}
+
+impl Default for SensorConfig {
+    fn default() -> Self {
+        Self::mox()
+    }
+}
+
+/// Sensor ingest configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// The MOX sensor.
+    pub mox: SensorConfig,
+    /// The MPS sensor.
+    pub mps: SensorConfig,
+    /// Serial driver timing (both sensors).
+    pub driver: DriverConfig,
+    /// Vehicle states kept for interpolation. 256 states = 5 s at the controller's 50 Hz, more
+    /// than the worst serial + filter latency of a sample (~1 s).
+    pub pose_history_capacity: usize,
+    /// Longest extrapolation past the newest vehicle state (s). 0.2 s = 10 missed states at
+    /// 50 Hz; at 5 m/s that is ≤ 1 m of error if the velocity changes.
+    pub max_pose_extrapolation_s: f64,
+    /// Relative drift allowed between a sensor clock and the mission clock. 100 ppm covers a
+    /// cheap crystal (±50 ppm) with margin.
+    pub sensor_clock_drift: f64,
+    /// A sample whose mapped stamp is older than its receipt by more than this (s) resets the
+    /// clock mapping. 1 s: serial latency is ~10 ms, a larger lag means the mapping is wrong.
+    pub max_sensor_latency_s: f64,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            mox: SensorConfig::mox(),
+            mps: SensorConfig::mps(),
+            driver: DriverConfig::default(),
+            pose_history_capacity: 256,
+            max_pose_extrapolation_s: 0.2,
+            sensor_clock_drift: 1e-4,
+            max_sensor_latency_s: 1.0,
+        }
+    }
+}
+
+impl Config {
+    /// The settings of one sensor.
+    pub fn sensor(&self, kind: SensorKind) -> &SensorConfig {
+        match kind {
+            SensorKind::Mox => &self.mox,
+            SensorKind::Mps => &self.mps,
+        }
+    }
+}
+
+/// A configuration value that cannot work.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    /// A field is out of its valid range.
+    #[error("invalid config field {field}: {reason}")]
+    Invalid {
+        /// Field path.
+        field: String,
+        /// What is wrong.
+        reason: &'static str,
+    },
+}
