@@ -8,3 +8,5 @@
 
 pub mod quadrotor;
 pub mod plume;
+pub mod autopilot;
+pub mod geo;

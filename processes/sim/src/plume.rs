@@ -554,21 +554,24 @@ mod tests {
     fn filament_plume_decays_downwind_and_widens_crosswind() {
         let offsets: Vec<f64> = (-80..=80).map(|i| i as f64 * 0.05).collect();
         let mut near_plume = filament_plume(3);
-        let near = averaged_profile(&mut near_plume, 4.0, &offsets, 2000);
+        let near = averaged_profile(&mut near_plume, 4.0, &offsets, 1200);
         let mut far_plume = filament_plume(3);
-        let far = averaged_profile(&mut far_plume, 16.0, &offsets, 2000);
+        let far = averaged_profile(&mut far_plume, 16.0, &offsets, 1200);
         let centre = |p: &[f64]| p[75..=85].iter().sum::<f64>() / 11.0;
         let (c_near, c_far) = (centre(&near), centre(&far));
         // Random-walk spread σ² ∝ t in y and z: the centreline mean falls ∝ 1/x (4× here).
-        assert!(c_near > 2.0 * c_far, "centreline near {c_near} far {c_far}");
+        assert!(c_near > 3.0 * c_far && c_near < 5.5 * c_far, "centreline near {c_near} far {c_far}");
         let width = |p: &[f64]| {
             let m: f64 = p.iter().sum();
             (p.iter().zip(&offsets).map(|(c, x)| c * x * x).sum::<f64>() / m).sqrt()
         };
         let (w_near, w_far) = (width(&near), width(&far));
-        // Expected crosswind σ ≈ 0.25 m × √(steps) = 0.25 √(2x/v/0.5): 0.71 m at 4 m, 1.41 m at 16 m.
-        assert!(w_far > 1.4 * w_near, "width near {w_near} far {w_far}");
-        assert!((0.45..1.0).contains(&w_near), "near width {w_near}");
+        eprintln!("centre near {c_near:.4} far {c_far:.4} ppm; width near {w_near:.3} far {w_far:.3} m");
+        // Random walk: crosswind σ = 0.25 m × √(steps), steps = x / v / 0.5 s: 0.5 m at 4 m and
+        // 1.0 m at 16 m downwind.
+        assert!(w_far > 1.6 * w_near, "width near {w_near} far {w_far}");
+        assert!((0.4..0.6).contains(&w_near), "near width {w_near}");
+        assert!((0.85..1.15).contains(&w_far), "far width {w_far}");
     }
 
     #[test]
