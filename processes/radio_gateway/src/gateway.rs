@@ -1,0 +1,409 @@
+//! The gateway: own data → budgeted, authenticated frames; received frames → team data.
+
+use crate::budget::TokenBucket;
+use crate::replay::ReplayWindow;
+use crate::wire::{
+    decode_frame, encode_frame, Authenticator, FrameError, MeasurementRecord, MleRecord, Record, StateRecord, MIN_FRAME_LEN,
+};
+use crate::Config;
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+
+/// A team member's measurement (maps onto `ipc_types::Measurement` with the sender's agent id).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TeamMeasurement {
+    /// Who measured.
+    pub agent: u8,
+    /// The measurement.
+    pub measurement: MeasurementRecord,
+}
+
+/// A neighbour's state (maps onto `ipc_types::NeighborState`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NeighborState {
+    /// Which neighbour.
+    pub agent: u8,
+    /// Its state.
+    pub state: StateRecord,
+    /// When we received it (mission ns): the age the planner must account for.
+    pub received_ns: u64,
+}
+
+/// A neighbour's MLE (maps onto an incoming `ipc_types::MleShare`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MleShare {
+    /// Which neighbour.
+    pub agent: u8,
+    /// Its estimate.
+    pub mle: MleRecord,
+}
+
+/// What one accepted frame carried.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Received {
+    /// Team measurements.
+    pub measurements: Vec<TeamMeasurement>,
+    /// Neighbour states.
+    pub states: Vec<NeighborState>,
+    /// MLE shares.
+    pub mle_shares: Vec<MleShare>,
+}
+
+/// Why an own value was not queued.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum PushError {
+    /// A value is NaN, infinite or beyond f32.
+    #[error("non-finite value")]
+    NonFinite,
+    /// The measurement queue is full (drop-newest policy).
+    #[error("measurement queue full")]
+    QueueFull,
+}
+
+/// What to drop when the measurement queue is full.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum DropPolicy {
+    /// Refuse the new measurement (tail drop): the queue keeps the older ones.
+    Newest,
+    /// Evict the oldest queued measurement to make room.
+    Oldest,
+}
+
+/// Gateway counters. `frames_received() = frames_accepted + Σ rejected_*`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct GatewayCounters {
+    /// Frames produced by `poll_transmit`.
+    pub frames_sent: u64,
+    /// Bytes in them.
+    pub bytes_sent: u64,
+    /// Measurement records sent.
+    pub measurements_sent: u64,
+    /// State records sent.
+    pub states_sent: u64,
+    /// MLE records sent.
+    pub mle_sent: u64,
+    /// Own measurements dropped because the queue was full.
+    pub measurements_dropped_full: u64,
+    /// Own measurements dropped because they aged out while the link was saturated.
+    pub measurements_dropped_stale: u64,
+    /// Own states replaced by a newer one before being sent.
+    pub states_superseded: u64,
+    /// Own MLEs replaced by a newer one before being sent.
+    pub mle_superseded: u64,
+    /// Own values refused as non-finite.
+    pub pushes_rejected: u64,
+    /// Frames accepted.
+    pub frames_accepted: u64,
+    /// Team measurements delivered.
+    pub measurements_received: u64,
+    /// Neighbour states delivered.
+    pub states_received: u64,
+    /// MLE shares delivered.
+    pub mle_received: u64,
+    /// Rejected: truncated.
+    pub rejected_truncated: u64,
+    /// Rejected: oversized.
+    pub rejected_oversized: u64,
+    /// Rejected: wrong version.
+    pub rejected_wrong_version: u64,
+    /// Rejected: malformed.
+    pub rejected_malformed: u64,
+    /// Rejected: bad tag (spoofed or tampered).
+    pub rejected_bad_tag: u64,
+    /// Rejected: non-finite values.
+    pub rejected_non_finite: u64,
+    /// Rejected: replayed.
+    pub rejected_replayed: u64,
+    /// Rejected: counter too far from mission time.
+    pub rejected_stale: u64,
+    /// Rejected: our own frame.
+    pub rejected_own_echo: u64,
+}
+
+impl GatewayCounters {
+    /// Frames rejected.
+    pub fn frames_rejected(&self) -> u64 {
+        self.rejected_truncated
+            + self.rejected_oversized
+            + self.rejected_wrong_version
+            + self.rejected_malformed
+            + self.rejected_bad_tag
+            + self.rejected_non_finite
+            + self.rejected_replayed
+            + self.rejected_stale
+            + self.rejected_own_echo
+    }
+
+    /// Frames given to `on_frame`.
+    pub fn frames_received(&self) -> u64 {
+        self.frames_accepted + self.frames_rejected()
+    }
+
+    fn count(&mut self, e: FrameError) {
+        match e {
+            FrameError::Truncated => self.rejected_truncated += 1,
+            FrameError::Oversized => self.rejected_oversized += 1,
+            FrameError::WrongVersion => self.rejected_wrong_version += 1,
+            FrameError::Malformed => self.rejected_malformed += 1,
+            FrameError::BadTag => self.rejected_bad_tag += 1,
+            FrameError::NonFinite => self.rejected_non_finite += 1,
+            FrameError::Replayed => self.rejected_replayed += 1,
+            FrameError::Stale => self.rejected_stale += 1,
+            FrameError::OwnEcho => self.rejected_own_echo += 1,
+        }
+    }
+}
+
+/// Counter granularity: counters are mission time in units of 2^10 ns (≈ 1 µs), bumped by one
+/// when two frames fall in the same unit. Time-derived counters stay monotonic across a restart
+/// of the gateway without storing anything, and let a receiver reject stale frames.
+const COUNTER_SHIFT: u32 = 10;
+
+/// The radio gateway (pure; time injected).
+#[derive(Debug)]
+pub struct Gateway {
+    config: Config,
+    auth: Authenticator,
+    bucket: TokenBucket,
+    pending_state: Option<StateRecord>,
+    last_state_sent_ns: Option<u64>,
+    pending_mle: Option<MleRecord>,
+    measurements: VecDeque<MeasurementRecord>,
+    last_counter: u64,
+    windows: Vec<Option<ReplayWindow>>,
+    counters: GatewayCounters,
+    encode_buffer: Vec<u8>,
+}
+
+fn finite_f32(values: &[f64]) -> bool {
+    values.iter().all(|v| (*v as f32).is_finite())
+}
+
+impl Gateway {
+    /// A gateway for `config` under the shared `team_key`.
+    pub fn new(config: Config, team_key: &[u8]) -> Self {
+        let bits_per_byte = 8.0;
+        let burst_bits = config.burst_bytes as f64 * bits_per_byte;
+        Self {
+            auth: Authenticator::new(team_key),
+            bucket: TokenBucket::new(config.bandwidth_bit_s, burst_bits),
+            pending_state: None,
+            last_state_sent_ns: None,
+            pending_mle: None,
+            measurements: VecDeque::with_capacity(config.measurement_queue_capacity),
+            last_counter: 0,
+            windows: vec![None; 256],
+            counters: GatewayCounters::default(),
+            encode_buffer: Vec::with_capacity(config.mtu_bytes),
+            config,
+        }
+    }
+
+    /// Counters so far.
+    pub fn counters(&self) -> GatewayCounters {
+        self.counters
+    }
+
+    /// Measurements waiting to be sent.
+    pub fn queued_measurements(&self) -> usize {
+        self.measurements.len()
+    }
+
+    /// Queue an own measurement.
+    pub fn push_own_measurement(&mut self, m: MeasurementRecord) -> Result<(), PushError> {
+        let mut values = vec![m.value, m.raw_value];
+        values.extend_from_slice(&m.position_m);
+        if !finite_f32(&values) {
+            self.counters.pushes_rejected += 1;
+            return Err(PushError::NonFinite);
+        }
+        if self.measurements.len() >= self.config.measurement_queue_capacity.max(1) {
+            self.counters.measurements_dropped_full += 1;
+            match self.config.measurement_drop {
+                DropPolicy::Newest => return Err(PushError::QueueFull),
+                DropPolicy::Oldest => {
+                    self.measurements.pop_front();
+                }
+            }
+        }
+        self.measurements.push_back(m);
+        Ok(())
+    }
+
+    /// Set the own state to share (a newer one replaces an unsent older one).
+    pub fn push_own_state(&mut self, s: StateRecord) -> Result<(), PushError> {
+        let values: Vec<f64> = s.position_m.iter().chain(&s.velocity_m_s).copied().collect();
+        if !finite_f32(&values) {
+            self.counters.pushes_rejected += 1;
+            return Err(PushError::NonFinite);
+        }
+        if self.pending_state.replace(s).is_some() {
+            self.counters.states_superseded += 1;
+        }
+        Ok(())
+    }
+
+    /// Set the own MLE to share (a newer one replaces an unsent older one).
+    pub fn push_own_mle(&mut self, m: MleRecord) -> Result<(), PushError> {
+        if !m.source_terms.iter().all(|v| v.is_finite()) {
+            self.counters.pushes_rejected += 1;
+            return Err(PushError::NonFinite);
+        }
+        if self.pending_mle.replace(m).is_some() {
+            self.counters.mle_superseded += 1;
+        }
+        Ok(())
+    }
+
+    fn next_counter(&mut self, now_ns: u64) -> u64 {
+        let c = (now_ns >> COUNTER_SHIFT).max(self.last_counter.saturating_add(1));
+        self.last_counter = c;
+        c
+    }
+
+    /// Frames to send now, within the bandwidth budget. Each frame carries, in priority order,
+    /// the pending state (if its minimum interval has passed), the pending MLE, then queued
+    /// measurements oldest first, as many as fit the MTU and the bits available.
+    pub fn poll_transmit(&mut self, now_ns: u64) -> Vec<Vec<u8>> {
+        self.bucket.refill(now_ns);
+        // measurements older than the age limit are no longer worth the air time
+        let max_age_ns = (self.config.max_measurement_age_s.max(0.0) * 1e9) as u64;
+        let before = self.measurements.len();
+        self.measurements.retain(|m| now_ns.saturating_sub(m.stamp_ns) <= max_age_ns);
+        self.counters.measurements_dropped_stale += (before - self.measurements.len()) as u64;
+
+        let overhead = self.config.link_overhead_bytes;
+        let min_interval_ns = (self.config.state_min_interval_s.max(0.0) * 1e9) as u64;
+        let mut frames = Vec::new();
+        let mut records: Vec<Record> = Vec::new();
+        for _ in 0..self.config.max_frames_per_poll {
+            let affordable = (self.bucket.available_bits() / 8.0).floor() as usize;
+            let budget = affordable.saturating_sub(overhead).min(self.config.mtu_bytes);
+            let mut len = MIN_FRAME_LEN;
+            records.clear();
+            let state_due = self.last_state_sent_ns.is_none_or(|t| now_ns.saturating_sub(t) >= min_interval_ns);
+            let (mut took_state, mut took_mle, mut took_meas) = (false, false, 0usize);
+            if let (Some(s), true) = (self.pending_state, state_due) {
+                let r = Record::State(s);
+                if len + r.encoded_len() <= budget {
+                    len += r.encoded_len();
+                    records.push(r);
+                    took_state = true;
+                }
+            }
+            // strict priority: nothing lower goes out while a due state does not fit
+            let state_blocked = self.pending_state.is_some() && state_due && !took_state;
+            if let (Some(m), false) = (self.pending_mle, state_blocked) {
+                let r = Record::Mle(m);
+                if len + r.encoded_len() <= budget {
+                    len += r.encoded_len();
+                    records.push(r);
+                    took_mle = true;
+                }
+            }
+            let mle_blocked = self.pending_mle.is_some() && !took_mle;
+            if !state_blocked && !mle_blocked {
+                for m in &self.measurements {
+                    let r = Record::Measurement(*m);
+                    if len + r.encoded_len() > budget || records.len() == usize::from(u8::MAX) {
+                        break;
+                    }
+                    len += r.encoded_len();
+                    records.push(r);
+                    took_meas += 1;
+                }
+            }
+            if records.is_empty() {
+                break;
+            }
+            let counter = self.next_counter(now_ns);
+            let mut out = std::mem::take(&mut self.encode_buffer);
+            match encode_frame(&self.auth, self.config.agent_id, counter, &records, self.config.mtu_bytes, &mut out) {
+                Ok(()) => {
+                    let cost_bits = ((out.len() + overhead) * 8) as f64;
+                    if !self.bucket.try_consume(cost_bits) {
+                        self.encode_buffer = out;
+                        break;
+                    }
+                    self.counters.frames_sent += 1;
+                    self.counters.bytes_sent += out.len() as u64;
+                    if took_state {
+                        self.pending_state = None;
+                        self.last_state_sent_ns = Some(now_ns);
+                        self.counters.states_sent += 1;
+                    }
+                    if took_mle {
+                        self.pending_mle = None;
+                        self.counters.mle_sent += 1;
+                    }
+                    self.measurements.drain(..took_meas);
+                    self.counters.measurements_sent += took_meas as u64;
+                    frames.push(out.clone());
+                    self.encode_buffer = out;
+                }
+                Err(error) => {
+                    // values were checked at push time; this only happens with an MTU below one record
+                    tracing::warn!(%error, "frame encode failed; dropping its records");
+                    if took_state {
+                        self.pending_state = None;
+                    }
+                    if took_mle {
+                        self.pending_mle = None;
+                    }
+                    self.measurements.drain(..took_meas);
+                    self.encode_buffer = out;
+                }
+            }
+        }
+        frames
+    }
+
+    /// A frame from the link at `now_ns`: authenticated, replay-checked and decoded, or
+    /// rejected and counted.
+    pub fn on_frame(&mut self, bytes: &[u8], now_ns: u64) -> Result<Received, FrameError> {
+        let r = self.accept(bytes, now_ns);
+        match &r {
+            Ok(rx) => {
+                self.counters.frames_accepted += 1;
+                self.counters.measurements_received += rx.measurements.len() as u64;
+                self.counters.states_received += rx.states.len() as u64;
+                self.counters.mle_received += rx.mle_shares.len() as u64;
+            }
+            Err(e) => {
+                tracing::debug!(error = %e, "radio frame rejected");
+                self.counters.count(*e);
+            }
+        }
+        r
+    }
+
+    fn accept(&mut self, bytes: &[u8], now_ns: u64) -> Result<Received, FrameError> {
+        let frame = decode_frame(&self.auth, bytes, self.config.mtu_bytes)?;
+        if frame.sender == self.config.agent_id {
+            return Err(FrameError::OwnEcho);
+        }
+        if self.config.max_frame_age_s > 0.0 {
+            let sent_ns = u128::from(frame.counter) << COUNTER_SHIFT;
+            let age_ns = (i128::try_from(now_ns).unwrap_or(i128::MAX) - i128::try_from(sent_ns).unwrap_or(i128::MAX)).unsigned_abs();
+            if age_ns as f64 > self.config.max_frame_age_s * 1e9 {
+                return Err(FrameError::Stale);
+            }
+        }
+        let slot = self.windows.get_mut(usize::from(frame.sender)).ok_or(FrameError::Malformed)?;
+        match slot {
+            Some(w) if !w.check(frame.counter) => return Err(FrameError::Replayed),
+            Some(w) => w.accept(frame.counter),
+            None => *slot = Some(ReplayWindow::new(frame.counter, self.config.replay_window)),
+        }
+        let agent = frame.sender;
+        let mut rx = Received::default();
+        for r in frame.records {
+            match r {
+                Record::Measurement(measurement) => rx.measurements.push(TeamMeasurement { agent, measurement }),
+                Record::State(state) => rx.states.push(NeighborState { agent, state, received_ns: now_ns }),
+                Record::Mle(mle) => rx.mle_shares.push(MleShare { agent, mle }),
+            }
+        }
+        Ok(rx)
+    }
+}
