@@ -1,0 +1,420 @@
+//! Planning likelihoods: what a cluster predicts a sensor at a position would observe, and the
+//! pairwise premetric between two clusters' predictions (the `D(p_i ‖ p_j)` of eq 16).
+//!
+//! Every premetric here is the KL divergence of a one-parameter family, and each is *separable*:
+//! `D(μ_i ‖ μ_j) = a(μ_i) + b(μ_j) − f(μ_i)·g(μ_j)`. Summed over the T·R sensing positions the
+//! cross term becomes a matrix product, which is what makes eq 17 fast (see
+//! [`crate::mutual_information`]).
+//!
+//! | model | observation | a(μ) | b(μ) | f(μ) | g(μ) |
+//! |---|---|---|---|---|---|
+//! | Poisson (eq 15, KL) | counts, mean μ | μ ln μ − μ | μ | μ | ln μ |
+//! | Gaussian, σ (eq 21) | mean μ | μ²/2σ² | μ²/2σ² | μ/σ² | μ |
+//!
+//! (Poisson: `KL = μ_i ln(μ_i/μ_j) + μ_j − μ_i`; Gaussian: `KL = (μ_i − μ_j)²/2σ²`.)
+
+use gas_model::{PlumeModel, SOURCE_TERM_COUNT};
+use serde::{Deserialize, Serialize};
+
+/// Largest number of scalar observation channels per sensing position (bearing uses two).
+pub const MAX_CHANNELS: usize = 2;
+
+/// Source terms of one cluster centroid, α = [x_s, y_s, z_s, Q, v, θ, D, τ].
+pub type SourceTerms = [f64; SOURCE_TERM_COUNT];
+
+/// One cluster's predicted observation at one position: the mean of each channel and its
+/// gradient with respect to the sensor position (m⁻¹ times the channel's unit).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Prediction {
+    /// Mean of each channel (only the first [`Likelihood::channel_count`] are used).
+    pub mean: [f64; MAX_CHANNELS],
+    /// ∂mean/∂(x, y, z) of each channel.
+    pub gradient: [[f64; 3]; MAX_CHANNELS],
+}
+
+/// The separable pieces of a premetric at one mean value, and their derivatives d/dμ.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct SeparableTerms {
+    /// a(μ): the part that depends on the first argument only.
+    pub a: f64,
+    /// a′(μ).
+    pub da: f64,
+    /// b(μ): the part that depends on the second argument only.
+    pub b: f64,
+    /// b′(μ).
+    pub db: f64,
+    /// f(μ): the first-argument factor of the cross term.
+    pub f: f64,
+    /// f′(μ).
+    pub df: f64,
+    /// g(μ): the second-argument factor of the cross term.
+    pub g: f64,
+    /// g′(μ).
+    pub dg: f64,
+}
+
+/// A planning likelihood with a separable premetric.
+///
+/// Implementations must be total: any finite input gives finite outputs (the objective runs
+/// inside an NLopt callback, where a panic aborts the process).
+pub trait Likelihood: Sync {
+    /// Number of scalar channels per sensing position, 1..=[`MAX_CHANNELS`].
+    fn channel_count(&self) -> usize;
+
+    /// Predicted mean of each channel at `position` for a cluster with source terms `alpha`,
+    /// with its spatial gradient.
+    fn predict(&self, position: [f64; 3], alpha: &SourceTerms) -> Prediction;
+
+    /// The separable terms of the premetric at mean `mean` (see the module table).
+    fn separable_terms(&self, mean: f64) -> SeparableTerms;
+
+    /// The premetric of one channel, `D(p(μ_i) ‖ p(μ_j))`, written directly (not through the
+    /// separable form); the tests compare the fast path against it.
+    fn premetric(&self, mean_i: f64, mean_j: f64) -> f64;
+
+    /// `∂D(p(μ_i) ‖ p(μ_j))/∂χ` for one channel, given ∂μ_i/∂χ and ∂μ_j/∂χ (eq 20 / eq 21).
+    fn premetric_gradient(
+        &self,
+        mean_i: f64,
+        mean_j: f64,
+        gradient_i: [f64; 3],
+        gradient_j: [f64; 3],
+    ) -> [f64; 3];
+}
+
+/// Eq 15: the chemical sensor as a Poisson count without sensor dynamics.
+///
+/// The Poisson mean of one sample is `μ = ẑ(x, α)/f_s + μ_floor`: eq 8's encounter rate (1/s)
+/// times the sample duration 1/f_s, as eq 12 does, plus a tiny constant floor. The floor is a
+/// background count that keeps `ln μ` finite where the plume underflows to 0 and, unlike a
+/// `max`, keeps the objective smooth (the gradient is that of ẑ/f_s everywhere).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PoissonChemical {
+    /// Plume constants of eq 8 (the sensor radius a).
+    pub plume: PlumeModel,
+    /// Sensor sampling frequency f_s (Hz) of eq 12; 1 Hz: the rate plume is sampled once per
+    /// second in the simulator, so the Poisson mean is the rate in encounters per second.
+    pub sample_rate_hz: f64,
+    /// Additive floor on the Poisson mean (counts); 1e-9 keeps ln μ ≥ −20.7, so a KL between a
+    /// cluster that predicts nothing and one that predicts k counts stays finite (~20.7·k).
+    pub mean_floor: f64,
+}
+
+impl Default for PoissonChemical {
+    fn default() -> Self {
+        Self { plume: PlumeModel::default(), sample_rate_hz: 1.0, mean_floor: 1e-9 }
+    }
+}
+
+impl PoissonChemical {
+    fn floor(&self) -> f64 {
+        if self.mean_floor.is_finite() && self.mean_floor > 0.0 {
+            self.mean_floor
+        } else {
+            1e-9
+        }
+    }
+
+    fn period_s(&self) -> f64 {
+        if self.sample_rate_hz.is_finite() && self.sample_rate_hz > 0.0 {
+            1.0 / self.sample_rate_hz
+        } else {
+            1.0
+        }
+    }
+}
+
+impl Likelihood for PoissonChemical {
+    fn channel_count(&self) -> usize {
+        1
+    }
+
+    fn predict(&self, position: [f64; 3], alpha: &SourceTerms) -> Prediction {
+        let (rate, gradient) = self.plume.encounter_rate_and_gradient(position, alpha);
+        let period = self.period_s();
+        let mut out = Prediction::default();
+        if rate.is_finite() && gradient.iter().all(|g| g.is_finite()) {
+            out.mean[0] = rate * period + self.floor();
+            out.gradient[0] = [gradient[0] * period, gradient[1] * period, gradient[2] * period];
+        } else {
+            out.mean[0] = self.floor();
+        }
+        out
+    }
+
+    fn separable_terms(&self, mean: f64) -> SeparableTerms {
+        let mu = mean.max(self.floor());
+        let ln = mu.ln();
+        SeparableTerms { a: mu * ln - mu, da: ln, b: mu, db: 1.0, f: mu, df: 1.0, g: ln, dg: 1.0 / mu }
+    }
+
+    fn premetric(&self, mean_i: f64, mean_j: f64) -> f64 {
+        gas_model::poisson_kl(mean_i.max(self.floor()), mean_j.max(self.floor()))
+    }
+
+    fn premetric_gradient(&self, mean_i: f64, mean_j: f64, gi: [f64; 3], gj: [f64; 3]) -> [f64; 3] {
+        // eq 20
+        let (mi, mj) = (mean_i.max(self.floor()), mean_j.max(self.floor()));
+        let (cj, ci) = (1.0 - mi / mj, (mi / mj).ln());
+        [gj[0] * cj + gi[0] * ci, gj[1] * cj + gi[1] * ci, gj[2] * cj + gi[2] * ci]
+    }
+}
+
+/// Softening length (m) of the range and bearing models: `r = sqrt(|δ|² + ε²)` so that both are
+/// smooth (and finite) when the sensor is exactly on a cluster's source.
+pub const GEOMETRY_SOFTENING_M: f64 = 1e-3;
+
+fn gaussian_terms(mean: f64, sigma: f64) -> SeparableTerms {
+    let inv = 1.0 / (sigma * sigma);
+    SeparableTerms {
+        a: 0.5 * mean * mean * inv,
+        da: mean * inv,
+        b: 0.5 * mean * mean * inv,
+        db: mean * inv,
+        f: mean * inv,
+        df: inv,
+        g: mean,
+        dg: 1.0,
+    }
+}
+
+fn gaussian_premetric_gradient(mi: f64, mj: f64, gi: [f64; 3], gj: [f64; 3], sigma: f64) -> [f64; 3] {
+    // eq 21 (Σ the standard deviation)
+    let c = (mi - mj) / (sigma * sigma);
+    [(gi[0] - gj[0]) * c, (gi[1] - gj[1]) * c, (gi[2] - gj[2]) * c]
+}
+
+fn valid_sigma(sigma: f64, fallback: f64) -> f64 {
+    if sigma.is_finite() && sigma > 0.0 {
+        sigma
+    } else {
+        fallback
+    }
+}
+
+/// A range sensor with Gaussian noise of constant σ: observes the distance to the source
+/// position (x_s, y_s, z_s) (for Fig 4 (b)).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GaussianRange {
+    /// Range noise standard deviation σ (m); 5 m: on the paper's 100 m area two particles tens of
+    /// metres apart are distinguishable but not trivially so, which gives Fig 4's contrast.
+    pub sigma_m: f64,
+}
+
+impl Default for GaussianRange {
+    fn default() -> Self {
+        Self { sigma_m: 5.0 }
+    }
+}
+
+impl Likelihood for GaussianRange {
+    fn channel_count(&self) -> usize {
+        1
+    }
+
+    fn predict(&self, position: [f64; 3], alpha: &SourceTerms) -> Prediction {
+        let d = [position[0] - alpha[0], position[1] - alpha[1], position[2] - alpha[2]];
+        let r = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + GEOMETRY_SOFTENING_M * GEOMETRY_SOFTENING_M).sqrt();
+        let mut out = Prediction::default();
+        if r.is_finite() {
+            out.mean[0] = r;
+            out.gradient[0] = [d[0] / r, d[1] / r, d[2] / r];
+        }
+        out
+    }
+
+    fn separable_terms(&self, mean: f64) -> SeparableTerms {
+        gaussian_terms(mean, valid_sigma(self.sigma_m, 5.0))
+    }
+
+    fn premetric(&self, mean_i: f64, mean_j: f64) -> f64 {
+        let s = valid_sigma(self.sigma_m, 5.0);
+        (mean_i - mean_j).powi(2) / (2.0 * s * s)
+    }
+
+    fn premetric_gradient(&self, mi: f64, mj: f64, gi: [f64; 3], gj: [f64; 3]) -> [f64; 3] {
+        gaussian_premetric_gradient(mi, mj, gi, gj, valid_sigma(self.sigma_m, 5.0))
+    }
+}
+
+/// A bearing sensor with Gaussian noise of constant σ (for Fig 4 (a)).
+///
+/// The bearing β from the sensor to the source in the horizontal plane is observed as the unit
+/// vector (cos β, sin β), each component with noise σ: two channels, so the premetric is
+/// `|u_i − u_j|²/2σ² = (1 − cos(β_i − β_j))/σ²`, which is `(β_i − β_j)²/2σ²` for small
+/// differences and, unlike a raw angle, has no ±π wrap (it is smooth everywhere).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GaussianBearing {
+    /// Bearing noise standard deviation σ (rad); 0.2 rad (≈ 11°), a coarse bearing sensor, so
+    /// that the MI field of Fig 4 (a) is not saturated everywhere.
+    pub sigma_rad: f64,
+}
+
+impl Default for GaussianBearing {
+    fn default() -> Self {
+        Self { sigma_rad: 0.2 }
+    }
+}
+
+impl Likelihood for GaussianBearing {
+    fn channel_count(&self) -> usize {
+        2
+    }
+
+    fn predict(&self, position: [f64; 3], alpha: &SourceTerms) -> Prediction {
+        // u = (x_s − x)/ρ horizontally, ρ softened
+        let dx = alpha[0] - position[0];
+        let dy = alpha[1] - position[1];
+        let rho2 = dx * dx + dy * dy + GEOMETRY_SOFTENING_M * GEOMETRY_SOFTENING_M;
+        let rho = rho2.sqrt();
+        let mut out = Prediction::default();
+        if !rho.is_finite() {
+            return out;
+        }
+        let (ux, uy) = (dx / rho, dy / rho);
+        out.mean = [ux, uy];
+        // ∂u/∂p where δ = x_s − p: ∂δ/∂p = −I, ∂u/∂δ = (I − u uᵀ_h)/ρ (softened: exact form below)
+        // u_x = dx/ρ; ∂u_x/∂dx = (ρ² − dx²)/ρ³, ∂u_x/∂dy = −dx dy/ρ³
+        let r3 = rho2 * rho;
+        out.gradient[0] = [-(rho2 - dx * dx) / r3, dx * dy / r3, 0.0];
+        out.gradient[1] = [dx * dy / r3, -(rho2 - dy * dy) / r3, 0.0];
+        out
+    }
+
+    fn separable_terms(&self, mean: f64) -> SeparableTerms {
+        gaussian_terms(mean, valid_sigma(self.sigma_rad, 0.2))
+    }
+
+    fn premetric(&self, mean_i: f64, mean_j: f64) -> f64 {
+        let s = valid_sigma(self.sigma_rad, 0.2);
+        (mean_i - mean_j).powi(2) / (2.0 * s * s)
+    }
+
+    fn premetric_gradient(&self, mi: f64, mj: f64, gi: [f64; 3], gj: [f64; 3]) -> [f64; 3] {
+        gaussian_premetric_gradient(mi, mj, gi, gj, valid_sigma(self.sigma_rad, 0.2))
+    }
+}
+
+/// The sensor models by name (config and tools).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum SensorModel {
+    /// Chemical sensor, Poisson likelihood (eq 15), Fig 4 (c).
+    Chemical(PoissonChemical),
+    /// Range sensor, Gaussian likelihood (eq 21), Fig 4 (b).
+    Range(GaussianRange),
+    /// Bearing sensor, Gaussian likelihood (eq 21), Fig 4 (a).
+    Bearing(GaussianBearing),
+}
+
+impl Default for SensorModel {
+    fn default() -> Self {
+        SensorModel::Chemical(PoissonChemical::default())
+    }
+}
+
+macro_rules! dispatch {
+    ($self:ident, $m:ident => $e:expr) => {
+        match $self {
+            SensorModel::Chemical($m) => $e,
+            SensorModel::Range($m) => $e,
+            SensorModel::Bearing($m) => $e,
+        }
+    };
+}
+
+impl Likelihood for SensorModel {
+    fn channel_count(&self) -> usize {
+        dispatch!(self, m => m.channel_count())
+    }
+    fn predict(&self, position: [f64; 3], alpha: &SourceTerms) -> Prediction {
+        dispatch!(self, m => m.predict(position, alpha))
+    }
+    fn separable_terms(&self, mean: f64) -> SeparableTerms {
+        dispatch!(self, m => m.separable_terms(mean))
+    }
+    fn premetric(&self, mean_i: f64, mean_j: f64) -> f64 {
+        dispatch!(self, m => m.premetric(mean_i, mean_j))
+    }
+    fn premetric_gradient(&self, mi: f64, mj: f64, gi: [f64; 3], gj: [f64; 3]) -> [f64; 3] {
+        dispatch!(self, m => m.premetric_gradient(mi, mj, gi, gj))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use approx::assert_relative_eq;
+
+    const ALPHA: SourceTerms = [25.0, 25.0, 2.5, 500.0, 2.0, 1.5 * std::f64::consts::PI, 0.35, 0.75];
+
+    fn check_separable<L: Likelihood>(l: &L, means: &[f64]) {
+        for &mi in means {
+            for &mj in means {
+                let (ti, tj) = (l.separable_terms(mi), l.separable_terms(mj));
+                let sep = ti.a + tj.b - ti.f * tj.g;
+                assert_relative_eq!(sep, l.premetric(mi, mj), max_relative = 1e-9, epsilon = 1e-9);
+                // d/dμ_i and d/dμ_j of the separable form vs the direct premetric gradient
+                let g = l.premetric_gradient(mi, mj, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]);
+                assert_relative_eq!(g[0], ti.da - ti.df * tj.g, max_relative = 1e-9, epsilon = 1e-9);
+                assert_relative_eq!(g[1], tj.db - ti.f * tj.dg, max_relative = 1e-9, epsilon = 1e-9);
+            }
+        }
+    }
+
+    #[test]
+    fn separable_forms_equal_the_direct_premetrics() {
+        check_separable(&PoissonChemical::default(), &[1e-3, 0.5, 2.0, 40.0]);
+        check_separable(&GaussianRange::default(), &[0.0, 3.0, 17.0]);
+        check_separable(&GaussianBearing::default(), &[-1.0, 0.2, 0.9]);
+    }
+
+    #[test]
+    fn premetric_is_zero_only_for_equal_means() {
+        let p = PoissonChemical::default();
+        assert_eq!(p.premetric(3.0, 3.0), 0.0);
+        assert!(p.premetric(3.0, 3.5) > 0.0 && p.premetric(3.5, 3.0) > 0.0);
+    }
+
+    fn fd_check<L: Likelihood>(l: &L, p: [f64; 3]) {
+        let pred = l.predict(p, &ALPHA);
+        for c in 0..l.channel_count() {
+            for axis in 0..3 {
+                let h = 1e-6;
+                let (mut a, mut b) = (p, p);
+                a[axis] += h;
+                b[axis] -= h;
+                let fd = (l.predict(a, &ALPHA).mean[c] - l.predict(b, &ALPHA).mean[c]) / (2.0 * h);
+                assert_relative_eq!(pred.gradient[c][axis], fd, max_relative = 1e-5, epsilon = 1e-9);
+            }
+        }
+    }
+
+    #[test]
+    fn sensor_gradients_match_finite_differences() {
+        for p in [[20.0, 10.0, 2.0], [31.0, 22.0, 3.0], [24.0, 23.0, 2.4]] {
+            fd_check(&PoissonChemical::default(), p);
+            fd_check(&GaussianRange::default(), p);
+            fd_check(&GaussianBearing::default(), p);
+        }
+    }
+
+    #[test]
+    fn bearing_is_a_unit_vector_toward_the_source() {
+        let pred = GaussianBearing::default().predict([25.0, 15.0, 0.0], &ALPHA);
+        assert_relative_eq!(pred.mean[0], 0.0, epsilon = 1e-12);
+        assert_relative_eq!(pred.mean[1], 1.0, epsilon = 1e-8);
+    }
+
+    #[test]
+    fn chemical_mean_is_rate_over_sample_rate_plus_floor() {
+        let l = PoissonChemical { sample_rate_hz: 2.0, ..Default::default() };
+        let rate = l.plume.encounter_rate([25.0, 20.0, 2.5], &ALPHA);
+        assert_relative_eq!(l.predict([25.0, 20.0, 2.5], &ALPHA).mean[0], rate / 2.0 + 1e-9, max_relative = 1e-12);
+        // far upwind the plume underflows: the floor remains
+        assert_eq!(l.predict([25.0, 1e6, 2.5], &ALPHA).mean[0], 1e-9);
+    }
+}

@@ -1,0 +1,555 @@
+//! Eq 16–20: the pairwise-distance approximation of mutual information and its analytic
+//! gradient with respect to every sensing position.
+//!
+//! For clusters i, j with normalized weights w and sensing positions k (the T·R waypoints times
+//! the likelihood's channels):
+//!
+//! * `S_ij = Σ_k D(μ_ik ‖ μ_jk) = A_i + B_j − (F Gᵀ)_ij` with `A_i = Σ_k a(μ_ik)`,
+//!   `B_j = Σ_k b(μ_jk)`, `F_ik = f(μ_ik)`, `G_jk = g(μ_jk)` (see [`crate::likelihood`]);
+//! * `e_ij = exp(−S_ij)`, `Z_i = Σ_j w_j e_ij`, `MI = −Σ_i w_i ln Z_i` (eq 17);
+//! * with `P_ij = w_i w_j e_ij / Z_i` (so `Σ_j P_ij = w_i`, `c_j = Σ_i P_ij`), eq 18 becomes
+//!   `∂MI/∂μ_ik = w_i a′_ik − f′_ik (P G)_ik + c_i b′_ik − g′_ik (Pᵀ F)_ik`, and
+//!   `∂MI/∂x_p = Σ_i Σ_{k ∈ p} ∂MI/∂μ_ik · ∂μ_ik/∂x_p`.
+//!
+//! Each evaluation computes the per-(cluster, position) predictions and their separable terms
+//! once (the paper's caching), then three n×n×K products (F Gᵀ, P G, Pᵀ F) written as blocked
+//! loops with four accumulators; the only transcendental left per pair is one `exp`.
+//!
+//! Threads: the outer loops over rows run on the current rayon pool; every row is computed by
+//! the same sequential code and the row results are summed in index order, so the result is
+//! bit-identical for any thread count.
+//!
+//! Robustness (this runs inside an NLopt callback, where a panic aborts): clusters with a
+//! non-finite or non-positive weight or a non-finite source term are ignored; weights are
+//! normalized; `S_ij` is clamped to ≥ 0 (rounding) and `S_ii = 0` exactly, so `Z_i ≥ w_i > 0`
+//! and `0 ≤ MI ≤ H(w)`. Non-finite intermediate values (which the likelihoods should not
+//! produce) are replaced by 0, and a non-finite total gives MI = 0 with a zero gradient.
+
+use crate::likelihood::{Likelihood, SourceTerms, MAX_CHANNELS};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// The clustered belief (K-means centroids of the particle filter, section 4.2.8).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClusterBelief {
+    /// Centroid source terms α_i = [x_s, y_s, z_s, Q, v, θ, D, τ] of each cluster.
+    pub centroids: Vec<SourceTerms>,
+    /// Weight of each cluster (any non-negative scale; normalized internally).
+    pub weights: Vec<f64>,
+}
+
+impl ClusterBelief {
+    /// Number of clusters (the shorter of the two vectors).
+    pub fn len(&self) -> usize {
+        self.centroids.len().min(self.weights.len())
+    }
+
+    /// Whether there are no clusters.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The usable clusters: finite source terms and finite positive weight, weights normalized.
+    /// Returns (centroid indices, normalized weights).
+    pub fn usable(&self) -> (Vec<usize>, Vec<f64>) {
+        let idx: Vec<usize> = (0..self.len())
+            .filter(|&i| {
+                let w = self.weights[i];
+                w.is_finite() && w > 0.0 && self.centroids[i].iter().all(|a| a.is_finite())
+            })
+            .collect();
+        let total: f64 = idx.iter().map(|&i| self.weights[i]).sum();
+        if !(total.is_finite() && total > 0.0) {
+            return (Vec::new(), Vec::new());
+        }
+        let w = idx.iter().map(|&i| self.weights[i] / total).collect();
+        (idx, w)
+    }
+
+    /// Entropy H(w) (nats) of the normalized usable weights: the upper bound of eq 17.
+    pub fn weight_entropy(&self) -> f64 {
+        let (_, w) = self.usable();
+        -w.iter().filter(|&&x| x > 0.0).map(|&x| x * x.ln()).sum::<f64>()
+    }
+}
+
+/// Number of per-(cluster, column) values cached: a, b, f, g, a′, b′, f′, g′, ∂μ (3).
+const TERMS: usize = 11;
+
+/// Rows per rayon task: below this the task overhead (~1 µs) exceeds the work of a row.
+const ROWS_PER_TASK: usize = 4;
+
+/// Reusable buffers for repeated evaluations (one per optimizer solve; not shared).
+#[derive(Debug, Default, Clone)]
+pub struct Workspace {
+    /// n × (TERMS·K): per row a | b | f | g | a′ | b′ | f′ | g′ | ∂μ(3 per column).
+    terms: Vec<f64>,
+    a_sum: Vec<f64>,
+    b_sum: Vec<f64>,
+    /// n × n: P_ij.
+    p: Vec<f64>,
+    /// n × K: the i-side part of ∂MI/∂μ_ik.
+    coef_a: Vec<f64>,
+    /// n × K: the j-side part.
+    coef_b: Vec<f64>,
+    row_terms: Vec<f64>,
+}
+
+#[inline]
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    // four independent accumulators (vectorizes); fixed order, so deterministic
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0f64; 4];
+    let mut ca = a.chunks_exact(4);
+    let mut cb = b.chunks_exact(4);
+    for (x, y) in (&mut ca).zip(&mut cb) {
+        acc[0] += x[0] * y[0];
+        acc[1] += x[1] * y[1];
+        acc[2] += x[2] * y[2];
+        acc[3] += x[3] * y[3];
+    }
+    let mut tail = 0.0;
+    for (x, y) in ca.remainder().iter().zip(cb.remainder()) {
+        tail += x * y;
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+}
+
+#[inline]
+fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
+    for (yi, xi) in y.iter_mut().zip(x) {
+        *yi += alpha * xi;
+    }
+}
+
+#[inline]
+fn finite_or_zero(x: f64) -> f64 {
+    if x.is_finite() {
+        x
+    } else {
+        0.0
+    }
+}
+
+impl Workspace {
+    /// Empty buffers; they grow to the largest problem seen.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Eq 17 (and eq 18 when `gradient` is given, one entry per position, overwritten).
+    ///
+    /// `positions` are all T·R sensing positions (order irrelevant to the value; the gradient
+    /// follows the same order).
+    pub fn evaluate<L: Likelihood + ?Sized>(
+        &mut self,
+        belief: &ClusterBelief,
+        positions: &[[f64; 3]],
+        likelihood: &L,
+        mut gradient: Option<&mut [[f64; 3]]>,
+    ) -> f64 {
+        if let Some(g) = gradient.as_deref_mut() {
+            g.iter_mut().for_each(|x| *x = [0.0; 3]);
+        }
+        let (idx, w) = belief.usable();
+        let n = idx.len();
+        let channels = likelihood.channel_count().clamp(1, MAX_CHANNELS);
+        let k_cols = positions.len() * channels;
+        if n < 2 || k_cols == 0 {
+            return 0.0;
+        }
+        let want_gradient = gradient.is_some();
+        let stride = TERMS * k_cols;
+        self.terms.resize(n * stride, 0.0);
+        self.a_sum.resize(n, 0.0);
+        self.b_sum.resize(n, 0.0);
+
+        // Pass 1: predictions and separable terms per (cluster, column), cached.
+        self.terms
+            .par_chunks_mut(stride)
+            .zip(self.a_sum.par_iter_mut().zip(self.b_sum.par_iter_mut()))
+            .enumerate()
+            .with_min_len(ROWS_PER_TASK)
+            .for_each(|(i, (row, (a_sum, b_sum)))| {
+                let alpha = &belief.centroids[idx[i]];
+                let (blk, grads) = row.split_at_mut(8 * k_cols);
+                for (p, &pos) in positions.iter().enumerate() {
+                    let pred = likelihood.predict(pos, alpha);
+                    for c in 0..channels {
+                        let k = p * channels + c;
+                        let mut mean = pred.mean[c];
+                        let mut grad = pred.gradient[c];
+                        if !mean.is_finite() {
+                            mean = 0.0;
+                            grad = [0.0; 3];
+                        }
+                        let t = likelihood.separable_terms(mean);
+                        let vals = [t.a, t.b, t.f, t.g, t.da, t.db, t.df, t.dg].map(finite_or_zero);
+                        for (q, v) in vals.into_iter().enumerate() {
+                            blk[q * k_cols + k] = v;
+                        }
+                        for (axis, g) in grad.into_iter().enumerate() {
+                            grads[3 * k + axis] = finite_or_zero(g);
+                        }
+                    }
+                }
+                *a_sum = blk[..k_cols].iter().sum();
+                *b_sum = blk[k_cols..2 * k_cols].iter().sum();
+            });
+
+        let terms = &self.terms;
+        let a_sum = &self.a_sum;
+        let b_sum = &self.b_sum;
+        let f_row = |i: usize| &terms[i * stride + 2 * k_cols..i * stride + 3 * k_cols];
+        let g_row = |i: usize| &terms[i * stride + 3 * k_cols..i * stride + 4 * k_cols];
+        let q_row = |i: usize, q: usize| &terms[i * stride + q * k_cols..i * stride + (q + 1) * k_cols];
+
+        // Pass 2: one row i of S, e, Z_i, P and the i-side gradient coefficients.
+        self.p.resize(n * n, 0.0);
+        self.coef_a.resize(n * k_cols, 0.0);
+        self.row_terms.resize(n, 0.0);
+        let w_ref = &w;
+        self.p
+            .par_chunks_mut(n)
+            .zip(self.coef_a.par_chunks_mut(k_cols).zip(self.row_terms.par_iter_mut()))
+            .enumerate()
+            .with_min_len(ROWS_PER_TASK)
+            .for_each(|(i, (p_row, (coef, row_term)))| {
+                let fi = f_row(i);
+                let mut z = 0.0;
+                for j in 0..n {
+                    let s = if j == i { 0.0 } else { (a_sum[i] + b_sum[j] - dot(fi, g_row(j))).max(0.0) };
+                    // NaN compares false in max: guard so exp never sees it
+                    let s = if s.is_finite() { s } else { f64::INFINITY };
+                    let e = w_ref[j] * (-s).exp();
+                    p_row[j] = e;
+                    z += e;
+                }
+                // z ≥ w_i > 0 because e_ii = 1
+                *row_term = w_ref[i] * z.ln();
+                if !want_gradient {
+                    return;
+                }
+                let scale = w_ref[i] / z;
+                p_row.iter_mut().for_each(|x| *x *= scale);
+                // coef = w_i a′_i − f′_i ∘ (P G)_i
+                coef.iter_mut().for_each(|x| *x = 0.0);
+                for j in 0..n {
+                    axpy(p_row[j], g_row(j), coef);
+                }
+                let (da, df) = (q_row(i, 4), q_row(i, 6));
+                for k in 0..k_cols {
+                    coef[k] = w_ref[i] * da[k] - df[k] * coef[k];
+                }
+            });
+
+        let mi = -self.row_terms.iter().sum::<f64>();
+        if !mi.is_finite() {
+            tracing::warn!(mi, "mutual information not finite; returning 0");
+            return 0.0;
+        }
+        let Some(gradient) = gradient else {
+            return mi.max(0.0);
+        };
+
+        // Pass 3: the j-side coefficients, c_j b′_j − g′_j ∘ (Pᵀ F)_j.
+        self.coef_b.resize(n * k_cols, 0.0);
+        let p = &self.p;
+        self.coef_b
+            .par_chunks_mut(k_cols)
+            .enumerate()
+            .with_min_len(ROWS_PER_TASK)
+            .for_each(|(j, coef)| {
+                coef.iter_mut().for_each(|x| *x = 0.0);
+                let mut c = 0.0;
+                for i in 0..n {
+                    let pij = p[i * n + j];
+                    c += pij;
+                    axpy(pij, f_row(i), coef);
+                }
+                let (db, dg) = (q_row(j, 5), q_row(j, 7));
+                for k in 0..k_cols {
+                    coef[k] = c * db[k] - dg[k] * coef[k];
+                }
+            });
+
+        // Chain rule to positions, rows summed in index order.
+        for i in 0..n {
+            let grads = &terms[i * stride + 8 * k_cols..(i + 1) * stride];
+            let (ca, cb) = (&self.coef_a[i * k_cols..(i + 1) * k_cols], &self.coef_b[i * k_cols..(i + 1) * k_cols]);
+            for (p_idx, out) in gradient.iter_mut().enumerate().take(positions.len()) {
+                for c in 0..channels {
+                    let k = p_idx * channels + c;
+                    let coef = ca[k] + cb[k];
+                    for axis in 0..3 {
+                        out[axis] += coef * grads[3 * k + axis];
+                    }
+                }
+            }
+        }
+        for g in gradient.iter_mut() {
+            for x in g.iter_mut() {
+                *x = finite_or_zero(*x);
+            }
+        }
+        mi.max(0.0)
+    }
+}
+
+/// Eq 17: the approximate mutual information (nats) between the observations at `positions`
+/// (all T·R sensing positions of the team) and the source terms.
+pub fn mutual_information<L: Likelihood + ?Sized>(
+    belief: &ClusterBelief,
+    positions: &[[f64; 3]],
+    likelihood: &L,
+) -> f64 {
+    Workspace::new().evaluate(belief, positions, likelihood, None)
+}
+
+/// Eq 17 and its gradient (eq 18–19) with respect to each position (nats/m).
+pub fn mutual_information_and_gradient<L: Likelihood + ?Sized>(
+    belief: &ClusterBelief,
+    positions: &[[f64; 3]],
+    likelihood: &L,
+) -> (f64, Vec<[f64; 3]>) {
+    let mut g = vec![[0.0; 3]; positions.len()];
+    let mi = Workspace::new().evaluate(belief, positions, likelihood, Some(&mut g));
+    (mi, g)
+}
+
+/// The textbook double loop of eq 17/18 with the likelihood's direct premetric (no caching,
+/// no matrix products): the reference the fast path is tested against.
+pub fn mutual_information_reference<L: Likelihood + ?Sized>(
+    belief: &ClusterBelief,
+    positions: &[[f64; 3]],
+    likelihood: &L,
+) -> (f64, Vec<[f64; 3]>) {
+    let (idx, w) = belief.usable();
+    let n = idx.len();
+    let channels = likelihood.channel_count().clamp(1, MAX_CHANNELS);
+    let mut grad = vec![[0.0; 3]; positions.len()];
+    if n < 2 {
+        return (0.0, grad);
+    }
+    let pred: Vec<Vec<_>> = idx
+        .iter()
+        .map(|&i| positions.iter().map(|&p| likelihood.predict(p, &belief.centroids[i])).collect())
+        .collect();
+    let mut mi = 0.0;
+    for i in 0..n {
+        let mut z = 0.0;
+        let mut dz = vec![[0.0; 3]; positions.len()];
+        for j in 0..n {
+            let mut s = 0.0;
+            let mut ds = vec![[0.0; 3]; positions.len()];
+            for p in 0..positions.len() {
+                for c in 0..channels {
+                    let (pi, pj) = (&pred[i][p], &pred[j][p]);
+                    s += likelihood.premetric(pi.mean[c], pj.mean[c]);
+                    let g = likelihood.premetric_gradient(pi.mean[c], pj.mean[c], pi.gradient[c], pj.gradient[c]);
+                    for a in 0..3 {
+                        ds[p][a] += g[a];
+                    }
+                }
+            }
+            let e = (-s).exp();
+            z += w[j] * e;
+            for p in 0..positions.len() {
+                for a in 0..3 {
+                    dz[p][a] += w[j] * e * ds[p][a];
+                }
+            }
+        }
+        mi -= w[i] * z.ln();
+        for p in 0..positions.len() {
+            for a in 0..3 {
+                grad[p][a] += w[i] * dz[p][a] / z;
+            }
+        }
+    }
+    (mi, grad)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::likelihood::{GaussianBearing, GaussianRange, PoissonChemical, SensorModel};
+    use proptest::prelude::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn random_belief(rng: &mut ChaCha8Rng, n: usize) -> ClusterBelief {
+        let centroids = (0..n)
+            .map(|_| {
+                [
+                    rng.gen_range(0.0..50.0),
+                    rng.gen_range(0.0..50.0),
+                    rng.gen_range(1.0..4.0),
+                    rng.gen_range(50.0..800.0),
+                    rng.gen_range(0.5..4.0),
+                    rng.gen_range(0.0..std::f64::consts::TAU),
+                    rng.gen_range(0.2..2.0),
+                    rng.gen_range(0.5..5.0),
+                ]
+            })
+            .collect();
+        let weights = (0..n).map(|_| rng.gen_range(0.05..1.0)).collect();
+        ClusterBelief { centroids, weights }
+    }
+
+    fn random_positions(rng: &mut ChaCha8Rng, m: usize) -> Vec<[f64; 3]> {
+        (0..m).map(|_| [rng.gen_range(0.0..50.0), rng.gen_range(0.0..50.0), rng.gen_range(1.0..4.0)]).collect()
+    }
+
+    fn models() -> [SensorModel; 3] {
+        [
+            SensorModel::Chemical(PoissonChemical::default()),
+            SensorModel::Range(GaussianRange::default()),
+            SensorModel::Bearing(GaussianBearing::default()),
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(24))]
+
+        /// Analytic gradient vs central finite differences of the fast MI.
+        #[test]
+        fn gradient_matches_central_differences(seed in any::<u64>(), n in 2usize..12, t in 1usize..5, r in 1usize..4, model in 0usize..3) {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let belief = random_belief(&mut rng, n);
+            let pos = random_positions(&mut rng, t * r);
+            let l = models()[model];
+            let (mi, g) = mutual_information_and_gradient(&belief, &pos, &l);
+            prop_assert!(mi.is_finite());
+            let scale = g.iter().flatten().fold(0.0f64, |m, x| m.max(x.abs()));
+            for p in 0..pos.len() {
+                for a in 0..3 {
+                    let h = 1e-5;
+                    let (mut up, mut dn) = (pos.clone(), pos.clone());
+                    up[p][a] += h;
+                    dn[p][a] -= h;
+                    let fd = (mutual_information(&belief, &up, &l) - mutual_information(&belief, &dn, &l)) / (2.0 * h);
+                    // relative error against the largest gradient component (a component that
+                    // is ~0 has no meaningful relative error of its own); below 1e-4 nats/m the
+                    // field is flat and the difference quotient is rounding noise (~1e-11)
+                    let err = (g[p][a] - fd).abs() / scale.max(1e-4);
+                    prop_assert!(err <= 1e-5, "p {} a {} analytic {} fd {} err {}", p, a, g[p][a], fd, err);
+                }
+            }
+        }
+
+        /// The cached matrix-product evaluation equals the textbook double loop.
+        #[test]
+        fn fast_path_equals_reference(seed in any::<u64>(), n in 1usize..10, m in 1usize..8, model in 0usize..3) {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let belief = random_belief(&mut rng, n);
+            let pos = random_positions(&mut rng, m);
+            let l = models()[model];
+            let (mi, g) = mutual_information_and_gradient(&belief, &pos, &l);
+            let (mi_ref, g_ref) = mutual_information_reference(&belief, &pos, &l);
+            prop_assert!((mi - mi_ref).abs() <= 1e-9 * (1.0 + mi_ref.abs()), "{} vs {}", mi, mi_ref);
+            let scale = g_ref.iter().flatten().fold(1e-9f64, |m, x| m.max(x.abs()));
+            for (a, b) in g.iter().flatten().zip(g_ref.iter().flatten()) {
+                prop_assert!((a - b).abs() <= 1e-7 * scale + 1e-12, "{} vs {}", a, b);
+            }
+        }
+
+        /// 0 ≤ MI ≤ H(w).
+        #[test]
+        fn bounded_by_weight_entropy(seed in any::<u64>(), n in 1usize..20, m in 1usize..10, model in 0usize..3) {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let belief = random_belief(&mut rng, n);
+            let pos = random_positions(&mut rng, m);
+            let mi = mutual_information(&belief, &pos, &models()[model]);
+            prop_assert!(mi >= 0.0);
+            prop_assert!(mi <= belief.weight_entropy() + 1e-12, "{} > {}", mi, belief.weight_entropy());
+        }
+    }
+
+    #[test]
+    fn zero_when_all_clusters_predict_the_same() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let one = random_belief(&mut rng, 1);
+        let belief = ClusterBelief { centroids: vec![one.centroids[0]; 6], weights: vec![0.1, 0.2, 0.3, 0.1, 0.2, 0.1] };
+        let pos = random_positions(&mut rng, 10);
+        for l in models() {
+            // exactly 0 up to the rounding of S_ij = A_i + B_j − (F Gᵀ)_ij
+            let (mi, g) = mutual_information_and_gradient(&belief, &pos, &l);
+            assert!(mi.abs() < 1e-12, "{l:?}: {mi}");
+            assert!(g.iter().flatten().all(|x| x.abs() < 1e-9), "{l:?}: {g:?}");
+        }
+        // a source term that does not change the range observation (Q) also gives 0 for range
+        let mut other = one.centroids[0];
+        other[3] *= 3.0;
+        let b2 = ClusterBelief { centroids: vec![one.centroids[0], other], weights: vec![0.5, 0.5] };
+        assert!(mutual_information(&b2, &pos, &GaussianRange::default()) < 1e-12);
+    }
+
+    #[test]
+    fn grows_as_two_clusters_separate() {
+        // two sources, the second moved away along x; a sensor row that sees both
+        let base = [25.0, 25.0, 2.5, 500.0, 2.0, 1.5 * std::f64::consts::PI, 0.35, 0.75];
+        let pos: Vec<[f64; 3]> = (0..5).map(|i| [20.0 + 3.0 * i as f64, 22.0, 2.5]).collect();
+        for l in models() {
+            let mut last = -1.0;
+            for step in 0..6 {
+                let mut b = base;
+                b[0] += 0.3 * step as f64;
+                let belief = ClusterBelief { centroids: vec![base, b], weights: vec![0.5, 0.5] };
+                let mi = mutual_information(&belief, &pos, &l);
+                assert!(mi > last, "{l:?}: step {step}: {mi} <= {last}");
+                last = mi;
+            }
+            // far apart it approaches H(w) = ln 2
+            let mut far = base;
+            far[0] += 20.0;
+            far[1] -= 20.0;
+            let belief = ClusterBelief { centroids: vec![base, far], weights: vec![0.5, 0.5] };
+            let mi = mutual_information(&belief, &pos, &l);
+            assert!(mi > last && mi <= 2f64.ln() + 1e-12);
+        }
+    }
+
+    #[test]
+    fn degenerate_beliefs_are_finite() {
+        let base = [25.0, 25.0, 2.5, 500.0, 2.0, 1.5 * std::f64::consts::PI, 0.35, 0.75];
+        let on_source = vec![[25.0, 25.0, 2.5], [25.0, 20.0, 2.5]];
+        let cases = vec![
+            ClusterBelief { centroids: vec![base, base], weights: vec![0.0, 0.0] },
+            ClusterBelief { centroids: vec![base, base], weights: vec![f64::NAN, 1.0] },
+            ClusterBelief { centroids: vec![base, [f64::NAN; 8]], weights: vec![1.0, 1.0] },
+            ClusterBelief { centroids: vec![base, [0.0; 8]], weights: vec![1.0, 1.0] },
+            ClusterBelief { centroids: vec![base, [25.0, 25.0, 2.5, 1e300, 0.0, 0.0, 0.0, 0.0]], weights: vec![1.0, 1e-300] },
+            ClusterBelief { centroids: vec![base], weights: vec![1.0, 2.0] },
+            ClusterBelief::default(),
+        ];
+        for belief in &cases {
+            for l in models() {
+                for pos in [on_source.clone(), vec![], vec![[f64::MAX, 0.0, 0.0]]] {
+                    let (mi, g) = mutual_information_and_gradient(belief, &pos, &l);
+                    assert!(mi.is_finite() && mi >= 0.0, "{belief:?} {l:?} {mi}");
+                    assert!(g.iter().flatten().all(|x| x.is_finite()));
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn identical_for_one_and_two_threads() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let belief = random_belief(&mut rng, 57);
+        let pos = random_positions(&mut rng, 15);
+        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        for l in models() {
+            let a = one.install(|| mutual_information_and_gradient(&belief, &pos, &l));
+            let b = two.install(|| mutual_information_and_gradient(&belief, &pos, &l));
+            assert_eq!(a.0.to_bits(), b.0.to_bits());
+            for (x, y) in a.1.iter().flatten().zip(b.1.iter().flatten()) {
+                assert_eq!(x.to_bits(), y.to_bits());
+            }
+        }
+    }
+}
