@@ -1,0 +1,635 @@
+//! The particle filter (paper section 4.2): state, update, belief sharing.
+
+use gas_model::SOURCE_TERM_COUNT;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::config::{Config, ConfigError, LocationTermMode, PriorRanges};
+use crate::kmeans::{self, ClusteredBelief};
+use crate::likelihood::{self, LagTerm, PreparedObservation};
+use crate::observation::{self, Observation, RejectReason, SeqWindow, REJECT_REASON_COUNT};
+use crate::resample;
+use crate::{MAX_AGENTS, MAX_QUEUED_OBSERVATIONS, SOURCE_COUNT};
+
+/// Particles per rayon task: small enough to balance two cores, large enough that scheduling
+/// costs nothing next to 512 × |W_k| rate evaluations.
+const PARALLEL_CHUNK: usize = 512;
+
+/// The filter's running counts (health message material). Fixed-size, travels in snapshots.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[repr(C)]
+pub struct Counters {
+    /// Observations accepted into the queue.
+    pub accepted: u64,
+    /// Observations folded into the belief.
+    pub folded: u64,
+    /// Rejections per `RejectReason` (indexed by its discriminant).
+    pub rejected: [u64; REJECT_REASON_COUNT],
+    /// Updates that folded at least one observation.
+    pub updates: u64,
+    /// Systematic resamplings (eq 13 triggered).
+    pub resamples: u64,
+    /// Belief resets after every particle failed to explain a batch.
+    pub resets: u64,
+    /// MLE shares applied (eq 14).
+    pub shares_applied: u64,
+    /// MLE shares refused.
+    pub shares_rejected: u64,
+    /// MLE shares sent (`outgoing_mle` returned one).
+    pub shares_sent: u64,
+}
+
+impl Counters {
+    /// Total rejections.
+    pub fn rejected_total(&self) -> u64 {
+        self.rejected.iter().sum()
+    }
+}
+
+/// The estimate published after an update.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Estimate {
+    /// `now_ns` of the update.
+    pub stamp_ns: u64,
+    /// Posterior mean, eq 4 (θ: circular mean in [0, 2π) when the prior is the full circle).
+    pub mean: [f64; SOURCE_TERM_COUNT],
+    /// Posterior standard deviation per term (θ: circular std √(−2 ln R̄)).
+    pub std: [f64; SOURCE_TERM_COUNT],
+    /// Maximum-weight particle, eq 5 (ties: lowest index).
+    pub mle: [f64; SOURCE_TERM_COUNT],
+    /// Effective sample size 1/Σw² before resampling, eq 13.
+    pub effective_sample_size: f64,
+    /// Number of updates that folded observations, including this one.
+    pub update_count: u64,
+    /// Observations folded by this update (|W_k|).
+    pub observation_count: u64,
+}
+
+/// What one update did.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct UpdateOutput {
+    /// The estimate (computed on the weighted posterior, before resampling).
+    pub estimate: Estimate,
+    /// Whether eq 13 triggered a systematic resampling.
+    pub resampled: bool,
+    /// Whether the belief was reset (no particle explained the batch).
+    pub reset: bool,
+    /// Observations rejected at the update (stamped in the future).
+    pub rejected: u64,
+}
+
+/// Why an MLE share was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum ShareError {
+    /// The share comes from this robot.
+    #[error("share from this robot's own agent id")]
+    OwnAgent,
+    /// Agent id ≥ MAX_AGENTS.
+    #[error("agent id out of range")]
+    UnknownAgent,
+    /// A term is non-finite or outside the prior support.
+    #[error("shared particle outside the prior support")]
+    OutsidePrior,
+    /// n_p is smaller than the slot index.
+    #[error("no LLE slot for this agent")]
+    NoSlot,
+}
+
+/// Per-(agent, sensor) state: deduplication window and the last folded observation (eq 11).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[repr(C)]
+pub struct SourceState {
+    /// Sequence numbers seen.
+    pub window: SeqWindow,
+    /// 1 once an observation of this source was folded.
+    pub has_last: u64,
+    /// Sequence number of the newest folded observation.
+    pub last_seq: u64,
+    /// Its stamp (ns).
+    pub last_stamp_ns: u64,
+    /// Its raw value (encounters per sample): z_{k−1} of eq 11.
+    pub last_raw_value: f64,
+}
+
+/// The decentralized particle filter of one robot.
+#[derive(Debug, Clone)]
+pub struct ParticleFilter {
+    pub(crate) config: Config,
+    pub(crate) rng: ChaCha8Rng,
+    pub(crate) particles: Vec<[f64; SOURCE_TERM_COUNT]>,
+    pub(crate) weights: Vec<f64>,
+    /// This update's log-likelihood per particle (carried through resampling): breaks weight ties
+    /// when choosing LLEs after a resampling made all weights equal.
+    pub(crate) last_log_likelihood: Vec<f64>,
+    /// Maximum observation so far: value and location χ.
+    pub(crate) max_observation: Option<(f64, [f64; 3])>,
+    /// χ whose Gaussian factor the weights currently carry (`LocationTermMode::Single`).
+    pub(crate) location_term_applied: Option<[f64; 3]>,
+    pub(crate) sources: [SourceState; SOURCE_COUNT],
+    pub(crate) queue: Vec<Observation>,
+    pub(crate) counters: Counters,
+    pub(crate) last_update_stamp_ns: Option<u64>,
+    pub(crate) last_share_sent_ns: Option<u64>,
+    pub(crate) last_mle: Option<[f64; SOURCE_TERM_COUNT]>,
+    pub(crate) lle_indices: Vec<usize>,
+}
+
+/// Draws one particle from the uniform prior.
+fn sample_prior(prior: &PriorRanges, rng: &mut ChaCha8Rng) -> [f64; SOURCE_TERM_COUNT] {
+    let mut a = [0.0; SOURCE_TERM_COUNT];
+    for i in 0..SOURCE_TERM_COUNT {
+        let u: f64 = rng.gen();
+        a[i] = prior.lower[i] + u * (prior.upper[i] - prior.lower[i]);
+    }
+    a
+}
+
+/// Folds `v` into [lo, hi] by reflection at the bounds (the uniform prior stays stationary under
+/// a reflected random walk; clamping would pile particles onto the exact bound).
+pub fn reflect(v: f64, lo: f64, hi: f64) -> f64 {
+    let w = hi - lo;
+    if !(w > 0.0) {
+        return lo;
+    }
+    if v >= lo && v <= hi {
+        return v;
+    }
+    let t = (v - lo).rem_euclid(2.0 * w);
+    let folded = if t <= w { lo + t } else { lo + 2.0 * w - t };
+    folded.clamp(lo, hi)
+}
+
+/// Wraps θ into [lo, lo + 2π).
+fn wrap_angle(v: f64, lo: f64) -> f64 {
+    let t = (v - lo).rem_euclid(std::f64::consts::TAU);
+    lo + if t >= std::f64::consts::TAU { 0.0 } else { t }
+}
+
+impl ParticleFilter {
+    /// A filter with n_p particles drawn from the uniform prior.
+    pub fn new(config: Config, seed: u64) -> Result<Self, ConfigError> {
+        config.validate()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let n = config.particle_count;
+        let particles: Vec<_> = (0..n).map(|_| sample_prior(&config.prior, &mut rng)).collect();
+        let mut filter = Self {
+            config,
+            rng,
+            particles,
+            weights: vec![1.0 / n as f64; n],
+            last_log_likelihood: vec![0.0; n],
+            max_observation: None,
+            location_term_applied: None,
+            sources: [SourceState::default(); SOURCE_COUNT],
+            queue: Vec::with_capacity(MAX_QUEUED_OBSERVATIONS),
+            counters: Counters::default(),
+            last_update_stamp_ns: None,
+            last_share_sent_ns: None,
+            last_mle: None,
+            lle_indices: Vec::new(),
+        };
+        filter.select_lles();
+        Ok(filter)
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
+    /// The particles α^i (n_p × 8).
+    pub fn particles(&self) -> &[[f64; SOURCE_TERM_COUNT]] {
+        &self.particles
+    }
+
+    /// The normalized weights w^i.
+    pub fn weights(&self) -> &[f64] {
+        &self.weights
+    }
+
+    /// The running counters.
+    pub fn counters(&self) -> &Counters {
+        &self.counters
+    }
+
+    /// Observations waiting for the next update.
+    pub fn queued(&self) -> usize {
+        self.queue.len()
+    }
+
+    /// Indices of the LLE particles (eq 6): slot j is replaced by agent j's MLE (eq 14).
+    pub fn lle_indices(&self) -> &[usize] {
+        &self.lle_indices
+    }
+
+    /// Location χ and value of the maximum observation so far.
+    pub fn max_observation(&self) -> Option<(f64, [f64; 3])> {
+        self.max_observation
+    }
+
+    /// `now_ns` of the last update that folded observations.
+    pub fn last_update_stamp_ns(&self) -> Option<u64> {
+        self.last_update_stamp_ns
+    }
+
+    fn reject(&mut self, reason: RejectReason) -> RejectReason {
+        self.counters.rejected[reason as usize] += 1;
+        tracing::debug!(?reason, "observation rejected");
+        reason
+    }
+
+    /// Validates and queues an observation for the next update. Duplicates (same agent, sensor,
+    /// seq: also out of order or replayed) are counted once; late ones (stamped before the last
+    /// update) are accepted: the source is static, so the order of evidence does not matter.
+    pub fn push_observation(&mut self, obs: Observation) -> Result<(), RejectReason> {
+        if let Err(reason) = observation::validate(&obs, &self.config) {
+            return Err(self.reject(reason));
+        }
+        let source = obs.agent_id as usize * observation::SENSOR_KIND_COUNT + obs.sensor.index();
+        if let Err(reason) = self.sources[source].window.check(obs.seq) {
+            return Err(self.reject(reason));
+        }
+        if self.queue.len() >= MAX_QUEUED_OBSERVATIONS {
+            return Err(self.reject(RejectReason::QueueFull));
+        }
+        if let Err(reason) = self.sources[source].window.accept(obs.seq) {
+            return Err(self.reject(reason));
+        }
+        self.queue.push(obs);
+        self.counters.accepted += 1;
+        Ok(())
+    }
+
+    /// The value compared with the Poisson model: raw with eq 11, compensated without.
+    fn observed_value(&self, obs: &Observation) -> f64 {
+        if self.config.sensor_dynamics {
+            obs.raw_value
+        } else {
+            obs.compensated_value
+        }
+    }
+
+    /// Folds every queued observation as one batch (eq 12, 3, 13, 7). `None` when nothing was
+    /// queued (or everything was rejected at the update).
+    pub fn update(&mut self, now_ns: u64) -> Option<UpdateOutput> {
+        let mut batch = std::mem::take(&mut self.queue);
+        self.queue = Vec::with_capacity(MAX_QUEUED_OBSERVATIONS);
+        // Arrival order must not matter: fold in (agent, sensor, seq) order.
+        batch.sort_by_key(|o| (o.agent_id, o.sensor.index(), o.seq));
+        let future_limit = now_ns.saturating_add((self.config.future_tolerance_s * 1e9) as u64);
+        let mut rejected = 0;
+        batch.retain(|o| {
+            let keep = o.stamp_ns <= future_limit;
+            if !keep {
+                rejected += 1;
+            }
+            keep
+        });
+        self.counters.rejected[RejectReason::FromFuture as usize] += rejected;
+        if batch.is_empty() {
+            return None;
+        }
+
+        let prepared = self.prepare_batch(&batch);
+        self.counters.folded += batch.len() as u64;
+        self.counters.updates += 1;
+
+        let (chi_now, chi_previous) = match self.config.location_term_mode {
+            LocationTermMode::EveryUpdate => (self.max_observation.map(|m| m.1), None),
+            LocationTermMode::Single => (self.max_observation.map(|m| m.1), self.location_term_applied),
+        };
+        let log_likelihood = self.log_likelihoods(&prepared, chi_now, chi_previous);
+        let best = log_likelihood.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let collapsed = !best.is_finite()
+            || best / (prepared.len() as f64) < self.config.collapse_log_likelihood_per_observation;
+        let mut reset = false;
+        if collapsed || !self.reweight(&log_likelihood) {
+            self.reset_around_observations(&prepared);
+            reset = true;
+        } else {
+            self.last_log_likelihood = log_likelihood;
+        }
+        self.location_term_applied = chi_now;
+
+        let estimate = self.estimate(now_ns, batch.len() as u64);
+        self.last_mle = Some(estimate.mle);
+        let resampled = estimate.effective_sample_size <= self.config.ess_threshold_fraction * self.particles.len() as f64;
+        if resampled {
+            self.resample();
+        }
+        self.predict();
+        self.select_lles();
+        self.last_update_stamp_ns = Some(now_ns);
+        Some(UpdateOutput { estimate, resampled, reset, rejected })
+    }
+
+    /// Prepares a sorted batch: χ, eq 11 predecessors, counts.
+    fn prepare_batch(&mut self, batch: &[Observation]) -> Vec<PreparedObservation> {
+        let mut prepared = Vec::with_capacity(batch.len());
+        for obs in batch {
+            let sensor = *self.config.sensor(obs.sensor);
+            let sample_rate_hz = if obs.sample_rate_hz > 0.0 { obs.sample_rate_hz } else { sensor.sample_rate_hz };
+            let value = self.observed_value(obs);
+            if value > 0.0 && self.max_observation.is_none_or(|(max, _)| value > max) {
+                self.max_observation = Some((value, obs.position_m));
+            }
+            let source = &mut self.sources[obs.agent_id as usize * observation::SENSOR_KIND_COUNT + obs.sensor.index()];
+            let in_sequence = source.has_last == 0 || obs.seq > source.last_seq;
+            let p = if self.config.sensor_dynamics {
+                if source.has_last == 1 && in_sequence {
+                    let dt_s = obs.stamp_ns.saturating_sub(source.last_stamp_ns) as f64 * 1e-9;
+                    let lag = LagTerm::new(&sensor.lag, source.last_raw_value, dt_s);
+                    PreparedObservation::new(obs.position_m, obs.raw_value, sample_rate_hz, Some(lag))
+                } else {
+                    // No known predecessor (first sample of the source, or one that arrived after
+                    // a newer one): eq 11 cannot be applied, use the compensated value lag-free.
+                    PreparedObservation::new(obs.position_m, obs.compensated_value, sample_rate_hz, None)
+                }
+            } else {
+                PreparedObservation::new(obs.position_m, obs.compensated_value, sample_rate_hz, None)
+            };
+            if in_sequence {
+                source.has_last = 1;
+                source.last_seq = obs.seq;
+                source.last_stamp_ns = obs.stamp_ns;
+                source.last_raw_value = obs.raw_value;
+            }
+            prepared.push(p);
+        }
+        prepared
+    }
+
+    /// Eq 12 in log space per particle, computed in parallel, one independent term per particle.
+    fn log_likelihoods(
+        &self,
+        prepared: &[PreparedObservation],
+        chi_now: Option<[f64; 3]>,
+        chi_previous: Option<[f64; 3]>,
+    ) -> Vec<f64> {
+        let plume = self.config.plume;
+        let min = self.config.min_expected_count;
+        let ln_min = min.ln();
+        let std = self.config.max_location_std_m;
+        let mut out = vec![0.0; self.particles.len()];
+        out.par_chunks_mut(PARALLEL_CHUNK)
+            .zip(self.particles.par_chunks(PARALLEL_CHUNK))
+            .for_each(|(out, particles)| {
+                for (o, alpha) in out.iter_mut().zip(particles) {
+                    let mut ll = likelihood::poisson_log_likelihood(&plume, alpha, prepared, min, ln_min);
+                    if let Some(chi) = chi_now {
+                        ll += likelihood::location_log_likelihood(&chi, alpha, &std);
+                    }
+                    if let Some(chi) = chi_previous {
+                        ll -= likelihood::location_log_likelihood(&chi, alpha, &std);
+                    }
+                    *o = ll;
+                }
+            });
+        out
+    }
+
+    /// Eq 3: w ∝ w · exp(ll − max ll), normalized. Returns false (weights untouched) if the
+    /// result is not a usable distribution.
+    fn reweight(&mut self, log_likelihood: &[f64]) -> bool {
+        // shift by the best log-likelihood among particles that still carry weight
+        let mut shift = f64::NEG_INFINITY;
+        for (w, ll) in self.weights.iter().zip(log_likelihood) {
+            if *w > 0.0 && *ll > shift {
+                shift = *ll;
+            }
+        }
+        if !shift.is_finite() {
+            return false;
+        }
+        let mut new = vec![0.0; self.weights.len()];
+        new.par_chunks_mut(PARALLEL_CHUNK)
+            .zip(self.weights.par_chunks(PARALLEL_CHUNK).zip(log_likelihood.par_chunks(PARALLEL_CHUNK)))
+            .for_each(|(n, (w, ll))| {
+                for i in 0..n.len() {
+                    n[i] = w[i] * (ll[i] - shift).exp();
+                }
+            });
+        let mut total: f64 = new.iter().sum();
+        if !(total.is_finite() && total > 0.0 && total >= f64::MIN_POSITIVE) {
+            // The weights and the likelihood disagree so much that the product underflows:
+            // redo it in log space (ln w + ll, shifted by its maximum).
+            let lw: Vec<f64> = self.weights.iter().zip(log_likelihood).map(|(w, ll)| w.ln() + ll).collect();
+            let m = lw.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            if !m.is_finite() {
+                return false;
+            }
+            for (n, l) in new.iter_mut().zip(&lw) {
+                *n = (l - m).exp();
+            }
+            total = new.iter().sum();
+            if !(total.is_finite() && total > 0.0) {
+                return false;
+            }
+        }
+        let inv = 1.0 / total;
+        for n in &mut new {
+            *n *= inv;
+        }
+        self.weights = new;
+        true
+    }
+
+    /// No particle explains the batch (finite support, or a wrong belief): start again from the
+    /// prior, with the source position drawn around χ (the maximum observation so far) with
+    /// std γ, reflected into the prior. The new particles are then weighted by this batch's
+    /// Poisson likelihood only: the Gaussian on χ is the proposal, so it cancels in the
+    /// importance weight. If even that fails the weights stay uniform.
+    fn reset_around_observations(&mut self, prepared: &[PreparedObservation]) {
+        self.counters.resets += 1;
+        tracing::warn!(resets = self.counters.resets, "no particle explains the observations: belief reset");
+        let prior = self.config.prior;
+        let std = self.config.max_location_std_m;
+        let n = self.particles.len();
+        for i in 0..n {
+            let mut a = sample_prior(&prior, &mut self.rng);
+            if let Some((_, chi)) = self.max_observation {
+                for j in 0..3 {
+                    let z: f64 = self.rng.sample(StandardNormal);
+                    a[j] = reflect(chi[j] + std[j] * z, prior.lower[j], prior.upper[j]);
+                }
+            }
+            self.particles[i] = a;
+        }
+        self.weights = vec![1.0 / n as f64; n];
+        let ll = self.log_likelihoods(prepared, None, None);
+        let best = ll.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        if best.is_finite() && self.reweight(&ll) {
+            self.last_log_likelihood = ll;
+        } else {
+            self.weights = vec![1.0 / n as f64; n];
+            self.last_log_likelihood = vec![0.0; n];
+        }
+    }
+
+    /// Eq 4 mean, per-term std, eq 5 MLE, eq 13 ESS, all summed in index order.
+    fn estimate(&self, now_ns: u64, observation_count: u64) -> Estimate {
+        let circular = self.config.prior.wind_direction_is_circular();
+        let mut mean = [0.0; SOURCE_TERM_COUNT];
+        let (mut sin_sum, mut cos_sum) = (0.0, 0.0);
+        let mut best = 0;
+        for (i, (a, &w)) in self.particles.iter().zip(&self.weights).enumerate() {
+            for j in 0..SOURCE_TERM_COUNT {
+                mean[j] += w * a[j];
+            }
+            let (s, c) = a[5].sin_cos();
+            sin_sum += w * s;
+            cos_sum += w * c;
+            if w > self.weights[best] {
+                best = i;
+            }
+        }
+        let mut var = [0.0; SOURCE_TERM_COUNT];
+        for (a, &w) in self.particles.iter().zip(&self.weights) {
+            for j in 0..SOURCE_TERM_COUNT {
+                let d = a[j] - mean[j];
+                var[j] += w * d * d;
+            }
+        }
+        let mut std = var.map(|v| v.max(0.0).sqrt());
+        if circular {
+            mean[5] = wrap_angle(sin_sum.atan2(cos_sum), self.config.prior.lower[5]);
+            let resultant = (sin_sum * sin_sum + cos_sum * cos_sum).sqrt().min(1.0);
+            std[5] = if resultant > 0.0 { (-2.0 * resultant.ln()).max(0.0).sqrt() } else { f64::INFINITY };
+        }
+        Estimate {
+            stamp_ns: now_ns,
+            mean,
+            std,
+            mle: self.particles[best],
+            effective_sample_size: resample::effective_sample_size(&self.weights),
+            update_count: self.counters.updates,
+            observation_count,
+        }
+    }
+
+    /// Systematic resampling; the weights become uniform.
+    fn resample(&mut self) {
+        let n = self.particles.len();
+        let mut ancestors = vec![0; n];
+        resample::systematic_resample(&self.weights, &mut ancestors, &mut self.rng);
+        self.particles = ancestors.iter().map(|&a| self.particles[a]).collect();
+        self.last_log_likelihood = ancestors.iter().map(|&a| self.last_log_likelihood[a]).collect();
+        self.weights = vec![1.0 / n as f64; n];
+        self.counters.resamples += 1;
+    }
+
+    /// Eq 7 prediction: a Gaussian random walk whose x/y covariance is rotated by each particle's
+    /// own θ (along-wind σ_xs, cross-wind σ_ys), then folded back into the prior support
+    /// (reflection; θ wraps when the prior is the full circle).
+    fn predict(&mut self) {
+        let rw = self.config.random_walk;
+        let prior = self.config.prior;
+        let circular = prior.wind_direction_is_circular();
+        let sigma = [rw.height_m, rw.rate, rw.wind_speed_m_s, rw.wind_direction_rad, rw.diffusivity_m2_s, rw.lifetime_s];
+        for a in &mut self.particles {
+            let n_along: f64 = self.rng.sample(StandardNormal);
+            let n_cross: f64 = self.rng.sample(StandardNormal);
+            let (s, c) = a[5].sin_cos();
+            let (da, dc) = (rw.along_wind_m * n_along, rw.cross_wind_m * n_cross);
+            a[0] = reflect(a[0] + c * da - s * dc, prior.lower[0], prior.upper[0]);
+            a[1] = reflect(a[1] + s * da + c * dc, prior.lower[1], prior.upper[1]);
+            for (k, sd) in sigma.iter().enumerate() {
+                let j = k + 2;
+                let z: f64 = self.rng.sample(StandardNormal);
+                let v = a[j] + sd * z;
+                a[j] = if j == 5 && circular { wrap_angle(v, prior.lower[5]) } else { reflect(v, prior.lower[j], prior.upper[j]) };
+            }
+        }
+    }
+
+    /// Eq 6: the MAX_AGENTS lowest-weight particles, ties (e.g. after resampling) broken by the
+    /// lowest log-likelihood of this update, then by index.
+    fn select_lles(&mut self) {
+        let count = MAX_AGENTS.min(self.particles.len());
+        let key = |i: usize| (self.weights[i], self.last_log_likelihood[i], i);
+        let less = |a: (f64, f64, usize), b: (f64, f64, usize)| {
+            a.0 < b.0 || (a.0 == b.0 && (a.1 < b.1 || (a.1 == b.1 && a.2 < b.2)))
+        };
+        let mut chosen: Vec<usize> = Vec::with_capacity(count + 1);
+        for i in 0..self.particles.len() {
+            let k = key(i);
+            if chosen.len() == count && !less(k, key(chosen[count - 1])) {
+                continue;
+            }
+            let pos = chosen.iter().position(|&c| less(k, key(c))).unwrap_or(chosen.len());
+            chosen.insert(pos, i);
+            chosen.truncate(count);
+        }
+        self.lle_indices = chosen;
+    }
+
+    /// Eq 14: replaces the `from_agent`-th LLE by the MLE particle received from that robot.
+    /// The shared particle takes weight 1/n_p (then all weights are renormalized): keeping the
+    /// LLE's near-zero weight would make the share vanish at the next resampling.
+    pub fn apply_mle_share(&mut self, from_agent: u32, particle: [f64; SOURCE_TERM_COUNT]) -> Result<(), ShareError> {
+        let result = self.try_apply_share(from_agent, particle);
+        match result {
+            Ok(()) => self.counters.shares_applied += 1,
+            Err(_) => self.counters.shares_rejected += 1,
+        }
+        result
+    }
+
+    fn try_apply_share(&mut self, from_agent: u32, particle: [f64; SOURCE_TERM_COUNT]) -> Result<(), ShareError> {
+        if from_agent == self.config.agent_id {
+            return Err(ShareError::OwnAgent);
+        }
+        if from_agent as usize >= MAX_AGENTS {
+            return Err(ShareError::UnknownAgent);
+        }
+        if !self.config.prior.contains(&particle) {
+            return Err(ShareError::OutsidePrior);
+        }
+        let slot = *self.lle_indices.get(from_agent as usize).ok_or(ShareError::NoSlot)?;
+        let mut p = particle;
+        if self.config.prior.wind_direction_is_circular() {
+            p[5] = wrap_angle(p[5], self.config.prior.lower[5]);
+        }
+        self.particles[slot] = p;
+        self.weights[slot] = 1.0 / self.particles.len() as f64;
+        let total: f64 = self.weights.iter().sum();
+        for w in &mut self.weights {
+            *w /= total;
+        }
+        Ok(())
+    }
+
+    /// This robot's MLE (eq 5 of the last update) to publish, at most once per
+    /// `mle_share_min_interval_s`; `None` before the first update or while rate-limited.
+    pub fn outgoing_mle(&mut self, now_ns: u64) -> Option<[f64; SOURCE_TERM_COUNT]> {
+        let mle = self.last_mle?;
+        let interval_ns = (self.config.mle_share_min_interval_s * 1e9) as u64;
+        if let Some(last) = self.last_share_sent_ns {
+            if now_ns < last.saturating_add(interval_ns) {
+                return None;
+            }
+        }
+        self.last_share_sent_ns = Some(now_ns);
+        self.counters.shares_sent += 1;
+        Some(mle)
+    }
+
+    /// Weighted k-means++ compression n_p → n_cp for the planner. Draws from the filter's
+    /// ChaCha8 key on a stream of its own (1 + update count), so clustering is a pure function
+    /// of the filter state and calling it (or not) never changes the belief.
+    pub fn clustered_belief(&self) -> ClusteredBelief {
+        let mut rng = ChaCha8Rng::from_seed(self.rng.get_seed());
+        rng.set_stream(1 + self.counters.updates);
+        kmeans::weighted_kmeans(
+            &self.particles,
+            &self.weights,
+            self.config.cluster_count,
+            self.config.kmeans_iterations,
+            &self.config.prior,
+            &mut rng,
+        )
+    }
+}

@@ -1,0 +1,40 @@
+//! The DeMAIT estimator: a decentralized particle filter over the eight source terms
+//! α = [x_s, y_s, z_s, Q, v, θ, D, τ] (Bourne et al. 2020, section 4.2, eq 1–14).
+//!
+//! A plain struct ([`ParticleFilter`]): observations are queued with
+//! [`ParticleFilter::push_observation`] and folded as one batch by [`ParticleFilter::update`];
+//! time comes in as `now_ns`, randomness from a seeded ChaCha8 generator owned by the filter.
+//! The plume and sensor equations are those of the `gas_model` crate.
+//!
+//! One update, in order: eq 12 log-likelihood of every queued observation (own and received,
+//! however many), eq 3 weights, posterior mean (eq 4), per-term std, MLE (eq 5), ESS (eq 13) and
+//! systematic resampling when ESS ≤ n_p/2, eq 7 prediction, LLEs (eq 6) for belief sharing (eq 14).
+#![warn(missing_docs)]
+
+pub mod bench;
+pub mod config;
+pub mod filter;
+pub mod kmeans;
+pub mod likelihood;
+pub mod observation;
+pub mod resample;
+pub mod snapshot;
+pub mod tool;
+
+pub use config::{Config, ConfigError, LocationTermMode, PriorRanges, RandomWalk, SensorConfig};
+pub use filter::{Counters, Estimate, ParticleFilter, ShareError, UpdateOutput};
+pub use kmeans::ClusteredBelief;
+pub use observation::{Observation, RejectReason, SensorKind};
+pub use snapshot::{FilterSnapshot, RestoreError};
+
+/// Largest n_p (the capacity of the `Belief` message).
+pub const MAX_PARTICLES: usize = 20_000;
+/// Largest n_cp (the capacity of the `ClusteredBelief` message).
+pub const MAX_CLUSTERS: usize = 400;
+/// Largest team: agent ids are 0..MAX_AGENTS.
+pub const MAX_AGENTS: usize = 10;
+/// Observations that can wait between two updates. 256: a 10-robot team with both sensors at
+/// their default rates (2 Hz + 0.5 Hz) produces 25 per second, so this holds 10 s of backlog.
+pub const MAX_QUEUED_OBSERVATIONS: usize = 256;
+/// Number of (agent, sensor) sources tracked for deduplication and eq 11.
+pub const SOURCE_COUNT: usize = MAX_AGENTS * observation::SENSOR_KIND_COUNT;

@@ -1,0 +1,293 @@
+//! The eq 12 log-likelihood, evaluated for every particle against one batch of observations.
+//!
+//! Eq 8 is `gas_model::PlumeModel::encounter_rate`; here it is evaluated with everything that
+//! depends only on the particle (λ of eq 9 via `gas_model::plume_length_m`, sin/cos θ, v/2D, aQ)
+//! computed once per particle instead of once per (particle, observation), and in log form where
+//! a count is positive (ln μ directly, no exp→ln round trip). Tests check it against
+//! `encounter_rate` and `poisson_ln_pmf` of `gas_model` directly.
+
+use gas_model::{plume_length_m, term, PlumeModel, SensorLag, MIN_POSITIVE_TERM, SOURCE_TERM_COUNT};
+
+/// What the likelihood needs of one observation, prepared once per batch.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PreparedObservation {
+    /// Sensor position (m).
+    pub position_m: [f64; 3],
+    /// ⌈z⌉, the Poisson count.
+    pub count: u64,
+    /// ln ⌈z⌉!.
+    pub ln_count_factorial: f64,
+    /// ln(1 / f_s): the log of the sample period (s).
+    pub ln_sample_period: f64,
+    /// Eq 11 state when the lag is modelled: previous output (encounters per sample) and the two
+    /// candidate decays e^{−Δ/ε_rise}, e^{−Δ/ε_rec}.
+    pub lag: Option<LagTerm>,
+}
+
+/// The eq 11 terms of one observation (previous output and its two possible decays).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LagTerm {
+    /// z_{k−1}: the previous raw output of the same sensor (encounters per sample).
+    pub previous_output: f64,
+    /// e^{−Δ/ε_rise}.
+    pub decay_rise: f64,
+    /// e^{−Δ/ε_rec}.
+    pub decay_recovery: f64,
+}
+
+impl LagTerm {
+    /// Builds the term from `gas_model::SensorLag` (its switch: rise when input > previous).
+    pub fn new(lag: &SensorLag, previous_output: f64, dt_s: f64) -> Self {
+        Self {
+            previous_output,
+            decay_rise: lag.decay(0.0, 1.0, dt_s),
+            decay_recovery: lag.decay(1.0, 0.0, dt_s),
+        }
+    }
+
+    /// Eq 11 in the unity-gain form of `gas_model::SensorLag::step`.
+    #[inline(always)]
+    pub fn output(&self, input: f64) -> f64 {
+        let decay = if input > self.previous_output { self.decay_rise } else { self.decay_recovery };
+        decay * self.previous_output + (1.0 - decay) * input
+    }
+}
+
+impl PreparedObservation {
+    /// Prepares an observation with value `value` (encounters per sample).
+    pub fn new(position_m: [f64; 3], value: f64, sample_rate_hz: f64, lag: Option<LagTerm>) -> Self {
+        let count = value.max(0.0).ceil() as u64;
+        Self {
+            position_m,
+            count,
+            ln_count_factorial: gas_model::ln_factorial(count),
+            ln_sample_period: -sample_rate_hz.ln(),
+            lag,
+        }
+    }
+}
+
+/// Per-particle constants of eq 8–9.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct ParticleTerms {
+    x: f64,
+    y: f64,
+    z: f64,
+    ln_q: f64,
+    inverse_lambda: f64,
+    k_cos: f64,
+    k_sin: f64,
+}
+
+impl ParticleTerms {
+    #[inline(always)]
+    fn new(alpha: &[f64; SOURCE_TERM_COUNT]) -> Self {
+        // exactly gas_model's floors and eq 9
+        let q = alpha[term::RATE].max(0.0);
+        let v = alpha[term::WIND_SPEED];
+        let diff = alpha[term::DIFFUSIVITY].max(MIN_POSITIVE_TERM);
+        let lambda = plume_length_m(v, diff, alpha[term::LIFETIME]);
+        let (s, c) = alpha[term::WIND_DIRECTION].sin_cos();
+        let k = v / (2.0 * diff);
+        Self {
+            x: alpha[term::X],
+            y: alpha[term::Y],
+            z: alpha[term::Z],
+            ln_q: q.ln(),
+            inverse_lambda: 1.0 / lambda,
+            k_cos: k * c,
+            k_sin: k * s,
+        }
+    }
+}
+
+/// Evaluates Σ_r ln P(⌈z_r⌉; μ_r(α)) for one particle: the Poisson part of eq 12 (the Gaussian
+/// term on χ is added by the caller). μ_r is eq 8 (× a, r clamped to ≥ a) divided by f_s, passed
+/// through eq 11 when the observation has a lag term, and floored at `min_expected_count`.
+#[inline]
+pub fn poisson_log_likelihood(
+    plume: &PlumeModel,
+    alpha: &[f64; SOURCE_TERM_COUNT],
+    observations: &[PreparedObservation],
+    min_expected_count: f64,
+    ln_min_expected_count: f64,
+) -> f64 {
+    let p = ParticleTerms::new(alpha);
+    let a = plume.sensor_radius_m;
+    let ln_a = a.ln();
+    let mut total = 0.0;
+    for o in observations {
+        let dx = o.position_m[0] - p.x;
+        let dy = o.position_m[1] - p.y;
+        let dz = o.position_m[2] - p.z;
+        let r2 = dx * dx + dy * dy + dz * dz;
+        let r = r2.sqrt();
+        let downwind_k = dx * p.k_cos + dy * p.k_sin;
+        // ln(rate) of eq 8: ln(aQ/r) − r/λ + d v/(2D), or on the sphere r = a inside it
+        // (gas_model's clamp: the position is projected radially onto r = a).
+        let ln_rate = if r >= a {
+            ln_a + p.ln_q - 0.5 * r2.ln() - r * p.inverse_lambda + downwind_k
+        } else if r > 0.0 {
+            p.ln_q - a * p.inverse_lambda + downwind_k * (a / r)
+        } else {
+            p.ln_q - a * p.inverse_lambda
+        };
+        let mean_no_lag_ln = ln_rate + o.ln_sample_period;
+        let term = match o.lag {
+            None => {
+                if o.count == 0 {
+                    -(mean_no_lag_ln.exp().max(min_expected_count))
+                } else {
+                    let ln_mu = mean_no_lag_ln.max(ln_min_expected_count);
+                    o.count as f64 * ln_mu - ln_mu.exp() - o.ln_count_factorial
+                }
+            }
+            Some(lag) => {
+                let mu = lag.output(mean_no_lag_ln.exp()).max(min_expected_count);
+                if o.count == 0 {
+                    -mu
+                } else {
+                    o.count as f64 * mu.ln() - mu - o.ln_count_factorial
+                }
+            }
+        };
+        total += term;
+    }
+    total
+}
+
+/// ln N(χ; x_s, diag(γ²)) of eq 12 for the particle's source position, with std γ (m).
+#[inline]
+pub fn location_log_likelihood(chi_m: &[f64; 3], alpha: &[f64; SOURCE_TERM_COUNT], std_m: &[f64; 3]) -> f64 {
+    let mut s = 0.0;
+    let mut norm = 0.0;
+    for j in 0..3 {
+        let d = (chi_m[j] - alpha[j]) / std_m[j];
+        s += d * d;
+        norm += (std_m[j] * (2.0 * std::f64::consts::PI).sqrt()).ln();
+    }
+    -0.5 * s - norm
+}
+
+/// Eq 12 evaluated directly with `gas_model` (eq 8 rate, eq 11 `SensorLag::step`,
+/// `poisson_ln_pmf`): the slow reference the fast path is tested against.
+pub fn reference_log_likelihood(
+    plume: &PlumeModel,
+    alpha: &[f64; SOURCE_TERM_COUNT],
+    chi_m: Option<[f64; 3]>,
+    std_m: &[f64; 3],
+    observations: &[(Observation3, Option<(SensorLag, f64, f64)>)],
+    min_expected_count: f64,
+) -> f64 {
+    let mut total = 0.0;
+    if let Some(chi) = chi_m {
+        let mut s = 0.0;
+        for j in 0..3 {
+            let var = std_m[j] * std_m[j];
+            s += -(chi[j] - alpha[j]).powi(2) / (2.0 * var) - 0.5 * (2.0 * std::f64::consts::PI * var).ln();
+        }
+        total += s;
+    }
+    for (o, lag) in observations {
+        let rate_per_sample = plume.encounter_rate(o.position_m, alpha) / o.sample_rate_hz;
+        let mean = match lag {
+            None => rate_per_sample,
+            Some((sensor_lag, previous, dt_s)) => sensor_lag.step(*previous, rate_per_sample, *dt_s),
+        };
+        let count = o.value.max(0.0).ceil() as u64;
+        total += gas_model::poisson_ln_pmf(count, mean, min_expected_count);
+    }
+    total
+}
+
+/// A bare observation for `reference_log_likelihood`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Observation3 {
+    /// Position (m).
+    pub position_m: [f64; 3],
+    /// Value (encounters per sample).
+    pub value: f64,
+    /// f_s (Hz).
+    pub sample_rate_hz: f64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    const TRUTH: [f64; 8] = [25.0, 25.0, 2.5, 500.0, 2.0, 1.5 * std::f64::consts::PI, 0.35, 0.75];
+
+    /// Hand-computed eq 8–9 through the fast path: one MOX sample 5 m downwind of the truth.
+    /// λ = sqrt(0.2625/3.142857) = 0.28900299 m; rate = 500/5·exp(−5/λ + 5·2/0.7) = 4.9038730 /s;
+    /// at f_s = 2 Hz, μ = 2.4519365; ln P(3; μ) = 3 ln μ − μ − ln 6 = −1.5530616 (computed by hand
+    /// with a calculator, not with this code).
+    #[test]
+    fn fast_path_matches_hand_computation() {
+        let plume = PlumeModel { sensor_radius_m: 1.0 };
+        let expected = -1.553_061_605_303_332;
+        let obs = [PreparedObservation::new([25.0, 20.0, 2.5], 2.2, 2.0, None)];
+        let got = poisson_log_likelihood(&plume, &TRUTH, &obs, 1e-12, 1e-12f64.ln());
+        assert!((got - expected).abs() < 1e-9, "{got} vs {expected}");
+    }
+
+    /// Eq 11 by hand: previous output 1.0, predicted 2.4459 (> 1: rise), Δ = 0.5 s, ε_rise = 3 s:
+    /// μ = e^{−1/6}·1 + (1 − e^{−1/6})·2.4459.
+    #[test]
+    fn lag_term_matches_hand_computation() {
+        let lag = SensorLag { rise_time_constant_s: 3.0, recovery_time_constant_s: 15.0 };
+        let t = LagTerm::new(&lag, 1.0, 0.5);
+        let d = (-1.0f64 / 6.0).exp();
+        assert!((t.output(2.4459) - (d + (1.0 - d) * 2.4459)).abs() < 1e-12);
+        // falling input uses the recovery constant: e^{−0.5/15}
+        let d = (-0.5f64 / 15.0).exp();
+        assert!((t.output(0.0) - d).abs() < 1e-12);
+    }
+
+    proptest! {
+        /// The fast path equals the direct gas_model evaluation for arbitrary particles inside the
+        /// default prior and observations anywhere (including inside r < a and the lag).
+        #[test]
+        fn fast_path_matches_gas_model(
+            alpha in (0.0..50.0f64, 0.0..50.0f64, 0.0..3.0f64, 0.0..1000.0f64, 0.0..10.0f64,
+                      0.0..std::f64::consts::TAU, 0.01..2.5f64, 0.01..2.5f64),
+            observations in proptest::collection::vec(
+                ((-10.0..60.0f64, -10.0..60.0f64, 0.0..5.0f64), 0.0..30.0f64, prop_oneof![Just(2.0f64), Just(0.5f64)],
+                 proptest::option::of((0.0..20.0f64, 0.0..5.0f64))), 1..12),
+            near in proptest::bool::ANY,
+        ) {
+            let alpha = [alpha.0, alpha.1, alpha.2, alpha.3, alpha.4, alpha.5, alpha.6, alpha.7];
+            let plume = PlumeModel::default();
+            let lag = SensorLag { rise_time_constant_s: 3.0, recovery_time_constant_s: 15.0 };
+            let mut prepared = Vec::new();
+            let mut reference = Vec::new();
+            for (i, (p, value, fs, lag_state)) in observations.into_iter().enumerate() {
+                let mut position = [p.0, p.1, p.2];
+                if near && i == 0 {
+                    // inside the sensor radius: the clamp branch
+                    position = [alpha[0] + 0.3, alpha[1] - 0.2, alpha[2] + 0.1];
+                }
+                let lag_term = lag_state.map(|(prev, dt)| LagTerm::new(&lag, prev, dt));
+                prepared.push(PreparedObservation::new(position, value, fs, lag_term));
+                reference.push((Observation3 { position_m: position, value, sample_rate_hz: fs },
+                                lag_state.map(|(prev, dt)| (lag, prev, dt))));
+            }
+            let fast = poisson_log_likelihood(&plume, &alpha, &prepared, 1e-12, 1e-12f64.ln());
+            let direct = reference_log_likelihood(&plume, &alpha, None, &[1.0; 3], &reference, 1e-12);
+            prop_assert!((fast - direct).abs() <= 1e-9 * direct.abs().max(1.0), "{} vs {}", fast, direct);
+        }
+    }
+
+    #[test]
+    fn location_term_is_a_normal_density() {
+        let std = [2.0, 3.0, 4.0];
+        let chi = [20.0, 26.0, 1.0];
+        let got = location_log_likelihood(&chi, &TRUTH, &std);
+        let mut expected = 0.0;
+        for j in 0..3 {
+            let var: f64 = std[j] * std[j];
+            expected += -(chi[j] - TRUTH[j]).powi(2) / (2.0 * var) - 0.5 * (2.0 * std::f64::consts::PI * var).ln();
+        }
+        assert!((got - expected).abs() < 1e-12);
+    }
+}

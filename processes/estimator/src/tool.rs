@@ -1,0 +1,1 @@
+//! Offline tool: replay recorded measurements through the filter (`demait tool estimate`).
