@@ -263,7 +263,9 @@ impl Gateway {
 
     /// Frames to send now, within the bandwidth budget. Each frame carries, in priority order,
     /// the pending state (if its minimum interval has passed), the pending MLE, then queued
-    /// measurements oldest first, as many as fit the MTU and the bits available.
+    /// measurements oldest first, as many as fit the MTU and the bits available. A lower
+    /// priority never goes out while a higher one is due and does not fit, and frames without
+    /// a state keep one state frame's worth of bits in reserve.
     pub fn poll_transmit(&mut self, now_ns: u64) -> Vec<Vec<u8>> {
         self.bucket.refill(now_ns);
         // measurements older than the age limit are no longer worth the air time
@@ -302,10 +304,18 @@ impl Gateway {
                 }
             }
             let mle_blocked = self.pending_mle.is_some() && !took_mle;
+            // a frame without a state leaves room in the bucket for the next state frame, so
+            // that measurements sent between two states cannot starve the higher priority
+            let reserve = if !took_state && (self.pending_state.is_some() || self.last_state_sent_ns.is_some()) {
+                MIN_FRAME_LEN + crate::wire::STATE_RECORD_LEN + overhead
+            } else {
+                0
+            };
+            let measurement_budget = budget.min(affordable.saturating_sub(overhead + reserve));
             if !state_blocked && !mle_blocked {
                 for m in &self.measurements {
                     let r = Record::Measurement(*m);
-                    if len + r.encoded_len() > budget || records.len() == usize::from(u8::MAX) {
+                    if len + r.encoded_len() > measurement_budget || records.len() == usize::from(u8::MAX) {
                         break;
                     }
                     len += r.encoded_len();
