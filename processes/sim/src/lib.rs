@@ -10,3 +10,7 @@ pub mod quadrotor;
 pub mod plume;
 pub mod autopilot;
 pub mod geo;
+pub mod bench;
+pub mod radio;
+pub mod sensors;
+pub mod world;
