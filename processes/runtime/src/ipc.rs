@@ -1,0 +1,606 @@
+//! The process host: one stage, iceoryx2 ports, an event-driven WaitSet loop.
+
+use crate::clock::{Clock, LockstepClock, WallClock};
+use crate::health::HealthRecorder;
+use crate::stage::{order_key, AnyMessage, Context, PortDeclarations, PublishError, Stage, StageError};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2::waitset::WaitSetRunResult;
+use iceoryx2_bb_posix::file_descriptor::{FileDescriptor, FileDescriptorBased};
+use iceoryx2_bb_posix::file_descriptor_set::SynchronousMultiplexing;
+use ipc_types::{
+    health_state, open_clock_tick, open_tick_ack, ClockTick, Health, Message, OpenServiceError,
+    StageKind, TickAck, Topic, TopicService, NO_WAKEUP,
+};
+use std::any::Any;
+use std::marker::PhantomData;
+use std::time::Duration;
+
+type Ipc = ipc::Service;
+
+/// Messages up to this size are zeroed before the stage fills them. Larger ones (beliefs) are
+/// not: the shared-memory chunk is always initialised (zero at creation, then earlier samples),
+/// so skipping the memset keeps a 1.4 MB publish zero-copy; the stage writes what it means, and
+/// bytes past a message's counts are stale.
+pub const ZEROED_PUBLISH_LIMIT_BYTES: usize = 64 * 1024;
+
+/// Why a host could not start or run.
+#[derive(Debug, thiserror::Error)]
+pub enum HostError {
+    /// The iceoryx2 configuration (prefix) is invalid.
+    #[error(transparent)]
+    Config(#[from] crate::iox::IoxConfigError),
+    /// The iceoryx2 node could not be created.
+    #[error("cannot create iceoryx2 node {name:?}: {reason}")]
+    Node {
+        /// Node name.
+        name: String,
+        /// Cause.
+        reason: String,
+    },
+    /// A service could not be opened.
+    #[error(transparent)]
+    Open(#[from] OpenServiceError),
+    /// A port could not be created.
+    #[error("cannot create port on {service}: {reason}")]
+    Port {
+        /// Service name.
+        service: String,
+        /// Cause.
+        reason: String,
+    },
+    /// The WaitSet failed.
+    #[error("waitset: {0}")]
+    WaitSet(String),
+    /// The stage failed fatally.
+    #[error(transparent)]
+    Stage(#[from] StageError),
+}
+
+fn port_error(service: &str, reason: impl core::fmt::Debug) -> HostError {
+    HostError::Port { service: service.to_string(), reason: format!("{reason:?}") }
+}
+
+/// Opens a topic's iceoryx2 ports for a host; built by [`PortDeclarations`].
+pub(crate) trait ErasedOpener {
+    fn open_input(&self, node: &Node<Ipc>) -> Result<Box<dyn IpcInput>, HostError>;
+    fn open_output(&self, node: &Node<Ipc>) -> Result<Box<dyn IpcOutput>, HostError>;
+}
+
+pub(crate) struct TypedOpener<T: Topic> {
+    agent: u32,
+    _topic: PhantomData<fn() -> T>,
+}
+
+impl<T: Topic> TypedOpener<T> {
+    pub(crate) fn new(agent: u32) -> Self {
+        Self { agent, _topic: PhantomData }
+    }
+}
+
+impl<T: Topic> ErasedOpener for TypedOpener<T> {
+    fn open_input(&self, node: &Node<Ipc>) -> Result<Box<dyn IpcInput>, HostError> {
+        Ok(Box::new(TypedInput::<T>::open(node, self.agent)?))
+    }
+    fn open_output(&self, node: &Node<Ipc>) -> Result<Box<dyn IpcOutput>, HostError> {
+        Ok(Box::new(TypedOutput::<T>::open(node, self.agent)?))
+    }
+}
+
+/// An input port: subscriber, its wake-up listener, and messages received but not yet due.
+pub(crate) trait IpcInput {
+    fn listener(&self) -> &Listener<Ipc>;
+    fn take(&mut self, now_ns: u64, due_before_ns: Option<u64>, f: &mut dyn FnMut(&dyn Any), health: &mut HealthRecorder);
+}
+
+struct TypedInput<T: Topic> {
+    subscriber: Subscriber<Ipc, T::Msg, ()>,
+    listener: Listener<Ipc>,
+    pending: Vec<Sample<Ipc, T::Msg, ()>>,
+    highest_epoch: u32,
+    _service: TopicService<Ipc, T::Msg>,
+}
+
+impl<T: Topic> TypedInput<T> {
+    fn open(node: &Node<Ipc>, agent: u32) -> Result<Self, HostError> {
+        let service = ipc_types::open_topic::<T, Ipc>(node, agent)?;
+        let subscriber = service
+            .data
+            .subscriber_builder()
+            .buffer_size(T::QOS.buffer)
+            .create()
+            .map_err(|e| port_error(&service.name, e))?;
+        let listener = service.event.listener_builder().create().map_err(|e| port_error(&service.name, e))?;
+        Ok(Self { subscriber, listener, pending: Vec::new(), highest_epoch: 0, _service: service })
+    }
+}
+
+impl<T: Topic> IpcInput for TypedInput<T> {
+    fn listener(&self) -> &Listener<Ipc> {
+        &self.listener
+    }
+
+    fn take(&mut self, now_ns: u64, due_before_ns: Option<u64>, f: &mut dyn FnMut(&dyn Any), health: &mut HealthRecorder) {
+        loop {
+            match self.subscriber.receive() {
+                Ok(Some(sample)) => self.pending.push(sample),
+                Ok(None) => break,
+                // Over the borrow limit: the rest stays queued in iceoryx2 for the next take.
+                Err(_) => {
+                    health.count("receive_deferred", 1);
+                    break;
+                }
+            }
+        }
+        if self.pending.is_empty() {
+            return;
+        }
+        // A newer epoch (hot-swapped publisher) supersedes the old instance's samples.
+        let newest_epoch = self.pending.iter().map(|s| Message::header(s.payload()).epoch).max().unwrap_or(0);
+        self.highest_epoch = self.highest_epoch.max(newest_epoch);
+        let epoch = self.highest_epoch;
+        let before = self.pending.len();
+        self.pending.retain(|s| Message::header(s.payload()).epoch >= epoch);
+        health.count("stale_epoch_dropped", (before - self.pending.len()) as u64);
+        self.pending.sort_by_key(|s| order_key(Message::header(s.payload())));
+        let mut kept = Vec::with_capacity(self.pending.len());
+        for sample in self.pending.drain(..) {
+            let header = *Message::header(sample.payload());
+            if due_before_ns.is_some_and(|t| header.sent_ns >= t) {
+                kept.push(sample);
+                continue;
+            }
+            health.record(T::NAME, now_ns.saturating_sub(header.sent_ns));
+            f(sample.payload() as &dyn Any);
+        }
+        self.pending = kept;
+    }
+}
+
+/// An output port: publisher and its wake-up notifier.
+pub(crate) trait IpcOutput {
+    fn publish(&mut self, sent_ns: u64, epoch: u32, fill: &mut dyn FnMut(&mut dyn Any)) -> Result<(), PublishError>;
+    fn update_connections(&self);
+}
+
+struct TypedOutput<T: Topic> {
+    publisher: Publisher<Ipc, T::Msg, ()>,
+    notifier: Notifier<Ipc>,
+    service: TopicService<Ipc, T::Msg>,
+}
+
+impl<T: Topic> TypedOutput<T> {
+    fn open(node: &Node<Ipc>, agent: u32) -> Result<Self, HostError> {
+        let service = ipc_types::open_topic::<T, Ipc>(node, agent)?;
+        let publisher = create_publisher(&service)?;
+        let notifier = service
+            .event
+            .notifier_builder()
+            .default_event_id(EventId::new(ipc_types::EVENT_DATA))
+            .create()
+            .map_err(|e| port_error(&service.name, e))?;
+        Ok(Self { publisher, notifier, service })
+    }
+}
+
+/// Creates a publisher; if the service is full of a dead node's ports, cleans them and retries
+/// (iceoryx2 notes 1.7).
+fn create_publisher<M: Message>(service: &TopicService<Ipc, M>) -> Result<Publisher<Ipc, M, ()>, HostError> {
+    for _ in 0..3 {
+        match service.data.publisher_builder().max_loaned_samples(2).create() {
+            Ok(p) => return Ok(p),
+            Err(PublisherCreateError::ExceedsMaxSupportedPublishers) => {
+                let cleaned = service.data.try_cleanup_dead_nodes();
+                tracing::warn!(service = %service.name, ?cleaned, "publisher limit reached; cleaned dead nodes");
+            }
+            Err(e) => return Err(port_error(&service.name, e)),
+        }
+    }
+    Err(port_error(&service.name, "publisher limit reached after cleanup"))
+}
+
+impl<T: Topic> IpcOutput for TypedOutput<T> {
+    fn publish(&mut self, sent_ns: u64, epoch: u32, fill: &mut dyn FnMut(&mut dyn Any)) -> Result<(), PublishError> {
+        let name = || self.service.name.clone();
+        let mut uninit = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| PublishError::Loan { service: name(), reason: format!("{e:?}") })?;
+        let ptr = uninit.payload_mut().as_mut_ptr();
+        // SAFETY: `T::Msg` is plain old data without padding, so any bytes form a valid value;
+        // the chunk is shared memory that is always initialised (see ZEROED_PUBLISH_LIMIT_BYTES).
+        // The header is the first field of every message (repr(C)), so it sits at offset 0.
+        let mut sample = unsafe {
+            if core::mem::size_of::<T::Msg>() <= ZEROED_PUBLISH_LIMIT_BYTES {
+                ptr.write_bytes(0, 1);
+            } else {
+                (ptr as *mut ipc_types::Header).write(ipc_types::Header::default());
+            }
+            uninit.assume_init()
+        };
+        fill(sample.payload_mut() as &mut dyn Any);
+        let header = Message::header_mut(sample.payload_mut());
+        header.sent_ns = sent_ns;
+        header.epoch = epoch;
+        sample.send().map_err(|e| PublishError::Send { service: name(), reason: format!("{e:?}") })?;
+        self.notifier
+            .notify()
+            .map_err(|e| PublishError::Send { service: name(), reason: format!("notify: {e:?}") })?;
+        Ok(())
+    }
+
+    fn update_connections(&self) {
+        let _ = self.publisher.update_connections();
+    }
+}
+
+struct IpcContext<'a> {
+    now_ns: u64,
+    due_before_ns: Option<u64>,
+    epoch: u32,
+    inputs: &'a mut [Box<dyn IpcInput>],
+    outputs: &'a mut [Box<dyn IpcOutput>],
+    health: &'a mut HealthRecorder,
+    published: &'a mut u32,
+}
+
+impl Context for IpcContext<'_> {
+    fn now_ns(&self) -> u64 {
+        self.now_ns
+    }
+    fn take_erased(&mut self, index: usize, f: &mut dyn FnMut(&dyn Any)) {
+        if let Some(input) = self.inputs.get_mut(index) {
+            input.take(self.now_ns, self.due_before_ns, f, self.health);
+        }
+    }
+    fn publish_erased(&mut self, index: usize, fill: &mut dyn FnMut(&mut dyn Any)) -> Result<(), PublishError> {
+        let output = self.outputs.get_mut(index).ok_or(PublishError::UnknownPort(index))?;
+        output.publish(self.now_ns, self.epoch, fill)?;
+        *self.published += 1;
+        Ok(())
+    }
+    fn record_latency(&mut self, hop: &'static str, latency_ns: u64) {
+        self.health.record(hop, latency_ns);
+    }
+}
+
+/// How the host gets its time.
+#[derive(Debug, Clone, Copy)]
+pub enum TimeSource {
+    /// Flight: monotonic clock, activations on input, descriptor readiness or timers.
+    Wall(WallClock),
+    /// Simulation: the simulator's lockstep ticks.
+    Lockstep,
+}
+
+/// Options of a process host.
+#[derive(Debug, Clone)]
+pub struct HostOptions {
+    /// The robot this stage serves.
+    pub agent: u32,
+    /// Hot-swap generation stamped on every output.
+    pub epoch: u32,
+    /// iceoryx2 resource prefix (`None`: environment or default).
+    pub iox_prefix: Option<String>,
+    /// Time source.
+    pub time: TimeSource,
+    /// Health heartbeat period (ns of the host's clock).
+    pub health_period_ns: u64,
+}
+
+/// Hosts one stage in this process over iceoryx2.
+pub struct IpcHost {
+    stage: Box<dyn Stage>,
+    options: HostOptions,
+    node: Node<Ipc>,
+    inputs: Vec<Box<dyn IpcInput>>,
+    outputs: Vec<Box<dyn IpcOutput>>,
+    health_out: TypedOutput<ipc_types::HealthTopic>,
+    recorder: HealthRecorder,
+    next_health_ns: u64,
+    health_seq: u64,
+}
+
+impl core::fmt::Debug for IpcHost {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("IpcHost").field("stage", &self.stage.kind()).field("options", &self.options).finish()
+    }
+}
+
+impl IpcHost {
+    /// Creates the node and every declared port.
+    pub fn new(stage: Box<dyn Stage>, ports: PortDeclarations, options: HostOptions) -> Result<Self, HostError> {
+        let config = crate::iox::config(options.iox_prefix.as_deref())?;
+        let node_name = format!("a{}_{}", options.agent, stage.kind().name());
+        let node = NodeBuilder::new()
+            .name(&NodeName::new(&node_name).map_err(|e| HostError::Node { name: node_name.clone(), reason: format!("{e:?}") })?)
+            .config(&config)
+            .create::<Ipc>()
+            .map_err(|e| HostError::Node { name: node_name.clone(), reason: format!("{e:?}") })?;
+        let inputs = ports.inputs.iter().map(|p| p.opener.open_input(&node)).collect::<Result<Vec<_>, _>>()?;
+        let outputs = ports.outputs.iter().map(|p| p.opener.open_output(&node)).collect::<Result<Vec<_>, _>>()?;
+        let health_out = TypedOutput::<ipc_types::HealthTopic>::open(&node, options.agent)?;
+        tracing::info!(node = %node_name, inputs = ?ports.input_names(), outputs = ?ports.output_names(), "stage attached");
+        Ok(Self {
+            stage,
+            options,
+            node,
+            inputs,
+            outputs,
+            health_out,
+            recorder: HealthRecorder::default(),
+            next_health_ns: 0,
+            health_seq: 0,
+        })
+    }
+
+    /// The iceoryx2 node (for tools that need more ports).
+    pub fn node(&self) -> &Node<Ipc> {
+        &self.node
+    }
+
+    fn activate(&mut self, now_ns: u64, due_before_ns: Option<u64>) -> Result<u32, HostError> {
+        let mut published = 0;
+        let started = crate::clock::monotonic_ns();
+        let mut ctx = IpcContext {
+            now_ns,
+            due_before_ns,
+            epoch: self.options.epoch,
+            inputs: &mut self.inputs,
+            outputs: &mut self.outputs,
+            health: &mut self.recorder,
+            published: &mut published,
+        };
+        match self.stage.step(&mut ctx) {
+            Ok(()) => {}
+            Err(StageError::Publish(e)) => {
+                self.recorder.count("publish_failures", 1);
+                tracing::warn!(error = %e, "publish failed");
+            }
+            Err(e) => return Err(e.into()),
+        }
+        self.recorder.record("compute", crate::clock::monotonic_ns().saturating_sub(started));
+        self.recorder.count("activations", 1);
+        Ok(published)
+    }
+
+    fn publish_health(&mut self, now_ns: u64, state: u32) {
+        if now_ns < self.next_health_ns && state == health_state::READY {
+            return;
+        }
+        self.next_health_ns = now_ns.saturating_add(self.options.health_period_ns);
+        let mut stage_counters = Vec::new();
+        self.stage.counters(&mut |name, value| stage_counters.push((name, value)));
+        self.health_seq += 1;
+        let (agent, seq, kind, recorder) = (self.options.agent, self.health_seq, self.stage.kind(), &self.recorder);
+        let result = self.health_out.publish(now_ns, self.options.epoch, &mut |any| {
+            if let Some(h) = any.downcast_mut::<Health>() {
+                h.header.agent = agent;
+                h.header.seq = seq;
+                h.header.stamp_ns = now_ns;
+                h.stage = kind.code();
+                h.state = state;
+                h.process_id = std::process::id();
+                recorder.fill(h, &stage_counters);
+            }
+        });
+        if let Err(e) = result {
+            tracing::debug!(error = %e, "health publish failed");
+        }
+    }
+
+    /// Runs until SIGTERM/SIGINT (or, in lockstep, the simulator's shutdown tick).
+    pub fn run(mut self) -> Result<(), HostError> {
+        match self.options.time {
+            TimeSource::Wall(clock) => self.run_wall(clock),
+            TimeSource::Lockstep => self.run_lockstep(),
+        }
+    }
+
+    fn run_wall(&mut self, clock: WallClock) -> Result<(), HostError> {
+        let waitset = WaitSetBuilder::new()
+            .create::<Ipc>()
+            .map_err(|e| HostError::WaitSet(format!("{e:?}")))?;
+        let descriptors: Vec<DescriptorAttachment> = self
+            .stage
+            .wake_descriptors()
+            .into_iter()
+            .filter_map(|fd| FileDescriptor::non_owning_new(fd).map(DescriptorAttachment))
+            .collect();
+        // The guards borrow the listeners; the listeners live in `self.inputs`, which the loop
+        // below also needs mutably, so attach raw-descriptor views of them instead.
+        let listener_views: Vec<DescriptorAttachment> = self
+            .inputs
+            .iter()
+            .filter_map(|i| {
+                // SAFETY: the descriptor stays open while `self.inputs` lives (this whole call).
+                let raw = unsafe { i.listener().file_descriptor().native_handle() };
+                FileDescriptor::non_owning_new(raw).map(DescriptorAttachment)
+            })
+            .collect();
+        let mut guards = Vec::new();
+        for attachment in listener_views.iter().chain(descriptors.iter()) {
+            guards.push(waitset.attach_notification(attachment).map_err(|e| HostError::WaitSet(format!("{e:?}")))?);
+        }
+        // A stage with nothing to wait on still needs its heartbeat: the health period bounds the wait.
+        let health_tick = waitset
+            .attach_interval(Duration::from_nanos(self.options.health_period_ns.max(1_000_000)))
+            .map_err(|e| HostError::WaitSet(format!("{e:?}")))?;
+        self.publish_health(clock.now_ns(), health_state::READY);
+        loop {
+            let now = clock.now_ns();
+            let timeout = self
+                .stage
+                .next_wakeup_ns()
+                .map_or(Duration::from_secs(3600), |t| Duration::from_nanos(t.saturating_sub(now)));
+            let result = waitset
+                .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
+                .map_err(|e| HostError::WaitSet(format!("{e:?}")))?;
+            if matches!(result, WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) {
+                break;
+            }
+            for input in &self.inputs {
+                let _ = input.listener().try_wait(|_| {});
+            }
+            let now = clock.now_ns();
+            self.activate(now, None)?;
+            self.publish_health(now, health_state::READY);
+        }
+        drop(health_tick);
+        drop(guards);
+        self.publish_health(clock.now_ns(), health_state::STOPPING);
+        tracing::info!(stage = self.stage.kind().name(), "terminated cleanly");
+        Ok(())
+    }
+
+    fn run_lockstep(&mut self) -> Result<(), HostError> {
+        let agent = self.options.agent;
+        let kind = self.stage.kind();
+        let tick_service = open_clock_tick(&self.node, agent)?;
+        let tick_in = tick_service.data.subscriber_builder().buffer_size(4).create().map_err(|e| port_error(&tick_service.name, e))?;
+        let tick_listener = tick_service.event.listener_builder().create().map_err(|e| port_error(&tick_service.name, e))?;
+        let mut ack_out = TypedOutput::<ipc_types::TickAckTopic>::open(&self.node, agent)?;
+        let _ack_service = open_tick_ack(&self.node, agent)?;
+        let waitset = WaitSetBuilder::new().create::<Ipc>().map_err(|e| HostError::WaitSet(format!("{e:?}")))?;
+        let _guard = waitset.attach_notification(&tick_listener).map_err(|e| HostError::WaitSet(format!("{e:?}")))?;
+        // History reaches a new subscriber only on the master's next send or update: the master
+        // updates while it waits for acks, and a restarted stage finds the current tick.
+        let mut clock = LockstepClock::default();
+        let mut last_tick: Option<u64> = None;
+        loop {
+            let mut ticks: Vec<ClockTick> = Vec::new();
+            while let Ok(Some(sample)) = tick_in.receive() {
+                ticks.push(*sample.payload());
+            }
+            ticks.sort_by_key(|t| t.header.seq);
+            for tick in ticks {
+                if last_tick.is_some_and(|l| tick.header.seq <= l) {
+                    continue;
+                }
+                last_tick = Some(tick.header.seq);
+                clock.advance_to(tick.header.stamp_ns);
+                let now = clock.now_ns();
+                let published = if tick.header.seq == 0 || tick.shutdown != 0 { 0 } else { self.activate(now, Some(now))? };
+                self.publish_health(now, health_state::READY);
+                let next_wakeup_ns = self.stage.next_wakeup_ns().unwrap_or(NO_WAKEUP);
+                let seq = tick.header.seq;
+                let ack = ack_out.publish(now, self.options.epoch, &mut |any| {
+                    if let Some(a) = any.downcast_mut::<TickAck>() {
+                        a.header.agent = agent;
+                        a.header.seq = seq;
+                        a.header.stamp_ns = now;
+                        a.stage = kind.code();
+                        a.published = published;
+                        a.next_wakeup_ns = next_wakeup_ns;
+                    }
+                });
+                if let Err(e) = ack {
+                    return Err(HostError::Port { service: "clock/ack".into(), reason: e.to_string() });
+                }
+                if tick.shutdown != 0 {
+                    tracing::info!(stage = kind.name(), "simulation over");
+                    return Ok(());
+                }
+            }
+            let result = waitset
+                .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, Duration::from_millis(200))
+                .map_err(|e| HostError::WaitSet(format!("{e:?}")))?;
+            if matches!(result, WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) {
+                tracing::info!(stage = kind.name(), "terminated cleanly");
+                return Ok(());
+            }
+            let _ = tick_listener.try_wait(|_| {});
+        }
+    }
+}
+
+/// A raw descriptor attached to a WaitSet without owning it.
+#[derive(Debug)]
+struct DescriptorAttachment(FileDescriptor);
+
+impl FileDescriptorBased for DescriptorAttachment {
+    fn file_descriptor(&self) -> &FileDescriptor {
+        &self.0
+    }
+}
+impl SynchronousMultiplexing for DescriptorAttachment {}
+
+/// Convenience for tools and tests: a typed publisher with its notifier on any topic.
+pub struct TopicPublisher<T: Topic> {
+    inner: TypedOutput<T>,
+}
+
+impl<T: Topic> TopicPublisher<T> {
+    /// Opens the topic of `agent` on `node` and creates a publisher.
+    pub fn new(node: &Node<Ipc>, agent: u32) -> Result<Self, HostError> {
+        Ok(Self { inner: TypedOutput::open(node, agent)? })
+    }
+    /// Publishes a message written by `fill`, stamping `sent_ns` and `epoch`.
+    pub fn publish(&mut self, sent_ns: u64, epoch: u32, fill: impl FnOnce(&mut T::Msg)) -> Result<(), PublishError> {
+        let mut fill = Some(fill);
+        self.inner.publish(sent_ns, epoch, &mut |any| {
+            if let (Some(m), Some(f)) = (any.downcast_mut::<T::Msg>(), fill.take()) {
+                f(m)
+            }
+        })
+    }
+    /// Lets late subscribers receive history now.
+    pub fn update_connections(&self) {
+        self.inner.update_connections();
+    }
+}
+
+/// Convenience for tools and tests: a typed subscriber with its listener on any topic.
+pub struct TopicSubscriber<T: Topic> {
+    inner: TypedInput<T>,
+    recorder: HealthRecorder,
+}
+
+impl<T: Topic> TopicSubscriber<T> {
+    /// Opens the topic of `agent` on `node` and creates a subscriber.
+    pub fn new(node: &Node<Ipc>, agent: u32) -> Result<Self, HostError> {
+        Ok(Self { inner: TypedInput::open(node, agent)?, recorder: HealthRecorder::default() })
+    }
+    /// The wake-up listener.
+    pub fn listener(&self) -> &Listener<Ipc> {
+        &self.inner.listener
+    }
+    /// Blocks up to `timeout` for a wake-up, consuming it.
+    pub fn wait(&self, timeout: Duration) -> bool {
+        let mut woke = false;
+        let _ = self.inner.listener.timed_wait(|_| woke = true, timeout);
+        woke
+    }
+    /// Calls `f` with every received message (all epochs ≥ the newest seen), in delivery order.
+    pub fn drain(&mut self, mut f: impl FnMut(&T::Msg)) {
+        let recorder = &mut self.recorder;
+        self.inner.take(0, None, &mut |any| {
+            if let Some(m) = any.downcast_ref::<T::Msg>() {
+                f(m)
+            }
+        }, recorder);
+    }
+}
+
+/// Creates a plain node for tools and tests under the given prefix.
+pub fn tool_node(name: &str, iox_prefix: Option<&str>) -> Result<Node<Ipc>, HostError> {
+    let config = crate::iox::config(iox_prefix)?;
+    NodeBuilder::new()
+        .name(&NodeName::new(name).map_err(|e| HostError::Node { name: name.into(), reason: format!("{e:?}") })?)
+        .config(&config)
+        .create::<Ipc>()
+        .map_err(|e| HostError::Node { name: name.into(), reason: format!("{e:?}") })
+}
+
+#[allow(unused)]
+fn _assert_any_message_object_safe(_: &dyn AnyMessage) {}
+
+/// The stage kind of an ack, if valid.
+pub fn ack_stage(ack: &TickAck) -> Option<StageKind> {
+    StageKind::from_code(ack.stage)
+}

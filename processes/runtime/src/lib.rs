@@ -1,0 +1,40 @@
+//! # The stage runtime: hosting a DeMAIT stage as a process or in-process
+//!
+//! A stage is a plain value implementing [`Stage`]: it declares its inputs and outputs once
+//! ([`PortDeclarations`]) and then, each time it is activated, takes its inputs and publishes its
+//! outputs through a [`Context`]. It never sees iceoryx2, sockets, files or the wall clock.
+//!
+//! Two hosts run the same stage code with the same activation semantics:
+//! * [`ipc::IpcHost`]: one OS process per stage, iceoryx2 zero-copy shared memory between them,
+//!   an event-driven WaitSet loop (an idle stage sleeps in the kernel), a health heartbeat, clean
+//!   exit on SIGTERM. In flight the clock is the monotonic wall clock; in simulation the
+//!   simulator owns time and the host runs **lockstep** (see below).
+//! * [`memory::InProcess`]: many stages in one process over an in-memory bus (no iceoryx2), for
+//!   Monte Carlo campaigns and tests.
+//!
+//! ## Lockstep semantics (both hosts)
+//! The simulator publishes a tick at simulated time `t`. Every stage then handles, in one
+//! activation at `now = t`, **every input message sent before `t`** (`sent_ns < t`), in the
+//! deterministic order `(sent_ns, agent, seq, stamp_ns)` per input port, and the ports in the
+//! order the stage reads them. What it publishes is stamped `sent_ns = t` and becomes visible at
+//! the next tick. It then acknowledges with its next timer; the simulator advances to the earliest
+//! timer of anyone. Because visibility depends only on stamps, not on which process ran first,
+//! one seed gives one result in either host. Tick 0 is a start barrier: stages attach all ports
+//! and acknowledge without running, so no early message can miss a late subscriber.
+#![warn(missing_docs)]
+
+pub mod clock;
+pub mod config;
+pub mod health;
+pub mod ipc;
+pub mod iox;
+pub mod lockstep;
+pub mod logging;
+pub mod memory;
+pub mod process;
+pub mod stage;
+
+pub use clock::{monotonic_ns, Clock, LockstepClock, WallClock};
+pub use config::{load_config, ConfigError, CONFIG_EXIT_CODE};
+pub use health::HealthRecorder;
+pub use stage::{Context, Input, Output, PortDeclarations, PublishError, Stage, StageError};

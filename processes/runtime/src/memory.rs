@@ -1,0 +1,260 @@
+//! The in-process host: many stages in one process over an in-memory bus, no iceoryx2, with the
+//! same lockstep semantics as the process host (see the crate docs).
+
+use crate::health::HealthRecorder;
+use crate::lockstep::TickOutcome;
+use crate::stage::{order_key, AnyMessage, Context, PortDeclarations, PublishError, Stage, StageError};
+use ipc_types::{Topic, NO_WAKEUP};
+use std::any::Any;
+use std::cell::RefCell;
+use std::collections::{BTreeMap, VecDeque};
+use std::marker::PhantomData;
+use std::rc::Rc;
+
+type Shared = Rc<dyn AnyMessage>;
+
+#[derive(Default)]
+struct Queue {
+    items: VecDeque<Shared>,
+    capacity: usize,
+    overwritten: u64,
+}
+
+#[derive(Default)]
+struct ServiceState {
+    history: VecDeque<Shared>,
+    history_capacity: usize,
+    subscribers: Vec<Rc<RefCell<Queue>>>,
+}
+
+/// The in-memory bus: one entry per service name, with iceoryx2's history and safe-overflow
+/// buffer semantics.
+#[derive(Default)]
+struct Bus {
+    services: BTreeMap<String, ServiceState>,
+}
+
+impl Bus {
+    fn subscribe(&mut self, name: &str, history: usize, buffer: usize) -> Rc<RefCell<Queue>> {
+        let service = self.services.entry(name.to_string()).or_default();
+        service.history_capacity = service.history_capacity.max(history);
+        let mut queue = Queue { items: VecDeque::new(), capacity: buffer.max(1), overwritten: 0 };
+        for m in &service.history {
+            push_bounded(&mut queue, m.clone());
+        }
+        let queue = Rc::new(RefCell::new(queue));
+        service.subscribers.push(queue.clone());
+        queue
+    }
+
+    fn publish(&mut self, name: &str, history: usize, message: Shared) {
+        let service = self.services.entry(name.to_string()).or_default();
+        service.history_capacity = service.history_capacity.max(history);
+        for s in &service.subscribers {
+            push_bounded(&mut s.borrow_mut(), message.clone());
+        }
+        if service.history_capacity > 0 {
+            service.history.push_back(message);
+            while service.history.len() > service.history_capacity {
+                service.history.pop_front();
+            }
+        }
+    }
+}
+
+fn push_bounded(queue: &mut Queue, message: Shared) {
+    queue.items.push_back(message);
+    while queue.items.len() > queue.capacity {
+        queue.items.pop_front();
+        queue.overwritten += 1;
+    }
+}
+
+struct MemInput {
+    queue: Rc<RefCell<Queue>>,
+    pending: Vec<Shared>,
+    highest_epoch: u32,
+    topic_name: &'static str,
+}
+
+struct MemOutput {
+    service_name: String,
+    history: usize,
+    new_message: fn() -> Box<dyn AnyMessage>,
+}
+
+struct Hosted {
+    stage: Box<dyn Stage>,
+    inputs: Vec<MemInput>,
+    outputs: Vec<MemOutput>,
+    recorder: HealthRecorder,
+    epoch: u32,
+}
+
+struct MemContext<'a> {
+    now_ns: u64,
+    epoch: u32,
+    bus: &'a RefCell<Bus>,
+    inputs: &'a mut [MemInput],
+    outputs: &'a [MemOutput],
+    recorder: &'a mut HealthRecorder,
+    published: &'a mut u32,
+}
+
+fn take_due(input: &mut MemInput, now_ns: u64, due_before_ns: Option<u64>, recorder: &mut HealthRecorder, f: &mut dyn FnMut(&dyn Any)) {
+    input.pending.extend(input.queue.borrow_mut().items.drain(..));
+    if input.pending.is_empty() {
+        return;
+    }
+    let newest = input.pending.iter().map(|m| m.header().epoch).max().unwrap_or(0);
+    input.highest_epoch = input.highest_epoch.max(newest);
+    let epoch = input.highest_epoch;
+    let before = input.pending.len();
+    input.pending.retain(|m| m.header().epoch >= epoch);
+    recorder.count("stale_epoch_dropped", (before - input.pending.len()) as u64);
+    input.pending.sort_by_key(|m| order_key(m.header()));
+    let mut kept = Vec::with_capacity(input.pending.len());
+    for message in input.pending.drain(..) {
+        let header = *message.header();
+        if due_before_ns.is_some_and(|t| header.sent_ns >= t) {
+            kept.push(message);
+            continue;
+        }
+        recorder.record(input.topic_name, now_ns.saturating_sub(header.sent_ns));
+        f(message.as_any());
+    }
+    input.pending = kept;
+}
+
+impl Context for MemContext<'_> {
+    fn now_ns(&self) -> u64 {
+        self.now_ns
+    }
+    fn take_erased(&mut self, index: usize, f: &mut dyn FnMut(&dyn Any)) {
+        if let Some(input) = self.inputs.get_mut(index) {
+            take_due(input, self.now_ns, Some(self.now_ns), self.recorder, f);
+        }
+    }
+    fn publish_erased(&mut self, index: usize, fill: &mut dyn FnMut(&mut dyn Any)) -> Result<(), PublishError> {
+        let output = self.outputs.get(index).ok_or(PublishError::UnknownPort(index))?;
+        let mut message = (output.new_message)();
+        fill(message.as_any_mut());
+        let header = message.header_mut();
+        header.sent_ns = self.now_ns;
+        header.epoch = self.epoch;
+        self.bus.borrow_mut().publish(&output.service_name, output.history, Rc::from(message));
+        *self.published += 1;
+        Ok(())
+    }
+    fn record_latency(&mut self, hop: &'static str, latency_ns: u64) {
+        self.recorder.record(hop, latency_ns);
+    }
+}
+
+/// Hosts several stages in this process, stepped in lockstep by the caller.
+#[derive(Default)]
+pub struct InProcess {
+    bus: RefCell<Bus>,
+    stages: Vec<Hosted>,
+}
+
+impl core::fmt::Debug for InProcess {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("InProcess").field("stages", &self.stages.len()).finish()
+    }
+}
+
+impl InProcess {
+    /// An empty host.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Adds a stage with its declared ports. Stages are activated in the order they were added
+    /// (the simulator first, as in the process host where it steps before publishing the tick).
+    pub fn add(&mut self, stage: Box<dyn Stage>, ports: PortDeclarations, epoch: u32) {
+        let mut bus = self.bus.borrow_mut();
+        let inputs = ports
+            .inputs
+            .iter()
+            .map(|p| MemInput {
+                queue: bus.subscribe(&p.service_name, p.qos.history, p.qos.buffer),
+                pending: Vec::new(),
+                highest_epoch: 0,
+                topic_name: p.topic_name,
+            })
+            .collect();
+        let outputs = ports
+            .outputs
+            .iter()
+            .map(|p| MemOutput { service_name: p.service_name.clone(), history: p.qos.history, new_message: p.new_message })
+            .collect();
+        self.stages.push(Hosted { stage, inputs, outputs, recorder: HealthRecorder::default(), epoch });
+    }
+
+    /// Activates every stage at `now_ns` (each sees what was sent before `now_ns`).
+    pub fn tick(&mut self, now_ns: u64) -> Result<TickOutcome, StageError> {
+        let mut outcome = TickOutcome { next_wakeup_ns: None, published: 0 };
+        for hosted in &mut self.stages {
+            let mut published = 0;
+            let mut ctx = MemContext {
+                now_ns,
+                epoch: hosted.epoch,
+                bus: &self.bus,
+                inputs: &mut hosted.inputs,
+                outputs: &hosted.outputs,
+                recorder: &mut hosted.recorder,
+                published: &mut published,
+            };
+            match hosted.stage.step(&mut ctx) {
+                Ok(()) => {}
+                Err(StageError::Publish(e)) => {
+                    hosted.recorder.count("publish_failures", 1);
+                    tracing::warn!(error = %e, "publish failed");
+                }
+                Err(e) => return Err(e),
+            }
+            outcome.published += published;
+            if let Some(w) = hosted.stage.next_wakeup_ns().filter(|&w| w != NO_WAKEUP) {
+                outcome.next_wakeup_ns = Some(outcome.next_wakeup_ns.map_or(w, |o| o.min(w)));
+            }
+        }
+        Ok(outcome)
+    }
+
+    /// A reader of a topic for the host's owner (reports, tests); sees what is published after
+    /// this call, plus the service's history.
+    pub fn probe<T: Topic>(&self, agent: u32) -> Probe<T> {
+        let name = ipc_types::service_name::<T>(agent);
+        let queue = self.bus.borrow_mut().subscribe(&name, T::QOS.history, usize::MAX / 2);
+        Probe { queue, _topic: PhantomData }
+    }
+
+    /// Health counters and histograms of stage `index`.
+    pub fn recorder(&self, index: usize) -> Option<&HealthRecorder> {
+        self.stages.get(index).map(|h| &h.recorder)
+    }
+
+    /// The hosted stages, in activation order.
+    pub fn stages(&self) -> impl Iterator<Item = &dyn Stage> {
+        self.stages.iter().map(|h| h.stage.as_ref())
+    }
+}
+
+/// A reader of one topic of an [`InProcess`] host.
+pub struct Probe<T: Topic> {
+    queue: Rc<RefCell<Queue>>,
+    _topic: PhantomData<fn() -> T>,
+}
+
+impl<T: Topic> Probe<T> {
+    /// Calls `f` with every message published since the last drain, in publish order.
+    pub fn drain(&mut self, mut f: impl FnMut(&T::Msg)) {
+        let items: Vec<Shared> = self.queue.borrow_mut().items.drain(..).collect();
+        for m in items {
+            if let Some(message) = m.as_any().downcast_ref::<T::Msg>() {
+                f(message)
+            }
+        }
+    }
+}

@@ -1,0 +1,236 @@
+//! The contract between a stage and its host.
+
+use ipc_types::{Header, Message, Qos, StageKind, Topic};
+use std::any::Any;
+use std::marker::PhantomData;
+
+/// Handle of a declared input; `Copy`, stored in the stage.
+pub struct Input<T: Topic> {
+    pub(crate) index: usize,
+    _topic: PhantomData<fn() -> T>,
+}
+impl<T: Topic> Clone for Input<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T: Topic> Copy for Input<T> {}
+impl<T: Topic> core::fmt::Debug for Input<T> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "Input({}#{})", T::NAME, self.index)
+    }
+}
+
+/// Handle of a declared output; `Copy`, stored in the stage.
+pub struct Output<T: Topic> {
+    pub(crate) index: usize,
+    _topic: PhantomData<fn() -> T>,
+}
+impl<T: Topic> Clone for Output<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T: Topic> Copy for Output<T> {}
+impl<T: Topic> core::fmt::Debug for Output<T> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "Output({}#{})", T::NAME, self.index)
+    }
+}
+
+/// A message seen through its header, without knowing its type (hosts use it for ordering).
+pub trait AnyMessage: Any {
+    /// The common header.
+    fn header(&self) -> &Header;
+    /// The common header, mutable.
+    fn header_mut(&mut self) -> &mut Header;
+    /// As `Any`, to downcast.
+    fn as_any(&self) -> &dyn Any;
+    /// As `Any`, to downcast, mutable.
+    fn as_any_mut(&mut self) -> &mut dyn Any;
+}
+
+impl<T: Message> AnyMessage for T {
+    fn header(&self) -> &Header {
+        Message::header(self)
+    }
+    fn header_mut(&mut self) -> &mut Header {
+        Message::header_mut(self)
+    }
+    fn as_any(&self) -> &dyn Any {
+        self
+    }
+    fn as_any_mut(&mut self) -> &mut dyn Any {
+        self
+    }
+}
+
+/// The deterministic delivery order of messages on one port.
+pub(crate) fn order_key(header: &Header) -> (u64, u32, u64, u64) {
+    (header.sent_ns, header.agent, header.seq, header.stamp_ns)
+}
+
+/// What a host needs to know about one declared port.
+pub(crate) struct PortSpec {
+    pub(crate) service_name: String,
+    pub(crate) qos: Qos,
+    pub(crate) topic_name: &'static str,
+    pub(crate) opener: Box<dyn crate::ipc::ErasedOpener>,
+    pub(crate) new_message: fn() -> Box<dyn AnyMessage>,
+}
+
+fn new_boxed<T: Message>() -> Box<dyn AnyMessage> {
+    ipc_types::boxed_zeroed::<T>()
+}
+
+/// The inputs and outputs a stage declares when it is built.
+#[derive(Default)]
+pub struct PortDeclarations {
+    pub(crate) inputs: Vec<PortSpec>,
+    pub(crate) outputs: Vec<PortSpec>,
+}
+
+impl PortDeclarations {
+    /// No ports yet.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Declares an input: the topic `T` of robot `agent` (ignored for team-wide topics).
+    pub fn input<T: Topic>(&mut self, agent: u32) -> Input<T> {
+        self.inputs.push(Self::spec::<T>(agent));
+        Input { index: self.inputs.len() - 1, _topic: PhantomData }
+    }
+
+    /// Declares an output: the topic `T` of robot `agent`.
+    pub fn output<T: Topic>(&mut self, agent: u32) -> Output<T> {
+        self.outputs.push(Self::spec::<T>(agent));
+        Output { index: self.outputs.len() - 1, _topic: PhantomData }
+    }
+
+    fn spec<T: Topic>(agent: u32) -> PortSpec {
+        PortSpec {
+            service_name: ipc_types::service_name::<T>(agent),
+            qos: T::QOS,
+            topic_name: T::NAME,
+            opener: Box::new(crate::ipc::TypedOpener::<T>::new(agent)),
+            new_message: new_boxed::<T::Msg>,
+        }
+    }
+
+    /// Service names of the declared inputs, in declaration order.
+    pub fn input_names(&self) -> Vec<String> {
+        self.inputs.iter().map(|p| p.service_name.clone()).collect()
+    }
+
+    /// Service names of the declared outputs, in declaration order.
+    pub fn output_names(&self) -> Vec<String> {
+        self.outputs.iter().map(|p| p.service_name.clone()).collect()
+    }
+}
+
+/// Why a publish failed (the host logs and counts it; the stage may go on).
+#[derive(Debug, thiserror::Error)]
+pub enum PublishError {
+    /// No free sample to loan (all held by slow subscribers).
+    #[error("cannot loan a sample on {service}: {reason}")]
+    Loan {
+        /// The service.
+        service: String,
+        /// The cause.
+        reason: String,
+    },
+    /// The sample could not be delivered.
+    #[error("cannot send on {service}: {reason}")]
+    Send {
+        /// The service.
+        service: String,
+        /// The cause.
+        reason: String,
+    },
+    /// The port index does not belong to this stage.
+    #[error("unknown output port {0}")]
+    UnknownPort(usize),
+}
+
+/// Why a stage activation failed.
+#[derive(Debug, thiserror::Error)]
+pub enum StageError {
+    /// The stage cannot go on (the host exits non-zero and the supervisor restarts it).
+    #[error("fatal: {0}")]
+    Fatal(String),
+    /// A publish failed.
+    #[error(transparent)]
+    Publish(#[from] PublishError),
+}
+
+/// What a stage sees of its host during one activation.
+pub trait Context {
+    /// Now, from the host's clock (simulated in lockstep, monotonic in flight).
+    fn now_ns(&self) -> u64;
+    /// Calls `f` with every pending message of input `index` that is due, in delivery order.
+    fn take_erased(&mut self, index: usize, f: &mut dyn FnMut(&dyn Any));
+    /// Loans a zeroed (or, for large messages, reused) message of output `index`, lets `fill`
+    /// write it, stamps `sent_ns` and `epoch`, and publishes it.
+    fn publish_erased(&mut self, index: usize, fill: &mut dyn FnMut(&mut dyn Any)) -> Result<(), PublishError>;
+    /// Records a latency sample (ns) under a hop name in the stage's health histograms.
+    fn record_latency(&mut self, hop: &'static str, latency_ns: u64);
+}
+
+impl<'a> dyn Context + 'a {
+    /// Calls `f` with every due message of `input`, in delivery order.
+    pub fn take<T: Topic>(&mut self, input: Input<T>, mut f: impl FnMut(&T::Msg)) {
+        self.take_erased(input.index, &mut |any| {
+            if let Some(message) = any.downcast_ref::<T::Msg>() {
+                f(message)
+            }
+        })
+    }
+
+    /// The newest due message of `input` (older ones are consumed and dropped).
+    pub fn take_latest<T: Topic>(&mut self, input: Input<T>) -> Option<Box<T::Msg>> {
+        let mut latest: Option<Box<T::Msg>> = None;
+        self.take_erased(input.index, &mut |any| {
+            if let Some(message) = any.downcast_ref::<T::Msg>() {
+                match latest.as_mut() {
+                    Some(slot) => **slot = *message,
+                    None => {
+                        let mut b = ipc_types::boxed_zeroed::<T::Msg>();
+                        *b = *message;
+                        latest = Some(b);
+                    }
+                }
+            }
+        });
+        latest
+    }
+
+    /// Publishes on `output` a message written by `fill`.
+    pub fn publish<T: Topic>(&mut self, output: Output<T>, fill: impl FnOnce(&mut T::Msg)) -> Result<(), PublishError> {
+        let mut fill = Some(fill);
+        self.publish_erased(output.index, &mut |any| {
+            if let (Some(message), Some(fill)) = (any.downcast_mut::<T::Msg>(), fill.take()) {
+                fill(message)
+            }
+        })
+    }
+}
+
+/// A stage: a plain value the host activates.
+pub trait Stage {
+    /// Which stage this is (health, acks, logs).
+    fn kind(&self) -> StageKind;
+    /// One activation: take inputs, publish outputs. Called on every lockstep tick, and in flight
+    /// whenever an input arrives, an external descriptor is readable, or the wake-up time passes.
+    fn step(&mut self, ctx: &mut dyn Context) -> Result<(), StageError>;
+    /// The next time (ns since mission epoch) the stage wants to run without new input.
+    fn next_wakeup_ns(&self) -> Option<u64> {
+        None
+    }
+    /// Raw descriptors (sockets, serial ports) whose readability should wake the stage in flight.
+    fn wake_descriptors(&self) -> Vec<i32> {
+        Vec::new()
+    }
+    /// Counters for the health message: call `out(name, value)` for each.
+    fn counters(&self, _out: &mut dyn FnMut(&'static str, u64)) {}
+}
