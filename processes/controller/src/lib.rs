@@ -34,7 +34,7 @@ pub struct Config {
     /// Own agent id (skipped among neighbours). 0: overridden per robot by the launch file.
     pub agent_id: u32,
     /// K_p of eq 32, N/m. 3.0: with ρ⋆ = x + v⋆Δτ this term is K_p·Δτ·v⋆ = 0.3·v⋆ N, a small
-    /// velocity feed-forward; position feedback comes from c_p (closed-loop test: 0.2 m RMS).
+    /// velocity feed-forward; position feedback comes from c_p (figure-eight closed loop: 0.074 m RMS).
     pub position_gain_k_p_n_m: f64,
     /// K_v of eq 32, N·s/m. 6.0 = m·4 s⁻¹: a 0.25 s velocity time constant, 5× slower than the
     /// attitude loop (τ_c 0.15 s + PX4 rate loop 0.05 s) so the cascade stays separated.
