@@ -544,6 +544,7 @@ impl TrajectoryPlanner {
         let config = &self.config;
         let prepared = self.prepare(&start_state, waypoints, true)?;
         let segments = prepared.waypoints.len();
+        let start_at_rest = start_state[1..].iter().all(|v| norm(*v) == 0.0);
 
         // lower bounds and the per-hop rest-to-rest optimum as the initial guess
         let mut lower = Vec::with_capacity(segments);
@@ -566,6 +567,7 @@ impl TrajectoryPlanner {
         let mut s = allocation.s;
         let mut solution = allocation.solution;
         let mut rounds = 0;
+        let mut previous_violation = f64::INFINITY;
         loop {
             let times: Vec<f64> = s.iter().map(|v| v * time_scale).collect();
             let trajectory = Self::to_trajectory(&prepared, &solution, &times, length, start_ns)?;
@@ -595,16 +597,38 @@ impl TrajectoryPlanner {
             }
             // Uniform stretch by α scales speed by 1/α and acceleration by 1/α² when the shape
             // is invariant (rest start); ‖a‖ ≤ f_max − g is sufficient for ‖a − g‖ ≤ f_max.
+            // From a moving start the shape is not invariant: long segments must cancel the
+            // start jerk and snap, whose displacement grows like T³ and T⁴, so stretching can
+            // make things worse. There the step is capped at 2× and a round that raises the
+            // violation ends the search with a clear error (the old trajectory stays in force).
             let thrust_factor = if thrust_ok {
                 1.0
             } else {
                 (extrema.max_acceleration_m_s2 / (config.max_thrust_m_s2 - config.gravity_m_s2)).sqrt()
             };
-            let factor = speed_ratio.max(thrust_factor).max(1.0) * (1.0 + 1e-6) + 1e-6;
-            for v in &mut s {
-                *v *= factor;
+            let mut factor = speed_ratio.max(thrust_factor).max(1.0) * (1.0 + 1e-6) + 1e-6;
+            let violation = speed_ratio.max(extrema.max_thrust_m_s2 / config.max_thrust_m_s2);
+            let infeasible = || PlanError::Infeasible {
+                rounds,
+                max_speed_m_s: extrema.max_speed_m_s,
+                max_thrust_m_s2: extrema.max_thrust_m_s2,
+            };
+            if !start_at_rest {
+                if violation > previous_violation {
+                    tracing::debug!(rounds, violation, previous_violation, "stretching diverges from this moving start");
+                    return Err(infeasible());
+                }
+                factor = factor.min(2.0);
             }
-            solution = qp::solve(&problem, &s)?;
+            previous_violation = violation;
+            s.iter_mut().for_each(|v| *v *= factor);
+            solution = match qp::solve(&problem, &s) {
+                Ok(solution) => solution,
+                Err(e) => {
+                    tracing::debug!(%e, rounds, "QP failed while stretching");
+                    return Err(infeasible());
+                }
+            };
             rounds += 1;
         }
     }

@@ -71,6 +71,7 @@ pub(crate) struct ScaledSolution {
     /// ∂Ĵ/∂s_i from the envelope theorem with clarabel's multipliers.
     pub gradient: Vec<f64>,
     /// Largest equality residual after the final projection (dimensionless).
+    #[cfg_attr(not(test), allow(dead_code))]
     pub residual: f64,
 }
 
