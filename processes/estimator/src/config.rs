@@ -137,6 +137,9 @@ pub enum LocationTermMode {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
+    /// Seed of the filter's ChaCha8 generator when the host does not supply one (the offline
+    /// tool uses it). Any value; 1 by default.
+    pub seed: u64,
     /// Agent id of this robot: MLE shares from it are ignored (eq 14 takes other robots' MLEs).
     pub agent_id: u32,
     /// n_p, the number of particles. 10,000 (the default): one update of 10 observations
@@ -197,6 +200,7 @@ pub struct Config {
 impl Default for Config {
     fn default() -> Self {
         Self {
+            seed: 1,
             agent_id: 0,
             particle_count: 10_000,
             prior: PriorRanges::default(),

@@ -18,6 +18,7 @@ pub mod kmeans;
 pub mod likelihood;
 pub mod observation;
 pub mod resample;
+pub mod scenario;
 pub mod snapshot;
 pub mod tool;
 

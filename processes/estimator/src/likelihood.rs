@@ -17,7 +17,9 @@ pub struct PreparedObservation {
     pub count: u64,
     /// ln ⌈z⌉!.
     pub ln_count_factorial: f64,
-    /// ln(1 / f_s): the log of the sample period (s).
+    /// 1 / f_s (s per sample).
+    pub sample_period_s: f64,
+    /// ln(1 / f_s).
     pub ln_sample_period: f64,
     /// Eq 11 state when the lag is modelled: previous output (encounters per sample) and the two
     /// candidate decays e^{−Δ/ε_rise}, e^{−Δ/ε_rec}.
@@ -61,6 +63,7 @@ impl PreparedObservation {
             position_m,
             count,
             ln_count_factorial: gas_model::ln_factorial(count),
+            sample_period_s: 1.0 / sample_rate_hz,
             ln_sample_period: -sample_rate_hz.ln(),
             lag,
         }
@@ -73,6 +76,7 @@ struct ParticleTerms {
     x: f64,
     y: f64,
     z: f64,
+    q: f64,
     ln_q: f64,
     inverse_lambda: f64,
     k_cos: f64,
@@ -93,6 +97,7 @@ impl ParticleTerms {
             x: alpha[term::X],
             y: alpha[term::Y],
             z: alpha[term::Z],
+            q,
             ln_q: q.ln(),
             inverse_lambda: 1.0 / lambda,
             k_cos: k * c,
@@ -123,27 +128,30 @@ pub fn poisson_log_likelihood(
         let r2 = dx * dx + dy * dy + dz * dz;
         let r = r2.sqrt();
         let downwind_k = dx * p.k_cos + dy * p.k_sin;
-        // ln(rate) of eq 8: ln(aQ/r) − r/λ + d v/(2D), or on the sphere r = a inside it
-        // (gas_model's clamp: the position is projected radially onto r = a).
-        let ln_rate = if r >= a {
-            ln_a + p.ln_q - 0.5 * r2.ln() - r * p.inverse_lambda + downwind_k
+        // Eq 8: rate = aQ/r · exp(−r/λ + d v/(2D)); inside the sensor radius gas_model's clamp
+        // (the position projected radially onto r = a): Q · exp(−a/λ + d (a/r) v/(2D)).
+        // The exponent is ≤ 0 for v ≥ 0 (r/λ ≥ r v/2D ≥ d v/2D), so nothing overflows.
+        let exponent = if r >= a {
+            -r * p.inverse_lambda + downwind_k
         } else if r > 0.0 {
-            p.ln_q - a * p.inverse_lambda + downwind_k * (a / r)
+            -a * p.inverse_lambda + downwind_k * (a / r)
         } else {
-            p.ln_q - a * p.inverse_lambda
+            -a * p.inverse_lambda
         };
-        let mean_no_lag_ln = ln_rate + o.ln_sample_period;
         let term = match o.lag {
+            None if o.count == 0 => {
+                // ln P(0; μ) = −μ: no logarithm needed, μ = (aQ/r)·e^{exponent}/f_s
+                let prefactor = if r >= a { a * p.q / r } else { p.q };
+                -((prefactor * o.sample_period_s) * exponent.exp()).max(min_expected_count)
+            }
             None => {
-                if o.count == 0 {
-                    -(mean_no_lag_ln.exp().max(min_expected_count))
-                } else {
-                    let ln_mu = mean_no_lag_ln.max(ln_min_expected_count);
-                    o.count as f64 * ln_mu - ln_mu.exp() - o.ln_count_factorial
-                }
+                let ln_prefactor = if r >= a { ln_a + p.ln_q - 0.5 * r2.ln() } else { p.ln_q };
+                let ln_mu = (ln_prefactor + exponent + o.ln_sample_period).max(ln_min_expected_count);
+                o.count as f64 * ln_mu - ln_mu.exp() - o.ln_count_factorial
             }
             Some(lag) => {
-                let mu = lag.output(mean_no_lag_ln.exp()).max(min_expected_count);
+                let prefactor = if r >= a { a * p.q / r } else { p.q };
+                let mu = lag.output(prefactor * o.sample_period_s * exponent.exp()).max(min_expected_count);
                 if o.count == 0 {
                     -mu
                 } else {
