@@ -22,7 +22,9 @@ pub fn ring(center: [f64; 2], radius_m: f64, height_m: f64, count: usize) -> Vec
         .collect()
 }
 
-/// Poisson-sampled observations: each of `sensors` (agent id = its index mod 10, MOX at `rate_hz`)
+/// Poisson-sampled observations: each of `sensors` is one (agent, sensor kind) source: sensor i is
+/// agent i mod 10, MOX for i < 10 and MPS for 10 ≤ i < 20 (at most 20 sensors; more would share a
+/// source), all sampled at `rate_hz`, seq = the step
 /// takes `steps` samples of the true plume. The raw value is the count passed through the sensor
 /// lag (eq 11, unity gain) when `lag` is given, the compensated value is the count itself (a
 /// perfect compensation). Returned per step.
@@ -50,8 +52,8 @@ pub fn ring_observations(
             };
             batch.push(Observation {
                 agent_id: (i % crate::MAX_AGENTS) as u32,
-                sensor: SensorKind::Mox,
-                seq: (step * sensors.len().div_ceil(crate::MAX_AGENTS) + i / crate::MAX_AGENTS) as u64,
+                sensor: if i < crate::MAX_AGENTS { SensorKind::Mox } else { SensorKind::Mps },
+                seq: step as u64,
                 stamp_ns: (step as u64 + 1) * period_ns,
                 position_m: *p,
                 compensated_value: count,

@@ -101,7 +101,8 @@ mod tests {
         assert_eq!(out["observations_folded"], 96);
         assert_eq!(out["rejected"]["ValueOutOfRange"], 1);
         assert_eq!(out["rejected"]["Duplicate"], 1);
-        assert_eq!(out["updates"], 3, "6 samples at 2 Hz span 3 one-second windows");
+        // stamps 0.5, 1.0, …, 3.0 s fall in the windows [0,1), [1,2), [2,3), [3,4)
+        assert_eq!(out["updates"], 4);
         assert!(out["mean"][0].as_f64().unwrap().is_finite());
         assert!(matches!(estimate_from_json("{", config), Err(ToolError::Json(_))));
         assert!(matches!(estimate_from_json("[]", config), Err(ToolError::NoObservations)));
