@@ -88,6 +88,22 @@ pub fn bench_json(quick: bool) -> serde_json::Value {
 
 #[cfg(test)]
 mod tests {
+    /// `cargo test -p controller --lib print_bench_json -- --ignored --nocapture` (test profile,
+    /// opt-level 2) prints the full measurement.
+    #[test]
+    #[ignore]
+    fn print_bench_json() {
+        eprintln!("{}", super::bench_json(false));
+    }
+
+    #[test]
+    fn ring_scenario_is_constrained() {
+        // The timed ORCA case must exercise the LP, not return the preferred velocity untouched.
+        let (own, neighbours) = super::ring_scenario(10);
+        let v = crate::orca::orca_velocity(&own, &neighbours, [2.0, 1.0, 0.0], 5.0, 0.02);
+        assert!((v[0] - 2.0).abs() + (v[1] - 1.0).abs() + v[2].abs() > 0.1, "{v:?}");
+    }
+
     #[test]
     fn bench_json_quick_has_keys() {
         let v = super::bench_json(true);

@@ -61,7 +61,14 @@ pub fn orca_json(scenario_json: &str, steps: usize) -> Result<serde_json::Value,
     }
     for (i, a) in scenario.agents.iter().enumerate() {
         let finite = a.position.iter().chain(&a.velocity).chain(&a.preferred_velocity).all(|v| v.is_finite());
-        if !finite || !(a.radius_m >= 0.0 && a.radius_m.is_finite()) || !(a.max_speed_m_s > 0.0 && a.max_speed_m_s.is_finite()) || !(a.time_horizon_s > 0.0 && a.time_horizon_s.is_finite()) {
+        let valid = finite
+            && a.radius_m >= 0.0
+            && a.radius_m.is_finite()
+            && a.max_speed_m_s > 0.0
+            && a.max_speed_m_s.is_finite()
+            && a.time_horizon_s > 0.0
+            && a.time_horizon_s.is_finite();
+        if !valid {
             return Err(ToolError::Invalid(format!("agent {i}: non-finite or non-positive value")));
         }
     }
@@ -84,8 +91,8 @@ pub fn orca_json(scenario_json: &str, steps: usize) -> Result<serde_json::Value,
         }
         for (agent, velocity) in agents.iter_mut().zip(&velocities) {
             agent.velocity = *velocity;
-            for k in 0..3 {
-                agent.position[k] += velocity[k] * scenario.dt_s;
+            for (p, v) in agent.position.iter_mut().zip(velocity) {
+                *p += v * scenario.dt_s;
             }
         }
         for i in 0..agents.len() {
