@@ -166,3 +166,29 @@ pub fn bench_json(quick: bool) -> Value {
     )));
     Value::Object(out)
 }
+
+#[cfg(test)]
+mod tests {
+    /// `cargo test -p waypoint_optimizer --release -- --ignored --nocapture bench_json_full`
+    #[test]
+    #[ignore]
+    fn bench_json_full() {
+        let quick = std::env::var("BENCH_QUICK").is_ok();
+        let v = super::bench_json(quick);
+        // the measurement output is the point of this ignored test
+        #[allow(clippy::print_stdout)]
+        {
+            println!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
+        }
+    }
+
+    #[test]
+    fn bench_problem_is_informative() {
+        // the synthetic problem must not be trivially flat (else the timings measure nothing)
+        let b = super::synthetic_belief(100, 42);
+        let p = super::synthetic_positions(25, 42);
+        let (mi, g) = crate::mutual_information_and_gradient(&b, &p, &crate::SensorModel::default());
+        let gmax = g.iter().flatten().fold(0.0f64, |m, x| m.max(x.abs()));
+        assert!(mi > 0.1 && gmax > 1e-3, "{mi} {gmax}");
+    }
+}

@@ -12,12 +12,13 @@
 //!   `∂MI/∂x_p = Σ_i Σ_{k ∈ p} ∂MI/∂μ_ik · ∂μ_ik/∂x_p`.
 //!
 //! Each evaluation computes the per-(cluster, position) predictions and their separable terms
-//! once (the paper's caching), then three n×n×K products (F Gᵀ, P G, Pᵀ F) written as blocked
-//! loops with four accumulators; the only transcendental left per pair is one `exp`.
+//! once (the paper's caching), then three n×n×K products (F Gᵀ, P G, Pᵀ F) as nalgebra matmuls
+//! (matrixmultiply; 41 µs against 99 µs for a four-accumulator hand loop for F Gᵀ at n = 100,
+//! K = 25, see [`crate::bench`]); the only transcendental left per pair is one `exp`.
 //!
-//! Threads: the outer loops over rows run on the current rayon pool; every row is computed by
-//! the same sequential code and the row results are summed in index order, so the result is
-//! bit-identical for any thread count.
+//! Threads: the outer loops run over fixed blocks of rows on the current rayon pool (eq 22);
+//! every block is computed by the same sequential code whatever the pool size, and the per-row
+//! results are summed in index order, so the result is bit-identical for any thread count.
 //!
 //! Robustness (this runs inside an NLopt callback, where a panic aborts): clusters with a
 //! non-finite or non-positive weight or a non-finite source term are ignored; weights are
@@ -26,6 +27,7 @@
 //! produce) are replaced by 0, and a non-finite total gives MI = 0 with a zero gradient.
 
 use crate::likelihood::{Likelihood, SourceTerms, MAX_CHANNELS};
+use nalgebra::{DMatrixView, DMatrixViewMut};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -77,8 +79,21 @@ impl ClusterBelief {
 /// Number of per-(cluster, column) values cached: a, b, f, g, a′, b′, f′, g′, ∂μ (3).
 const TERMS: usize = 11;
 
-/// Rows per rayon task: below this the task overhead (~1 µs) exceeds the work of a row.
+/// Rows per rayon task in pass 1 (task overhead ~1 µs exceeds the work of fewer rows).
 const ROWS_PER_TASK: usize = 4;
+
+/// Rows per block matmul in passes 2–3. Fixed (not derived from the thread count), so every
+/// element is computed by the same kernel call shape whatever the pool size; 32 gives 4 blocks
+/// at n_cp = 100 (both cores busy) while keeping each matmul large enough for matrixmultiply.
+const BLOCK_ROWS: usize = 32;
+
+/// `exp(−S)` for S beyond this is below 1e-304 and is set to 0: a contribution that small to
+/// Z_i ≥ w_i is far below rounding, and it keeps subnormal numbers (100× slower) out of the
+/// products.
+const EXPONENT_CUTOFF: f64 = 700.0;
+
+/// P_ij below this are set to 0 for the same reason.
+const TINY: f64 = 1e-280;
 
 /// Reusable buffers for repeated evaluations (one per optimizer solve; not shared).
 #[derive(Debug, Default, Clone)]
@@ -96,31 +111,32 @@ pub struct Workspace {
     row_terms: Vec<f64>,
 }
 
-#[inline]
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    // four independent accumulators (vectorizes); fixed order, so deterministic
-    let n = a.len().min(b.len());
-    let (a, b) = (&a[..n], &b[..n]);
-    let mut acc = [0.0f64; 4];
-    let mut ca = a.chunks_exact(4);
-    let mut cb = b.chunks_exact(4);
-    for (x, y) in (&mut ca).zip(&mut cb) {
-        acc[0] += x[0] * y[0];
-        acc[1] += x[1] * y[1];
-        acc[2] += x[2] * y[2];
-        acc[3] += x[3] * y[3];
-    }
-    let mut tail = 0.0;
-    for (x, y) in ca.remainder().iter().zip(cb.remainder()) {
-        tail += x * y;
-    }
-    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
-}
+/// A strided matrix operand: (data, rows, cols, row stride, column stride).
+type Strided<'a> = (&'a [f64], usize, usize, usize, usize);
 
-#[inline]
-fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
-    for (yi, xi) in y.iter_mut().zip(x) {
-        *yi += alpha * xi;
+/// `C = A·B` (overwrite) for strided row-major/column-major operands. Uses nalgebra's gemm
+/// (matrixmultiply) when every dimension exceeds nalgebra's small-matrix threshold (5); below
+/// it nalgebra's fallback mishandles strided views, so a plain loop is used instead. The choice
+/// depends only on the shapes, which are fixed per problem, never on the thread count.
+fn gemm_strided(a: Strided, b: Strided, c: &mut [f64], c_row_stride: usize) {
+    let (ad, m, k, ars, acs) = a;
+    let (bd, kb, n, brs, bcs) = b;
+    debug_assert_eq!(k, kb);
+    if m > 5 && k > 5 && n > 5 {
+        let av = DMatrixView::from_slice_with_strides(ad, m, k, ars, acs);
+        let bv = DMatrixView::from_slice_with_strides(bd, k, n, brs, bcs);
+        let mut cv = DMatrixViewMut::from_slice_with_strides_mut(c, m, n, c_row_stride, 1);
+        cv.gemm(1.0, &av, &bv, 0.0);
+    } else {
+        for i in 0..m {
+            for j in 0..n {
+                let mut acc = 0.0;
+                for q in 0..k {
+                    acc += ad[i * ars + q * acs] * bd[q * brs + j * bcs];
+                }
+                c[i * c_row_stride + j] = acc;
+            }
+        }
     }
 }
 
@@ -191,7 +207,9 @@ impl Workspace {
                             blk[q * k_cols + k] = v;
                         }
                         for (axis, g) in grad.into_iter().enumerate() {
-                            grads[3 * k + axis] = finite_or_zero(g);
+                            // flush what would be subnormal in the products to 0
+                            let g = finite_or_zero(g);
+                            grads[3 * k + axis] = if g.abs() < 1e-200 { 0.0 } else { g };
                         }
                     }
                 }
@@ -202,46 +220,68 @@ impl Workspace {
         let terms = &self.terms;
         let a_sum = &self.a_sum;
         let b_sum = &self.b_sum;
-        let f_row = |i: usize| &terms[i * stride + 2 * k_cols..i * stride + 3 * k_cols];
-        let g_row = |i: usize| &terms[i * stride + 3 * k_cols..i * stride + 4 * k_cols];
         let q_row = |i: usize, q: usize| &terms[i * stride + q * k_cols..i * stride + (q + 1) * k_cols];
+        // F (n × K) and G (n × K) as strided views into the cached rows (row stride `stride`)
+        let view = |q: usize, rows: std::ops::Range<usize>| -> Strided {
+            let off = rows.start * stride + q * k_cols;
+            let len = rows.len();
+            (&terms[off..off + (len.max(1) - 1) * stride + k_cols], len, k_cols, stride, 1)
+        };
+        // Gᵀ (K × n): element (k, j) at j·stride + k
+        let g_t: Strided = (&terms[3 * k_cols..3 * k_cols + (n - 1) * stride + k_cols], k_cols, n, 1, stride);
+        let g_all = view(3, 0..n);
+        let f_all = view(2, 0..n);
 
-        // Pass 2: one row i of S, e, Z_i, P and the i-side gradient coefficients.
+        // Pass 2, per block of rows i: C = F Gᵀ (a matmul), then S, e, Z_i, P and the
+        // i-side gradient coefficients w_i a′ − f′ ∘ (P G).
         self.p.resize(n * n, 0.0);
         self.coef_a.resize(n * k_cols, 0.0);
         self.row_terms.resize(n, 0.0);
         let w_ref = &w;
         self.p
-            .par_chunks_mut(n)
-            .zip(self.coef_a.par_chunks_mut(k_cols).zip(self.row_terms.par_iter_mut()))
+            .par_chunks_mut(BLOCK_ROWS * n)
+            .zip(self.coef_a.par_chunks_mut(BLOCK_ROWS * k_cols).zip(self.row_terms.par_chunks_mut(BLOCK_ROWS)))
             .enumerate()
-            .with_min_len(ROWS_PER_TASK)
-            .for_each(|(i, (p_row, (coef, row_term)))| {
-                let fi = f_row(i);
-                let mut z = 0.0;
-                for j in 0..n {
-                    let s = if j == i { 0.0 } else { (a_sum[i] + b_sum[j] - dot(fi, g_row(j))).max(0.0) };
-                    // NaN compares false in max: guard so exp never sees it
-                    let s = if s.is_finite() { s } else { f64::INFINITY };
-                    let e = w_ref[j] * (-s).exp();
-                    p_row[j] = e;
-                    z += e;
+            .for_each(|(blk, (p_blk, (coef_blk, row_terms)))| {
+                let r0 = blk * BLOCK_ROWS;
+                let len = row_terms.len();
+                gemm_strided(view(2, r0..r0 + len), g_t, p_blk, n);
+                for (li, (p_row, row_term)) in p_blk.chunks_exact_mut(n).zip(row_terms.iter_mut()).enumerate() {
+                    let i = r0 + li;
+                    let mut z = 0.0;
+                    for (j, pij) in p_row.iter_mut().enumerate() {
+                        let s = if j == i { 0.0 } else { a_sum[i] + b_sum[j] - *pij };
+                        // S < 0 is rounding; S > cutoff (or NaN) gives e = 0 without a subnormal
+                        let e = if s <= 0.0 {
+                            w_ref[j]
+                        } else if s < EXPONENT_CUTOFF {
+                            w_ref[j] * (-s).exp()
+                        } else {
+                            0.0
+                        };
+                        *pij = e;
+                        z += e;
+                    }
+                    // z ≥ w_i > 0 because e_ii = 1
+                    *row_term = w_ref[i] * z.ln();
+                    if want_gradient {
+                        let scale = w_ref[i] / z;
+                        for x in p_row.iter_mut() {
+                            let v = *x * scale;
+                            *x = if v < TINY { 0.0 } else { v };
+                        }
+                    }
                 }
-                // z ≥ w_i > 0 because e_ii = 1
-                *row_term = w_ref[i] * z.ln();
                 if !want_gradient {
                     return;
                 }
-                let scale = w_ref[i] / z;
-                p_row.iter_mut().for_each(|x| *x *= scale);
-                // coef = w_i a′_i − f′_i ∘ (P G)_i
-                coef.iter_mut().for_each(|x| *x = 0.0);
-                for j in 0..n {
-                    axpy(p_row[j], g_row(j), coef);
-                }
-                let (da, df) = (q_row(i, 4), q_row(i, 6));
-                for k in 0..k_cols {
-                    coef[k] = w_ref[i] * da[k] - df[k] * coef[k];
+                gemm_strided((&*p_blk, len, n, n, 1), g_all, coef_blk, k_cols);
+                for (li, coef) in coef_blk.chunks_exact_mut(k_cols).enumerate() {
+                    let i = r0 + li;
+                    let (da, df) = (q_row(i, 4), q_row(i, 6));
+                    for k in 0..k_cols {
+                        coef[k] = w_ref[i] * da[k] - df[k] * coef[k];
+                    }
                 }
             });
 
@@ -254,24 +294,25 @@ impl Workspace {
             return mi.max(0.0);
         };
 
-        // Pass 3: the j-side coefficients, c_j b′_j − g′_j ∘ (Pᵀ F)_j.
+        // Pass 3, per block of columns j: Pᵀ F (a matmul) and c_j = Σ_i P_ij, giving the
+        // j-side coefficients c_j b′_j − g′_j ∘ (Pᵀ F)_j.
         self.coef_b.resize(n * k_cols, 0.0);
         let p = &self.p;
         self.coef_b
-            .par_chunks_mut(k_cols)
+            .par_chunks_mut(BLOCK_ROWS * k_cols)
             .enumerate()
-            .with_min_len(ROWS_PER_TASK)
-            .for_each(|(j, coef)| {
-                coef.iter_mut().for_each(|x| *x = 0.0);
-                let mut c = 0.0;
-                for i in 0..n {
-                    let pij = p[i * n + j];
-                    c += pij;
-                    axpy(pij, f_row(i), coef);
-                }
-                let (db, dg) = (q_row(j, 5), q_row(j, 7));
-                for k in 0..k_cols {
-                    coef[k] = c * db[k] - dg[k] * coef[k];
+            .for_each(|(blk, coef_blk)| {
+                let j0 = blk * BLOCK_ROWS;
+                let len = coef_blk.len() / k_cols;
+                // (Pᵀ)[j0.., :] (len × n): element (jj, i) = P[i, j0 + jj] at i·n + j0 + jj
+                gemm_strided((&p[j0..j0 + (n - 1) * n + len], len, n, 1, n), f_all, coef_blk, k_cols);
+                for (lj, coef) in coef_blk.chunks_exact_mut(k_cols).enumerate() {
+                    let j = j0 + lj;
+                    let c: f64 = (0..n).map(|i| p[i * n + j]).sum();
+                    let (db, dg) = (q_row(j, 5), q_row(j, 7));
+                    for k in 0..k_cols {
+                        coef[k] = c * db[k] - dg[k] * coef[k];
+                    }
                 }
             });
 
@@ -532,6 +573,24 @@ mod tests {
                     assert!(mi.is_finite() && mi >= 0.0, "{belief:?} {l:?} {mi}");
                     assert!(g.iter().flatten().all(|x| x.is_finite()));
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn large_blocked_matmul_path_equals_reference() {
+        // n = 70 > BLOCK_ROWS (two full blocks and a short one), K = 25 or 50: nalgebra's gemm
+        let mut rng = ChaCha8Rng::seed_from_u64(21);
+        let belief = random_belief(&mut rng, 70);
+        let pos = random_positions(&mut rng, 25);
+        for l in models() {
+            let (mi, g) = mutual_information_and_gradient(&belief, &pos, &l);
+            let (mi_ref, g_ref) = mutual_information_reference(&belief, &pos, &l);
+            assert!((mi - mi_ref).abs() <= 1e-9 * (1.0 + mi_ref), "{l:?}: {mi} vs {mi_ref}");
+            let scale = g_ref.iter().flatten().fold(1e-9f64, |m, x| m.max(x.abs()));
+            assert!(scale > 1e-3, "{l:?}: flat test problem");
+            for (a, b) in g.iter().flatten().zip(g_ref.iter().flatten()) {
+                assert!((a - b).abs() <= 1e-7 * scale, "{l:?}: {a} vs {b}");
             }
         }
     }
