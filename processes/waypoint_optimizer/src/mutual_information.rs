@@ -583,7 +583,13 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(21);
         let belief = random_belief(&mut rng, 70);
         let pos = random_positions(&mut rng, 25);
-        for l in models() {
+        // noisy range/bearing sensors, so that 25 observations do not saturate MI at H(w)
+        let noisy = [
+            SensorModel::Chemical(PoissonChemical::default()),
+            SensorModel::Range(GaussianRange { sigma_m: 60.0 }),
+            SensorModel::Bearing(GaussianBearing { sigma_rad: 3.0 }),
+        ];
+        for l in noisy {
             let (mi, g) = mutual_information_and_gradient(&belief, &pos, &l);
             let (mi_ref, g_ref) = mutual_information_reference(&belief, &pos, &l);
             assert!((mi - mi_ref).abs() <= 1e-9 * (1.0 + mi_ref), "{l:?}: {mi} vs {mi_ref}");
