@@ -192,3 +192,27 @@ mod tests {
         assert!(mi > 0.1 && gmax > 1e-3, "{mi} {gmax}");
     }
 }
+
+#[cfg(test)]
+mod sweep {
+    /// Objective reached vs evaluation cap and algorithm (used to choose the Config defaults).
+    /// `cargo test -p waypoint_optimizer --release -- --ignored --nocapture evaluation_sweep`
+    #[test]
+    #[ignore]
+    fn evaluation_sweep() {
+        use crate::optimizer::*;
+        let belief = super::synthetic_belief(100, 42);
+        let team: Vec<(AgentId, [f64; 3])> = (0..5).map(|i| (i, [5.0 + 10.0 * i as f64, 2.0, 2.0])).collect();
+        for algorithm in [OptimizerAlgorithm::Mma, OptimizerAlgorithm::Slsqp, OptimizerAlgorithm::Lbfgs, OptimizerAlgorithm::Ccsaq] {
+            for max_evaluations in [10u32, 20, 30, 45, 60, 120] {
+                let opt = WaypointOptimizer::new(Config { algorithm, max_evaluations, max_time_s: 10.0, ..Config::default() }).unwrap();
+                let t = std::time::Instant::now();
+                let p = opt.plan(&belief, &team, 0).unwrap();
+                #[allow(clippy::print_stdout)]
+                {
+                    println!("{algorithm:?} {max_evaluations} evals={} {:.1} ms init={:.3} obj={:.3} mi={:.3}", p.evaluations, t.elapsed().as_secs_f64() * 1e3, p.initial_objective, p.objective, p.mutual_information_nats);
+                }
+            }
+        }
+    }
+}

@@ -70,11 +70,13 @@ pub struct Config {
     /// λ of eq 23 (nats per metre of team flight); 0.005: 100 m of extra flight (about one
     /// crossing of the 100 m area) must buy at least 0.5 nat, a tenth of H(w) for 100 clusters.
     pub distance_weight_per_m: f64,
-    /// The NLopt algorithm; MMA: converges on the bound-constrained problem in the fewest
-    /// evaluations of the ones tried (bench: MMA and SLSQP comparable, LBFGS noisier).
+    /// The NLopt algorithm; MMA: on the n_cp = 100, T = R = 5 bench problem it reaches 95 % of
+    /// its 120-evaluation objective gain in 30 evaluations; SLSQP needs ~4× more evaluations,
+    /// LBFGS stalls at the initial guess, CCSAQ is comparable to MMA (`bench::sweep`).
     pub algorithm: OptimizerAlgorithm,
-    /// Most objective evaluations per solve; 60: one evaluation for n_cp = 100, T = R = 5 takes
-    /// ~0.2 ms, so a solve stays within the 20 ms budget; MMA gains little after ~50.
+    /// Most NLopt objective evaluations per solve; 30: one MI + gradient evaluation for
+    /// n_cp = 100, T = R = 5 takes ~0.55 ms here, so a solve is ~18 ms (budget 20 ms), and MMA
+    /// has by then gained 0.82 of the 0.94 nat it gains in 120 evaluations (`bench::sweep`).
     pub max_evaluations: u32,
     /// Wall-clock safety limit inside NLopt (s); 0.1 s: a tenth of the replanning period, only
     /// reached on a loaded machine (the evaluation cap normally ends the solve first).
@@ -108,7 +110,7 @@ impl Default for Config {
             horizon_steps: 5,
             distance_weight_per_m: 0.005,
             algorithm: OptimizerAlgorithm::Mma,
-            max_evaluations: 60,
+            max_evaluations: 30,
             max_time_s: 0.1,
             relative_tolerance: 1e-4,
             area_min_m: [0.0, 0.0],
@@ -211,7 +213,8 @@ pub struct Plan {
     pub distance_m: f64,
     /// The objective at the initial guess (nats); `objective ≥ initial_objective`.
     pub initial_objective: f64,
-    /// Objective evaluations (MI + gradient), including the initial guess.
+    /// Objective evaluations: NLopt's, plus one for the initial guess and one (two if the
+    /// initial guess is returned) to re-evaluate the returned point.
     pub evaluations: u32,
     /// NLopt's termination status (or why NLopt was not run).
     pub status: String,
