@@ -7,14 +7,15 @@ use ipc_types::Ping64Topic;
 use runtime::ipc::TopicSubscriber;
 use std::time::{Duration, Instant};
 
-fn receive_some(sub: &mut TopicSubscriber<Ping64Topic>, n: usize, timeout: Duration) -> Vec<u64> {
+/// (seq, stamp_ns) of the pings received.
+fn receive_some(sub: &mut TopicSubscriber<Ping64Topic>, n: usize, timeout: Duration) -> Vec<(u64, u64)> {
     let deadline = Instant::now() + timeout;
-    let mut seqs = Vec::new();
-    while seqs.len() < n && Instant::now() < deadline {
+    let mut seen = Vec::new();
+    while seen.len() < n && Instant::now() < deadline {
         sub.wait(Duration::from_millis(50));
-        sub.drain(|m| seqs.push(m.header.seq));
+        sub.drain(|m| seen.push((m.header.seq, m.header.stamp_ns)));
     }
-    seqs
+    seen
 }
 
 #[test]
@@ -29,18 +30,20 @@ fn sigkill_restart_reattaches_and_late_subscriber_gets_history() {
     unsafe { libc::kill(source.id() as i32, libc::SIGKILL) };
     let _ = source.wait(); // reap: an unreaped child still looks alive to iceoryx2
 
-    let mut restarted = support::spawn_stage("source", &prefix, &[]);
+    // A shared mission epoch lets this test compare the stage's stamps with its own clock.
+    let origin = runtime::monotonic_ns();
+    let origin_arg = origin.to_string();
+    let mut restarted = support::spawn_stage("source", &prefix, &["--epoch-origin-ns", &origin_arg]);
     let after = receive_some(&mut sub, 5, Duration::from_secs(10));
     assert!(after.len() >= 5, "restarted stage did not reattach: {after:?}");
-    assert_eq!(after[0], 1, "restarted stage starts a new sequence");
+    assert_eq!(after[0].0, 1, "restarted stage starts a new sequence");
     assert!(restarted.try_wait().unwrap().is_none(), "restarted stage exited");
 
-    let mut newest_seen = *after.last().unwrap();
-    sub.drain(|m| newest_seen = newest_seen.max(m.header.seq));
     let late_node = runtime::ipc::tool_node("late_subscriber", Some(&prefix)).unwrap();
+    let joined_ns = runtime::monotonic_ns() - origin;
     let mut late = TopicSubscriber::<Ping64Topic>::new(&late_node, 1).unwrap();
     let history = receive_some(&mut late, 2, Duration::from_secs(10));
     assert!(!history.is_empty(), "late subscriber received nothing");
-    assert!(history[0] <= newest_seen, "late subscriber got only new samples ({history:?} > {newest_seen}): no history");
+    assert!(history[0].1 < joined_ns, "late subscriber got only samples stamped after it joined: no history ({history:?}, joined {joined_ns})");
     assert_eq!(support::terminate(&mut restarted), Some(0));
 }
