@@ -519,6 +519,57 @@ impl IpcHost {
     }
 }
 
+/// Options of a lockstep master run (the simulator process).
+#[derive(Debug, Clone)]
+pub struct MasterOptions {
+    /// Every stage process that must acknowledge each tick.
+    pub participants: Vec<(u32, StageKind)>,
+    /// Simulated end time (ns); the run also ends when the own stage reports `finished()`.
+    pub end_ns: u64,
+    /// Largest simulated step between ticks (ns).
+    pub max_step_ns: u64,
+    /// How long to wait for a missing acknowledgement before giving up.
+    pub stall_timeout: Duration,
+}
+
+impl IpcHost {
+    /// Runs the own stage as the lockstep master: at each tick time the own stage is activated
+    /// first (it sees what was sent before `t`), then the tick is published and every participant
+    /// acknowledges; time advances to the earliest wake-up. A termination request (SIGTERM) ends
+    /// the run early with a shutdown tick, so every participant exits cleanly.
+    pub fn run_master(mut self, options: MasterOptions) -> Result<crate::lockstep::MasterReport, crate::lockstep::LockstepError> {
+        use crate::lockstep::{next_tick_ns, LockstepError, LockstepMaster, MasterReport};
+        let mut master = LockstepMaster::new(&self.node, options.participants.iter().copied(), options.stall_timeout)?;
+        master.tick(&self.node, 0, false)?; // start barrier: everyone attached
+        let mut now = 0u64;
+        let mut terminated = false;
+        loop {
+            self.activate(now, Some(now))?;
+            self.publish_health(now, health_state::READY);
+            let outcome = match master.tick(&self.node, now, false) {
+                Ok(o) => o,
+                Err(LockstepError::Terminated) => {
+                    terminated = true;
+                    break;
+                }
+                Err(e) => return Err(e),
+            };
+            if self.node.wait(Duration::ZERO).is_err() {
+                terminated = true;
+                break;
+            }
+            if self.stage.finished() || now >= options.end_ns {
+                break;
+            }
+            now = next_tick_ns(now, self.stage.next_wakeup_ns(), outcome.next_wakeup_ns, options.max_step_ns).min(options.end_ns.max(now + 1));
+        }
+        let shutdown_at = now + 1;
+        // Participants may already be gone after a termination request; do not wait long for them.
+        let _ = master.tick(&self.node, shutdown_at, true);
+        Ok(MasterReport { ticks: master.next_seq(), end_ns: now, slow_ticks: master.slow_ticks, terminated })
+    }
+}
+
 /// A raw descriptor attached to a WaitSet without owning it.
 #[derive(Debug)]
 struct DescriptorAttachment(FileDescriptor);

@@ -134,3 +134,43 @@ impl LockstepMaster {
         Ok(outcome)
     }
 }
+
+/// The next tick time after `now_ns`: the earliest wake-up of anyone (the master's own stage
+/// and the participants), but never more than `max_step_ns` ahead and always strictly later.
+pub fn next_tick_ns(now_ns: u64, own_wakeup_ns: Option<u64>, participants_wakeup_ns: Option<u64>, max_step_ns: u64) -> u64 {
+    let limit = now_ns.saturating_add(max_step_ns.max(1));
+    [own_wakeup_ns, participants_wakeup_ns]
+        .into_iter()
+        .flatten()
+        .filter(|&w| w != NO_WAKEUP)
+        .map(|w| w.max(now_ns + 1))
+        .fold(limit, u64::min)
+}
+
+/// How a lockstep master run ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MasterReport {
+    /// Ticks published, including the barrier and the shutdown tick.
+    pub ticks: u64,
+    /// Simulated time reached (ns).
+    pub end_ns: u64,
+    /// Ticks whose acknowledgements took over 10 ms.
+    pub slow_ticks: u64,
+    /// True when the run was stopped by a termination request rather than by its end.
+    pub terminated: bool,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn next_tick_takes_the_earliest_wakeup_within_the_step() {
+        assert_eq!(next_tick_ns(100, Some(150), Some(120), 1000), 120);
+        assert_eq!(next_tick_ns(100, None, None, 1000), 1100);
+        assert_eq!(next_tick_ns(100, Some(5000), None, 1000), 1100);
+        // a wake-up in the past or now still moves time forward
+        assert_eq!(next_tick_ns(100, Some(50), None, 1000), 101);
+        assert_eq!(next_tick_ns(100, Some(NO_WAKEUP), None, 1000), 1100);
+    }
+}

@@ -222,6 +222,23 @@ impl InProcess {
         Ok(outcome)
     }
 
+    /// Runs ticks from `start_ns` until `end_ns` or until the first stage (the simulator) reports
+    /// `finished()`, advancing time exactly as the process master does
+    /// ([`crate::lockstep::next_tick_ns`]). `after_tick` sees the time of each tick.
+    pub fn run(&mut self, start_ns: u64, end_ns: u64, max_step_ns: u64, mut after_tick: impl FnMut(&mut Self, u64) -> bool) -> Result<u64, StageError> {
+        let mut now = start_ns;
+        loop {
+            let outcome = self.tick(now)?;
+            let keep_going = after_tick(self, now);
+            let finished = self.stages.first().is_some_and(|h| h.stage.finished());
+            if !keep_going || finished || now >= end_ns {
+                return Ok(now);
+            }
+            let own = self.stages.first().and_then(|h| h.stage.next_wakeup_ns());
+            now = crate::lockstep::next_tick_ns(now, own, outcome.next_wakeup_ns, max_step_ns).min(end_ns.max(now + 1));
+        }
+    }
+
     /// A reader of a topic for the host's owner (reports, tests); sees what is published after
     /// this call, plus the service's history.
     pub fn probe<T: Topic>(&self, agent: u32) -> Probe<T> {

@@ -233,4 +233,8 @@ pub trait Stage {
     }
     /// Counters for the health message: call `out(name, value)` for each.
     fn counters(&self, _out: &mut dyn FnMut(&'static str, u64)) {}
+    /// For the lockstep master's own stage (the simulator): true when the simulation is over.
+    fn finished(&self) -> bool {
+        false
+    }
 }
