@@ -388,3 +388,19 @@ mod tests {
         assert!("sonar".parse::<SensorKind>().is_err());
     }
 }
+
+#[cfg(test)]
+mod pictures {
+    /// Writes Fig 4 (a1)–(c1)-like maps for two particles to $INFOMAP_DIR (default: skipped).
+    #[test]
+    #[ignore]
+    fn write_fig4_maps() {
+        let Ok(dir) = std::env::var("INFOMAP_DIR") else { return };
+        let two = r#"{"centroids": [[35, 60, 2, 500, 2, 4.712, 0.35, 0.75], [65, 40, 2, 500, 2, 4.712, 0.35, 0.75]], "weights": [0.5, 0.5]}"#;
+        let opts = super::InfomapOptions { area_min_m: Some([0.0, 0.0]), area_max_m: Some([100.0, 100.0]), ..Default::default() };
+        for s in ["bearing", "range", "chemical"] {
+            let svg = super::infomap_svg(two, s.parse().unwrap(), &opts).unwrap();
+            std::fs::write(format!("{dir}/infomap_{s}.svg"), svg).unwrap();
+        }
+    }
+}
