@@ -28,6 +28,7 @@ pub mod config;
 pub mod health;
 pub mod ipc;
 pub mod iox;
+pub mod link;
 pub mod lockstep;
 pub mod logging;
 pub mod memory;
