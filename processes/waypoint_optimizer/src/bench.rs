@@ -135,6 +135,19 @@ pub fn bench_json(quick: bool) -> Value {
         out.insert(format!("scaling.n{n}_t5_r5.threads2.median_ms"), json!(mi_grad_ms(&b, &pos, &chem, 2, reps_n)));
     }
 
+    // pass 1 alone: the n·T·R eq 8 evaluations (gas_model) and their separable terms
+    let pred_ms = time_ms(reps, || {
+        let mut acc = 0.0;
+        for alpha in &belief.centroids {
+            for &p in &pos {
+                let pr = chem.predict(p, alpha);
+                let t = chem.separable_terms(pr.mean[0]);
+                acc += t.a + t.g + pr.gradient[0][0];
+            }
+        }
+        std::hint::black_box(acc);
+    });
+    out.insert("predictions_n100_t5_r5.threads1.median_ms".into(), json!(pred_ms));
     let (hand, na) = cross_term_us(100, t * r, reps);
     out.insert("cross_term_fgt_n100_k25.hand_loop.median_us".into(), json!(hand));
     out.insert("cross_term_fgt_n100_k25.nalgebra.median_us".into(), json!(na));
