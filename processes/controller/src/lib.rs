@@ -13,7 +13,9 @@ pub mod guidance;
 pub mod mavlink_link;
 pub mod neighbours;
 pub mod orca;
+pub mod stage;
 pub mod tool;
+pub mod trajectory;
 pub mod transport;
 pub mod watchdog;
 

@@ -81,8 +81,9 @@ pub struct LinkConfig {
     pub setpoint_mode: SetpointMode,
     /// Where own position comes from.
     pub position_source: PositionSource,
-    /// Mission geodetic origin (for GPS → ENU). Default: Salt Lake City area, a placeholder to be
-    /// overridden by the mission file.
+    /// Mission geodetic origin (for GPS → ENU). Default: the simulator's default origin
+    /// (`sim::geo::Geodetic::default()`, University of Utah, 1430 m), so that an unconfigured
+    /// controller and simulator agree; the mission file sets the real one.
     pub origin: Geodetic,
     /// MAVLink 2 signing key, 64 hex characters (32 bytes); `None` disables signing.
     pub signing_key_hex: Option<String>,
@@ -107,7 +108,7 @@ impl Default for LinkConfig {
             arm: true,
             setpoint_mode: SetpointMode::AttitudeRates,
             position_source: PositionSource::Global,
-            origin: Geodetic { latitude_deg: 40.7649, longitude_deg: -111.8421, height_m: 1400.0 },
+            origin: Geodetic { latitude_deg: 40.7649, longitude_deg: -111.8421, height_m: 1430.0 },
             signing_key_hex: None,
             signing_link_id: 0,
             accept_unsigned: false,
@@ -833,7 +834,8 @@ mod tests {
 
     #[test]
     fn global_position_goes_through_ecef_to_enu() {
-        let mut link = MavlinkLink::new(LinkConfig::default(), 0).unwrap();
+        let origin = Geodetic { latitude_deg: 40.7649, longitude_deg: -111.8421, height_m: 1400.0 };
+        let mut link = MavlinkLink::new(LinkConfig { origin, ..LinkConfig::default() }, 0).unwrap();
         // pyproj reference (see frames tests): (40.7658, -111.8409, 1410 m) → ENU (101.3411, 99.9673, 9.9984).
         let global = MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA { lat: 407_658_000, lon: -1_118_409_000, alt: 1_410_000, vx: 100, vy: 200, vz: -50, ..Default::default() });
         let mut bytes = autopilot_frame(&global, 0);
