@@ -12,6 +12,7 @@
 #![warn(missing_docs)]
 
 pub mod bench;
+pub mod belief_state;
 pub mod config;
 pub mod filter;
 pub mod kmeans;
@@ -20,6 +21,7 @@ pub mod observation;
 pub mod resample;
 pub mod scenario;
 pub mod snapshot;
+pub mod stage;
 pub mod tool;
 
 pub use config::{Config, ConfigError, LocationTermMode, PriorRanges, RandomWalk, SensorConfig};
@@ -28,12 +30,12 @@ pub use kmeans::ClusteredBelief;
 pub use observation::{Observation, RejectReason, SensorKind};
 pub use snapshot::{FilterSnapshot, RestoreError};
 
-/// Largest n_p (the capacity of the `Belief` message).
-pub const MAX_PARTICLES: usize = 20_000;
-/// Largest n_cp (the capacity of the `ClusteredBelief` message).
-pub const MAX_CLUSTERS: usize = 400;
-/// Largest team: agent ids are 0..MAX_AGENTS.
-pub const MAX_AGENTS: usize = 10;
+/// Largest n_p, n_cp and team size: the capacities of the `Belief` and `ClusteredBelief`
+/// messages and the agent-id range, taken from `ipc_types` so the filter can never hold more than
+/// a message carries.
+pub use ipc_types::{MAX_AGENTS, MAX_CLUSTERS, MAX_PARTICLES};
+// The filter's α and the messages' α are the same eight terms.
+const _: () = assert!(gas_model::SOURCE_TERM_COUNT == ipc_types::SOURCE_TERMS);
 /// Observations that can wait between two updates. 256: a 10-robot team with both sensors at
 /// their default rates (2 Hz + 0.5 Hz) produces 25 per second, so this holds 10 s of backlog.
 pub const MAX_QUEUED_OBSERVATIONS: usize = 256;
