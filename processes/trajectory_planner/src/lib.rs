@@ -28,6 +28,7 @@
 pub mod bench;
 mod poly;
 mod qp;
+pub mod stage;
 pub mod tool;
 
 pub use qp::QpError;
