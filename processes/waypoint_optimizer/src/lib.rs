@@ -6,6 +6,7 @@
 //!   and bearing sensors for Fig 4) behind the [`likelihood::Likelihood`] trait.
 //! * [`mutual_information`]: eq 17 and its gradient, cached and parallel (eq 22).
 //! * [`optimizer`]: [`optimizer::WaypointOptimizer`], eq 23.
+//! * [`stage`]: the runtime stage (messages ⇄ optimizer, f_p timer, compute-time model).
 //! * [`tool`]: the offline `demait tool mi` / `demait tool infomap` functions.
 //! * [`bench`]: `demait bench mi --json`.
 #![warn(missing_docs)]
@@ -14,6 +15,7 @@ pub mod bench;
 pub mod likelihood;
 pub mod mutual_information;
 pub mod optimizer;
+pub mod stage;
 pub mod tool;
 
 pub use likelihood::{GaussianBearing, GaussianRange, Likelihood, PoissonChemical, SensorModel};

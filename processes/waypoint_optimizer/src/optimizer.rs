@@ -28,12 +28,9 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 /// Identifier of a robot of the team.
 pub type AgentId = u32;
 
-/// Most waypoints per robot (`ipc_types::MAX_HORIZON`).
-pub const MAX_HORIZON: usize = 10;
-/// Most robots in a team (`ipc_types::MAX_AGENTS`).
-pub const MAX_AGENTS: usize = 10;
-/// Most clusters in a belief (`ipc_types::MAX_CLUSTERS`).
-pub const MAX_CLUSTERS: usize = 400;
+/// The message capacities (most waypoints per robot, robots per team, clusters per belief):
+/// the plan must fit a `Waypoints` message and the belief comes from a `ClusteredBelief`.
+pub use ipc_types::{MAX_AGENTS, MAX_CLUSTERS, MAX_HORIZON};
 
 /// The gradient-based NLopt algorithms offered (all accept bound constraints).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -400,9 +397,20 @@ impl WaypointOptimizer {
         &self.config
     }
 
+    /// The replanning period 1/f_p (ns).
+    pub fn replanning_period_ns(&self) -> u64 {
+        (1e9 / self.config.replanning_rate_hz) as u64
+    }
+
+    /// When the next replan is due (ns since mission epoch): one period after the last one
+    /// recorded by [`Self::poll_replan`], `None` before the first.
+    pub fn next_replan_ns(&self) -> Option<u64> {
+        self.last_plan_ns.map(|last| last.saturating_add(self.replanning_period_ns()))
+    }
+
     /// Whether a replan is due at `now_ns` (f_p); if so it is recorded as started.
     pub fn poll_replan(&mut self, now_ns: u64) -> bool {
-        let period_ns = (1e9 / self.config.replanning_rate_hz) as u64;
+        let period_ns = self.replanning_period_ns();
         let due = self.last_plan_ns.is_none_or(|last| now_ns.saturating_sub(last) >= period_ns);
         if due {
             self.last_plan_ns = Some(now_ns);
@@ -677,9 +685,12 @@ mod tests {
         ];
         let team = opt.select_team((1, [0.0; 3]), &mates, 10_000_000_000);
         assert_eq!(team.iter().map(|t| t.0).collect::<Vec<_>>(), vec![1, 2]);
+        assert_eq!(opt.next_replan_ns(), None);
         assert!(opt.poll_replan(0));
+        assert_eq!(opt.next_replan_ns(), Some(1_000_000_000));
         assert!(!opt.poll_replan(999_999_999));
         assert!(opt.poll_replan(1_000_000_000));
+        assert_eq!(opt.next_replan_ns(), Some(2_000_000_000));
     }
 
     #[test]
