@@ -361,6 +361,13 @@ impl Autopilot {
         [p[0] + self.navigation_error_m[0], p[1] + self.navigation_error_m[1], p[2] + self.navigation_error_m[2]]
     }
 
+    /// When the next telemetry message (HEARTBEAT, ATTITUDE / LOCAL_POSITION_NED or
+    /// GLOBAL_POSITION_INT) is due (ns since the epoch). It is produced by the first control step
+    /// at or after this time, so a lockstep host that wakes here finds it in `poll_outgoing`.
+    pub fn next_telemetry_ns(&self) -> u64 {
+        self.next_heartbeat_ns.min(self.next_attitude_ns).min(self.next_global_ns)
+    }
+
     /// The position the hold mode keeps (ENU, m, in the estimate's frame).
     pub fn hold_position_m(&self) -> [f64; 3] {
         self.hold_position_m

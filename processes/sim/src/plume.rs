@@ -2,8 +2,15 @@
 //! filament plume in the manner of GADEN (Monroy et al. 2017) / Farrell et al. 2002.
 //!
 //! Both implement [`Plume`]: `advance(now_ns)` moves the plume's own time forward (a no-op for the
-//! stationary rate plume), `sample(position, now_ns, rng)` returns what an ideal, lag-free sensor
-//! at `position` would read (sensor lag and noise are added by [`crate::sensors`]).
+//! stationary rate plume), `sample(position, now_ns, window_s, rng)` returns what an ideal,
+//! lag-free sensor at `position` would read over one sample window (sensor lag and noise are added
+//! by [`crate::sensors`]).
+//!
+//! **Reading units.** The rate plume's reading is the *encounter count* in the sample window,
+//! `z ~ Poisson(rate · window)`, with the window = the sensor's sample period 1/f_s (MOX 0.5 s,
+//! MPS 2 s). That is the quantity eq 12 evaluates, `Poisson(⌈z⌉; ẑ / f_s)`, so a sensor chain
+//! with identity calibration (and the eq 10 lag undone by sensor ingest) delivers to the
+//! estimator exactly the count it expects. The filament plume's reading is a concentration (ppm).
 
 use gas_model::{term, PlumeModel, SOURCE_TERM_COUNT};
 use rand::Rng;
@@ -17,13 +24,14 @@ const NS_PER_S: f64 = 1e9;
 /// One ideal reading of a plume at a point.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct PlumeReading {
-    /// The reading: for the rate plume the sampled encounter rate `count / window` (1/s), for the
-    /// filament plume the concentration (ppm).
+    /// The reading: for the rate plume the sampled number of encounters in the sample window (a
+    /// count, stored as f64), for the filament plume the concentration (ppm).
     pub value: f64,
     /// The rate plume's sampled number of encounters in the window (`None` for the filament plume).
     pub encounter_count: Option<u64>,
     /// The expected value of `value` at this point and time (ground truth for tests and maps):
-    /// eq 8's rate, or the filament plume's instantaneous concentration (equal to `value`).
+    /// eq 8's rate × window (the Poisson mean ẑ / f_s), or the filament plume's instantaneous
+    /// concentration (equal to `value`).
     pub expected_value: f64,
 }
 
@@ -32,9 +40,11 @@ pub trait Plume {
     /// Move the plume's own time forward to `now_ns` (ns since mission epoch). Earlier times are
     /// ignored: the plume never runs backwards.
     fn advance(&mut self, now_ns: u64);
-    /// What an ideal sensor at `position` (ENU, m) reads at `now_ns`; randomness from `rng`.
-    fn sample(&self, position: [f64; 3], now_ns: u64, rng: &mut ChaCha8Rng) -> PlumeReading;
-    /// The expected reading at `position` without sampling noise (maps, tests).
+    /// What an ideal sensor at `position` (ENU, m) reads over the sample window of `window_s`
+    /// seconds ending at `now_ns` (the sensor's sample period); randomness from `rng`.
+    fn sample(&self, position: [f64; 3], now_ns: u64, window_s: f64, rng: &mut ChaCha8Rng) -> PlumeReading;
+    /// The expected signal at `position` without sampling noise (maps, tests): eq 8's encounter
+    /// rate (1/s) for the rate plume, the concentration (ppm) for the filament plume.
     fn expected(&self, position: [f64; 3]) -> f64;
 }
 
@@ -43,17 +53,14 @@ pub trait Plume {
 #[serde(deny_unknown_fields, default)]
 pub struct RatePlumeConfig {
     /// Spherical sensor radius a of eq 8 (m). 1 m, `gas_model`'s default, so the world and the
-    /// estimator evaluate the same eq 8.
+    /// estimator evaluate the same eq 8. (The counting window of a sample is not set here: it is
+    /// each sensor's own sample period, see the module docs.)
     pub sensor_radius_m: f64,
-    /// Counting window of one sample (s): the encounter count of a sample is
-    /// `Poisson(rate × window)` and the reading is `count / window`, so its mean is eq 8's rate.
-    /// 0.5 s = 1 / f_s at the MOX rate of 2 Hz, i.e. `count ~ Poisson(rate / f_s)`.
-    pub sample_window_s: f64,
 }
 
 impl Default for RatePlumeConfig {
     fn default() -> Self {
-        Self { sensor_radius_m: PlumeModel::default().sensor_radius_m, sample_window_s: 0.5 }
+        Self { sensor_radius_m: PlumeModel::default().sensor_radius_m }
     }
 }
 
@@ -74,6 +81,11 @@ impl RatePlume {
     /// The true source terms.
     pub fn alpha(&self) -> &[f64; SOURCE_TERM_COUNT] {
         &self.alpha
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &RatePlumeConfig {
+        &self.config
     }
 }
 
@@ -98,11 +110,11 @@ pub fn sample_poisson(mean: f64, rng: &mut ChaCha8Rng) -> u64 {
 impl Plume for RatePlume {
     fn advance(&mut self, _now_ns: u64) {}
 
-    fn sample(&self, position: [f64; 3], _now_ns: u64, rng: &mut ChaCha8Rng) -> PlumeReading {
+    fn sample(&self, position: [f64; 3], _now_ns: u64, window_s: f64, rng: &mut ChaCha8Rng) -> PlumeReading {
         let rate = self.model.encounter_rate(position, &self.alpha);
-        let window = self.config.sample_window_s.max(1e-6);
-        let count = sample_poisson(rate * window, rng);
-        PlumeReading { value: count as f64 / window, encounter_count: Some(count), expected_value: rate }
+        let mean = rate * if window_s.is_finite() { window_s.max(0.0) } else { 0.0 };
+        let count = sample_poisson(mean, rng);
+        PlumeReading { value: count as f64, encounter_count: Some(count), expected_value: mean }
     }
 
     fn expected(&self, position: [f64; 3]) -> f64 {
@@ -430,7 +442,7 @@ impl Plume for FilamentPlume {
         self.advance_signed(i64::try_from(now_ns).unwrap_or(i64::MAX));
     }
 
-    fn sample(&self, position: [f64; 3], _now_ns: u64, _rng: &mut ChaCha8Rng) -> PlumeReading {
+    fn sample(&self, position: [f64; 3], _now_ns: u64, _window_s: f64, _rng: &mut ChaCha8Rng) -> PlumeReading {
         let c = self.concentration_ppm(position);
         PlumeReading { value: c, encounter_count: None, expected_value: c }
     }
@@ -457,10 +469,10 @@ impl Plume for AnyPlume {
         }
     }
 
-    fn sample(&self, position: [f64; 3], now_ns: u64, rng: &mut ChaCha8Rng) -> PlumeReading {
+    fn sample(&self, position: [f64; 3], now_ns: u64, window_s: f64, rng: &mut ChaCha8Rng) -> PlumeReading {
         match self {
-            AnyPlume::Rate(p) => p.sample(position, now_ns, rng),
-            AnyPlume::Filament(p) => p.sample(position, now_ns, rng),
+            AnyPlume::Rate(p) => p.sample(position, now_ns, window_s, rng),
+            AnyPlume::Filament(p) => p.sample(position, now_ns, window_s, rng),
         }
     }
 
@@ -488,15 +500,19 @@ mod tests {
     fn rate_plume_sampled_mean_matches_eq8_within_poisson_error() {
         let plume = RatePlume::new(TRUTH, RatePlumeConfig::default());
         let mut rng = ChaCha8Rng::seed_from_u64(7);
-        let window = RatePlumeConfig::default().sample_window_s;
-        // Points from strong to weak: 2, 4, 6 m downwind (wind toward −y) and 1 m crosswind.
-        for p in [[25.0, 23.0, 2.5], [25.0, 21.0, 2.5], [25.0, 19.0, 2.5], [26.0, 21.0, 2.5]] {
+        // The MOX (f_s = 2 Hz) and MPS (0.5 Hz) windows; points from strong to weak: 2, 4, 6 m
+        // downwind (wind toward −y) and 1 m crosswind.
+        for (window, p) in [0.5, 2.0].into_iter().flat_map(|w| {
+            [[25.0, 23.0, 2.5], [25.0, 21.0, 2.5], [25.0, 19.0, 2.5], [26.0, 21.0, 2.5]].map(|p| (w, p))
+        }) {
             let rate = plume.expected(p);
             assert!(rate > 0.1, "test point too weak: {rate}");
             let n = 20_000;
             let mut sum_counts = 0u64;
             for _ in 0..n {
-                sum_counts += plume.sample(p, 0, &mut rng).encounter_count.unwrap_or(0);
+                let reading = plume.sample(p, 0, window, &mut rng);
+                assert_eq!(reading.value, reading.encounter_count.unwrap_or(u64::MAX) as f64);
+                sum_counts += reading.encounter_count.unwrap_or(0);
             }
             let mean_count = sum_counts as f64 / n as f64;
             let expected_count = rate * window;
@@ -516,7 +532,7 @@ mod tests {
         let p = [25.0, 21.0, 2.5];
         let mu = plume.expected(p) * 0.5;
         let n = 20_000;
-        let xs: Vec<f64> = (0..n).map(|_| plume.sample(p, 0, &mut rng).encounter_count.unwrap_or(0) as f64).collect();
+        let xs: Vec<f64> = (0..n).map(|_| plume.sample(p, 0, 0.5, &mut rng).value).collect();
         let mean = xs.iter().sum::<f64>() / n as f64;
         let var = xs.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / (n as f64 - 1.0);
         // Variance of the sample variance ≈ (μ + 2μ²)/n for Poisson.

@@ -2,10 +2,19 @@
 //! sampled at 2 Hz and an MPS giving one reading every 2 s, both with additive white noise and an
 //! optional calibration so that the raw value is in the sensor's native unit.
 //!
-//! Each sample: the plume's ideal reading `u_k` at the true position → the unity-gain lag
+//! Each sample: the plume's ideal reading `u_k` at the true position over the sample window
+//! (the sensor's sample period Δ) → the unity-gain lag
 //! `z_k = e^{−Δ/ε} z_{k−1} + (1 − e^{−Δ/ε}) u_k` (ε_rise if `u_k > z_{k−1}`, else ε_rec) →
 //! `+ N(0, noise_std²)` → native `raw = reading / calibration_gain + calibration_offset`, which
 //! `sensor_ingest`'s `Calibration { gain, offset, exponent = 1 }` inverts.
+//!
+//! **The chain to the estimator (rate plume).** `u_k` is the encounter count in the window,
+//! `Poisson(rate · Δ)` with Δ = 1/f_s (MOX 0.5 s, MPS 2 s). sensor_ingest computes
+//! `gain · (raw − offset)` = `z_k` (+ noise) — with the default calibration (gain 1, offset 0 here
+//! and there) the raw value *is* the lagged count — then undoes the eq 10 lag with the same ε, so
+//! its output `value` ≈ `u_k`: the count per sample window that eq 12 evaluates as
+//! `Poisson(⌈z⌉; ẑ / f_s)`. If a scenario sets another `calibration_gain` / `calibration_offset`,
+//! sensor ingest's `Calibration` must be given the same gain and offset.
 
 use gas_model::SensorLag;
 use ipc_types::SensorKind;
@@ -30,9 +39,10 @@ pub struct SensorConfig {
     /// defaults (MOX 10 s / 30 s, MPS 0.87 s both) so that its eq 10 inverse undoes exactly this
     /// lag; the paper gives no values (MOX constants "can reach up to 60 s").
     pub lag: SensorLag,
-    /// Standard deviation of the additive white reading noise (reading unit: 1/s for the rate
-    /// plume, ppm for the filament plume). MOX 0.05, MPS 0.02: an electronics floor well below
-    /// the Poisson shot noise of a 1/s encounter rate, so the plume statistics dominate.
+    /// Standard deviation of the additive white reading noise (reading unit: encounters per
+    /// sample window for the rate plume, ppm for the filament plume). MOX 0.05, MPS 0.02: an
+    /// electronics floor well below the Poisson shot noise of one encounter, so the plume
+    /// statistics dominate.
     pub noise_std: f64,
     /// Reading units per native unit; `raw = reading / gain + offset`. 1 = identity, matching
     /// `sensor_ingest`'s default calibration.
@@ -168,7 +178,7 @@ impl GasSensor {
     pub fn sample(&mut self, plume: &dyn Plume, position_m: [f64; 3]) -> RawSample {
         let now_ns = self.next_sample_ns;
         let c = self.config;
-        let reading = plume.sample(position_m, now_ns, &mut self.rng);
+        let reading = plume.sample(position_m, now_ns, c.sample_period_s, &mut self.rng);
         let u = reading.value;
         self.lagged = c.lag.step(self.lagged, u, c.sample_period_s);
         let xi: f64 = self.rng.sample(StandardNormal);
@@ -202,7 +212,7 @@ mod tests {
     struct Uniform(f64);
     impl Plume for Uniform {
         fn advance(&mut self, _now_ns: u64) {}
-        fn sample(&self, _p: [f64; 3], _t: u64, _rng: &mut ChaCha8Rng) -> PlumeReading {
+        fn sample(&self, _p: [f64; 3], _t: u64, _window_s: f64, _rng: &mut ChaCha8Rng) -> PlumeReading {
             PlumeReading { value: self.0, encounter_count: None, expected_value: self.0 }
         }
         fn expected(&self, _p: [f64; 3]) -> f64 {

@@ -151,6 +151,36 @@ pub enum ScenarioError {
     },
 }
 
+/// Why a scenario file could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum ScenarioFileError {
+    /// The file could not be read.
+    #[error("cannot read scenario {path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// The file's contents are not a valid scenario.
+    #[error("scenario {path}: {source}")]
+    Scenario {
+        /// The file.
+        path: String,
+        /// The cause.
+        source: ScenarioError,
+    },
+}
+
+/// Read and validate a scenario TOML file (for the simulator process and the mission CLI; the
+/// world itself never touches files).
+pub fn scenario_from_file(path: impl AsRef<std::path::Path>) -> Result<Scenario, ScenarioFileError> {
+    let path = path.as_ref();
+    let shown = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|source| ScenarioFileError::Io { path: shown.clone(), source })?;
+    Scenario::from_toml_str(&text).map_err(|source| ScenarioFileError::Scenario { path: shown, source })
+}
+
 /// Start positions for `n` agents in the lower-left corner of the area (paper Fig 3a): a grid
 /// with 3 m spacing starting 2 m in from the corner, on the ground.
 pub fn lower_left_starts(n: usize, area_min_m: [f64; 2]) -> Vec<AgentStart> {
@@ -404,6 +434,22 @@ impl World {
     /// Earliest pending sensor sample time over all agents (for event-driven lockstep).
     pub fn next_sensor_sample_ns(&self) -> u64 {
         self.agents.iter().flat_map(|a| a.sensors.iter().map(|s| s.next_sample_ns())).min().unwrap_or(u64::MAX)
+    }
+
+    /// When the next telemetry message of any agent's autopilot is produced (ns since the
+    /// epoch): the first physics step at or after the earliest one due (`u64::MAX` without agents).
+    pub fn next_telemetry_ns(&self) -> u64 {
+        let due = self.agents.iter().map(|a| a.autopilot.next_telemetry_ns()).min().unwrap_or(u64::MAX);
+        self.first_step_at_or_after(due)
+    }
+
+    /// The first physics step time at or after `t_ns` (what `step_to` must reach to process an
+    /// event due at `t_ns`); `u64::MAX` stays `u64::MAX`.
+    pub fn first_step_at_or_after(&self, t_ns: u64) -> u64 {
+        if t_ns == u64::MAX {
+            return u64::MAX;
+        }
+        t_ns.div_ceil(self.step_ns).saturating_mul(self.step_ns)
     }
 
     /// A radio frame broadcast by agent `from`'s gateway.
