@@ -1,4 +1,4 @@
-//! The sensor ingest stage.
+//! The sensor ingest algorithm (pure; time injected): samples in, measurements out.
 
 use crate::compensation::{CompensationError, HysteresisCompensator};
 use crate::driver::SensorClock;
@@ -95,10 +95,13 @@ struct Channel {
     warm_until_ns: Option<u64>,
     next_due_ns: Option<u64>,
     last_stamp_ns: Option<u64>,
+    /// Sensor uptime of the last stamped sample (restart detection).
+    last_uptime_ns: Option<u64>,
 }
 
 impl Channel {
     fn restart(&mut self) {
+        self.last_uptime_ns = None;
         self.compensator.reset();
         self.warm_until_ns = None;
         self.next_due_ns = None;
@@ -157,6 +160,7 @@ impl SensorIngest {
                 warm_until_ns: None,
                 next_due_ns: None,
                 last_stamp_ns: None,
+                last_uptime_ns: None,
             });
         }
         check_non_negative("max_pose_extrapolation_s", config.max_pose_extrapolation_s)?;
@@ -213,6 +217,41 @@ impl SensorIngest {
             channel.warm_until_ns = Some(stamp_ns.saturating_add(warm_up_ns.saturating_sub(uptime_ns)));
         }
         self.process(index, stamp_ns, line.raw_value)
+    }
+
+    /// A raw sample already stamped in mission time (the simulator's `RawSensorSample`, or a
+    /// recording), with the sensor's own uptime at the sample (`sensor_clock_ns`: ns since it
+    /// powered up) and its status word. The warm-up is what is left of it at the first sample
+    /// (a simulated sensor powered up long before the epoch publishes at once); an uptime that
+    /// runs backwards is a sensor restart (warm-up again), as for serial lines.
+    pub fn on_stamped_sample(
+        &mut self,
+        kind: SensorKind,
+        stamp_ns: u64,
+        sensor_clock_ns: u64,
+        raw_reading: f64,
+        status: u32,
+    ) -> Result<Measurement, SampleRejected> {
+        let Some(index) = self.channels.iter().position(|c| c.kind == kind) else {
+            self.counters.unknown_sensor += 1;
+            return Err(SampleRejected::UnknownSensor);
+        };
+        if status & u32::from(STATUS_FAULT) != 0 {
+            self.counters.sensor_fault += 1;
+            return Err(SampleRejected::SensorFault);
+        }
+        let channel = &mut self.channels[index];
+        if channel.last_uptime_ns.is_some_and(|last| sensor_clock_ns < last) {
+            tracing::warn!(kind = ?channel.kind, "sensor restarted: warm-up begins again");
+            self.counters.sensor_restarts += 1;
+            channel.restart();
+        }
+        channel.last_uptime_ns = Some(sensor_clock_ns);
+        if channel.warm_until_ns.is_none() {
+            let warm_up_ns = (channel.config.warm_up_s * 1e9) as u64;
+            channel.warm_until_ns = Some(stamp_ns.saturating_add(warm_up_ns.saturating_sub(sensor_clock_ns)));
+        }
+        self.process(index, stamp_ns, raw_reading)
     }
 
     /// A raw sample from the simulator (no serial line; stamped by the simulator). The sensor

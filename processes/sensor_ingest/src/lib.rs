@@ -5,8 +5,19 @@
 //! * [`driver`]: the port state machine (silence, port loss and return) and sensor clock mapping.
 //! * [`serial`]: the thin serialport adapter.
 //! * [`calibration`], [`compensation`], [`pose`]: the signal path.
-//! * [`SensorIngest`]: the stage, pure, time injected: lines or simulator samples in,
+//! * [`SensorIngest`]: the algorithm, pure, time injected: lines or simulator samples in,
 //!   [`Measurement`]s out.
+//! * [`stage`]: the runtime adapter ([`stage::SensorIngestStage`]): `RawSensorSample` (or the
+//!   serial ports) and `VehicleState` in, `ipc_types::Measurement` out.
+//!
+//! # Calibration in simulation
+//!
+//! The simulator (`sim::sensors`) produces the native reading as
+//! `raw = reading / calibration_gain + calibration_offset`; [`calibration::Calibration`] computes
+//! `gain · (raw − offset)` (exponent 1), its exact inverse when both use the same gain and offset.
+//! Both default to gain 1, offset 0, so in simulation the calibrated value *is* the simulator's
+//! reading, e.g. the rate plume's encounter count per sample window, which the estimator
+//! evaluates as Poisson(⌈z⌉; ẑ/f_s): any other calibration would change what it sees.
 #![warn(missing_docs)]
 
 pub mod bench;
@@ -16,9 +27,10 @@ pub mod driver;
 pub mod pose;
 pub mod protocol;
 pub mod serial;
-mod stage;
+mod ingest;
+pub mod stage;
 
-pub use stage::{IngestCounters, Measurement, SampleRejected, SensorIngest};
+pub use ingest::{IngestCounters, Measurement, SampleRejected, SensorIngest};
 
 use calibration::Calibration;
 use driver::DriverConfig;
@@ -54,6 +66,35 @@ impl SensorKind {
 
     /// All kinds, in channel order.
     pub const ALL: [SensorKind; 2] = [SensorKind::Mox, SensorKind::Mps];
+}
+
+impl From<SensorKind> for ipc_types::SensorKind {
+    fn from(kind: SensorKind) -> Self {
+        match kind {
+            SensorKind::Mox => ipc_types::SensorKind::Mox,
+            SensorKind::Mps => ipc_types::SensorKind::Mps,
+        }
+    }
+}
+
+impl From<ipc_types::SensorKind> for SensorKind {
+    fn from(kind: ipc_types::SensorKind) -> Self {
+        match kind {
+            ipc_types::SensorKind::Mox => SensorKind::Mox,
+            ipc_types::SensorKind::Mps => SensorKind::Mps,
+        }
+    }
+}
+
+/// Where the raw samples come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Source {
+    /// `RawSensorSample`s published by the simulator on `RawSensorTopic` (always used in
+    /// lockstep).
+    Simulator,
+    /// The sensors' serial ports (`mox.serial_port`, `mps.serial_port`), owned by the stage.
+    Serial,
 }
 
 /// One sensor's settings.
@@ -148,6 +189,13 @@ impl Default for SensorConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
+    /// Sample source: `"simulator"` (default: the simulator's `RawSensorTopic`) or `"serial"`
+    /// (the device paths and baud rates of the sensors below). Lockstep runs force the simulator.
+    pub source: Source,
+    /// How often the serial ports are polled (s) when `source = "serial"`, besides waking on
+    /// their descriptors. 0.05 s: 10 polls per MOX sample at 2 Hz, so a line waits ≤ 50 ms even
+    /// after a reopen (whose new descriptor the host does not watch), at negligible CPU.
+    pub serial_poll_interval_s: f64,
     /// The MOX sensor.
     pub mox: SensorConfig,
     /// The MPS sensor.
@@ -171,6 +219,8 @@ pub struct Config {
 impl Default for Config {
     fn default() -> Self {
         Self {
+            source: Source::Simulator,
+            serial_poll_interval_s: 0.05,
             mox: SensorConfig::mox(),
             mps: SensorConfig::mps(),
             driver: DriverConfig::default(),

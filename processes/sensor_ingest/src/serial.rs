@@ -3,6 +3,7 @@
 
 use crate::driver::{PortAction, PortDriver};
 use crate::protocol::SensorLine;
+use serialport::SerialPort;
 use std::io::Read;
 use std::time::Duration;
 
@@ -19,7 +20,7 @@ pub struct OpenError {
 
 /// An open sensor port.
 pub struct SerialSource {
-    port: Box<dyn serialport::SerialPort>,
+    port: serialport::TTYPort,
 }
 
 impl std::fmt::Debug for SerialSource {
@@ -33,9 +34,15 @@ impl SerialSource {
     pub fn open(path: &str, baud_rate: u32, read_timeout: Duration) -> Result<Self, OpenError> {
         let port = serialport::new(path, baud_rate)
             .timeout(read_timeout)
-            .open()
+            .open_native()
             .map_err(|source| OpenError { path: path.to_string(), source })?;
         Ok(Self { port })
+    }
+
+    /// The port's descriptor (to wake the host when bytes arrive).
+    pub fn raw_fd(&self) -> i32 {
+        use std::os::fd::AsRawFd;
+        self.port.as_raw_fd()
     }
 
     /// Read what is available into `buffer`: `Ok(0)` on a timeout, `Err` if the port is gone.
