@@ -189,7 +189,7 @@ fn reference_plan(scenario: &Scenario, t_p: u64) -> (waypoint_optimizer::Plan, u
         })
         .collect();
     let team = optimizer.select_team((OWN, own_position(seen)), &mates, t_p);
-    let last_belief_ns = (BELIEF_START_NS..=seen).rev().find(|&t| belief_at(t).is_some()).unwrap();
+    let last_belief_ns = BELIEF_START_NS + (seen - BELIEF_START_NS) / BELIEF_PERIOD_NS * BELIEF_PERIOD_NS;
     let plan = optimizer.plan(&belief(belief_at(last_belief_ns).unwrap()), &team, OWN).unwrap();
     (plan, belief_origin_ns(last_belief_ns))
 }
