@@ -19,7 +19,10 @@ pub fn sample_records() -> Vec<Record> {
     ];
     for k in 0..4u64 {
         r.push(Record::Measurement(MeasurementRecord {
+            seq: 90 + k * 50,
             stamp_ns: 900_000_000 + k * 500_000_000,
+            flags: crate::wire::FLAG_COMPENSATED,
+            sample_rate_hz: 2.0,
             sensor_kind: SensorKind::Mox,
             value: 3.5 + k as f64,
             raw_value: 2.0,

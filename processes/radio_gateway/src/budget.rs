@@ -33,6 +33,23 @@ impl TokenBucket {
         self.tokens_bits
     }
 
+    /// Time (ns) from the last refill until `bits` are available; `None` if never (more than
+    /// the bucket holds, or a zero rate with too few tokens).
+    pub fn time_until_ns(&self, bits: f64) -> Option<u64> {
+        if bits <= self.tokens_bits {
+            return Some(0);
+        }
+        if bits > self.burst_bits || self.rate_bit_s <= 0.0 {
+            return None;
+        }
+        Some(((bits - self.tokens_bits) / self.rate_bit_s * 1e9).ceil() as u64)
+    }
+
+    /// Time of the last refill (ns), if any.
+    pub fn last_refill_ns(&self) -> Option<u64> {
+        self.last_ns
+    }
+
     /// Spend `bits` if available.
     pub fn try_consume(&mut self, bits: f64) -> bool {
         if bits <= self.tokens_bits {

@@ -41,6 +41,9 @@ pub struct MleShare {
 /// What one accepted frame carried.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Received {
+    /// The frame's counter (per sender, strictly increasing: the sequence number of what it
+    /// carried).
+    pub counter: u64,
     /// Team measurements.
     pub measurements: Vec<TeamMeasurement>,
     /// Neighbour states.
@@ -368,6 +371,36 @@ impl Gateway {
         frames
     }
 
+    /// The earliest time (ns) at which `poll_transmit` can send something that is pending now,
+    /// given the state interval and the bits the bucket will have; `None` when nothing is
+    /// pending (or it can never fit). Never earlier than `now_ns + 1 ms`, so that a frame held
+    /// back by a rule this estimate simplifies does not make the caller spin.
+    pub fn next_transmit_ns(&self, now_ns: u64) -> Option<u64> {
+        let overhead = self.config.link_overhead_bytes;
+        let base = self.bucket.last_refill_ns().unwrap_or(now_ns);
+        let at_bits = |bytes: usize| self.bucket.time_until_ns((bytes * 8) as f64).map(|dt| base.saturating_add(dt));
+        let mut earliest: Option<u64> = None;
+        let mut consider = |t: Option<u64>| {
+            if let Some(t) = t {
+                earliest = Some(earliest.map_or(t, |e: u64| e.min(t)));
+            }
+        };
+        let state_frame = MIN_FRAME_LEN + crate::wire::STATE_RECORD_LEN + overhead;
+        if self.pending_state.is_some() {
+            let min_interval_ns = (self.config.state_min_interval_s.max(0.0) * 1e9) as u64;
+            let due = self.last_state_sent_ns.map_or(now_ns, |t| t.saturating_add(min_interval_ns));
+            consider(at_bits(state_frame).map(|t| t.max(due)));
+        }
+        if self.pending_mle.is_some() {
+            consider(at_bits(MIN_FRAME_LEN + crate::wire::MLE_RECORD_LEN + overhead));
+        }
+        if !self.measurements.is_empty() {
+            let reserve = if self.pending_state.is_some() || self.last_state_sent_ns.is_some() { state_frame } else { 0 };
+            consider(at_bits(MIN_FRAME_LEN + crate::wire::MEASUREMENT_RECORD_LEN + overhead + reserve));
+        }
+        earliest.map(|t| t.max(now_ns.saturating_add(1_000_000)))
+    }
+
     /// A frame from the link at `now_ns`: authenticated, replay-checked and decoded, or
     /// rejected and counted.
     pub fn on_frame(&mut self, bytes: &[u8], now_ns: u64) -> Result<Received, FrameError> {
@@ -406,7 +439,7 @@ impl Gateway {
             None => *slot = Some(ReplayWindow::new(frame.counter, self.config.replay_window)),
         }
         let agent = frame.sender;
-        let mut rx = Received::default();
+        let mut rx = Received { counter: frame.counter, ..Received::default() };
         for r in frame.records {
             match r {
                 Record::Measurement(measurement) => rx.measurements.push(TeamMeasurement { agent, measurement }),

@@ -2,13 +2,13 @@
 //! authenticated, replay-protected, bandwidth-budgeted link (XBee API mode 2 or UDP), and
 //! delivers the team's.
 //!
-//! # Wire format, version 1
+//! # Wire format, version 2
 //!
 //! All integers little-endian; floats IEEE 754 little-endian.
 //!
 //! ```text
 //! offset  size  field
-//! 0       1     version = 1
+//! 0       1     version = 2
 //! 1       1     sender agent id
 //! 2       8     counter (u64): mission time in 1024-ns units, +1 if two frames share a unit
 //! 10      1     record count n
@@ -18,13 +18,13 @@
 //!
 //! | type | record | bytes | body after the type byte |
 //! |---|---|---|---|
-//! | 0x01 | measurement | 30 | sensor kind u8 (0 MOX, 1 MPS), stamp u64 ns, value f32, raw value f32, position 3×f32 m |
+//! | 0x01 | measurement | 43 | sensor kind u8 (0 MOX, 1 MPS), flags u8 (bit 0 compensated), seq u64 (the measuring agent's measurement sequence), stamp u64 ns, value f32, raw value f32, f_s f32 Hz, position 3×f32 m |
 //! | 0x02 | state | 33 | stamp u64 ns, position 3×f32 m, velocity 3×f32 m/s |
 //! | 0x03 | MLE | 73 | stamp u64 ns, α = [x_s, y_s, z_s, Q, v, θ, D, τ] 8×f64 |
 //!
 //! A frame is 27 bytes plus its records and never exceeds the MTU (256 bytes by default, the
-//! XBee-PRO 900HP's maximum RF payload): a full frame holds 7 measurements, or a state, an MLE
-//! and 4 measurements. Positions and concentrations travel as f32 (0.1 mm at 1 km, 7 digits);
+//! XBee-PRO 900HP's maximum RF payload): a full frame holds 5 measurements, or a state, an MLE
+//! and 2 measurements. Positions and concentrations travel as f32 (0.1 mm at 1 km, 7 digits);
 //! the MLE travels as f64 because the estimator resamples around it.
 //!
 //! A receiver rejects, counting each cause (`GatewayCounters::rejected_*`): frames longer than
@@ -38,7 +38,11 @@
 //! # Modules
 //!
 //! [`wire`] (format), [`replay`] (window), [`budget`] (token bucket), [`xbee`] (API mode 2),
-//! [`link`] (transports), [`Gateway`] (the stage), [`bench`].
+//! [`link`] (transports), [`Gateway`] (the algorithm), [`stage`] (the runtime adapter), [`bench`].
+//!
+//! Version 2 added to the measurement record the sender's sequence number (receivers deduplicate
+//! team measurements on it), the compensation flag and f_s, so that a teammate's measurement
+//! arrives as the same `ipc_types::Measurement` its own estimator saw.
 #![warn(missing_docs)]
 
 pub mod bench;
@@ -46,6 +50,7 @@ pub mod budget;
 mod gateway;
 pub mod link;
 pub mod replay;
+pub mod stage;
 pub mod wire;
 pub mod xbee;
 
@@ -66,7 +71,7 @@ pub struct Config {
     pub link_overhead_bytes: usize,
     /// This agent's share of the link (bit/s). 8000: the 900HP's 200 kbit/s RF rate yields a
     /// few tens of kbit/s of payload in practice; shared by up to 5 agents with margin. The
-    /// default traffic (5 Hz state, 1 Hz MLE, 2.5 measurements/s) needs ~4.5 kbit/s.
+    /// default traffic (5 Hz state, 1 Hz MLE, 2.5 measurements/s) needs ~4.6 kbit/s (43-byte measurement records since wire version 2).
     pub bandwidth_bit_s: f64,
     /// Token bucket depth (bytes). 548 = two full frames with overhead: a state and an MLE can
     /// leave together after a quiet spell without letting bursts starve the channel.

@@ -60,6 +60,12 @@ impl UdpLink {
     pub fn local_addr(&self) -> Result<SocketAddr, LinkError> {
         Ok(self.socket.local_addr()?)
     }
+
+    /// The socket's descriptor (to wake the host when a datagram arrives).
+    pub fn raw_fd(&self) -> i32 {
+        use std::os::fd::AsRawFd;
+        self.socket.as_raw_fd()
+    }
 }
 
 impl Link for UdpLink {
@@ -172,6 +178,12 @@ impl<P: Read + Write> Link for XbeeLink<P> {
         }
         Ok(self.received.pop_front())
     }
+}
+
+/// Open a serial port as the platform's native port type (for its descriptor), 8N1 with a 1 ms
+/// read timeout so reads do not block.
+pub fn open_serial_native(path: &str, baud_rate: u32) -> Result<serialport::TTYPort, LinkError> {
+    Ok(serialport::new(path, baud_rate).timeout(Duration::from_millis(1)).open_native()?)
 }
 
 /// Open a serial port for an [`XbeeLink`] (8N1, 1 ms read timeout so reads do not block).

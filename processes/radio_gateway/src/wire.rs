@@ -1,4 +1,4 @@
-//! The radio wire format (version 1): encoding, authentication, total decoding.
+//! The radio wire format (version 2): encoding, authentication, total decoding.
 //!
 //! See the crate documentation for the layout.
 
@@ -7,7 +7,7 @@ use sensor_ingest::SensorKind;
 use sha2::Sha256;
 
 /// Wire format version carried in byte 0.
-pub const VERSION: u8 = 1;
+pub const VERSION: u8 = 2;
 /// Length of the truncated HMAC-SHA-256 tag (bytes): 128 bits, NIST SP 800-107's floor for
 /// truncation keeps forgery at 2^-128 per try.
 pub const TAG_LEN: usize = 16;
@@ -16,7 +16,7 @@ pub const HEADER_LEN: usize = 1 + 1 + 8 + 1;
 /// Smallest possible frame (no records).
 pub const MIN_FRAME_LEN: usize = HEADER_LEN + TAG_LEN;
 /// Encoded length of a measurement record.
-pub const MEASUREMENT_RECORD_LEN: usize = 30;
+pub const MEASUREMENT_RECORD_LEN: usize = 43;
 /// Encoded length of a state record.
 pub const STATE_RECORD_LEN: usize = 33;
 /// Encoded length of an MLE record.
@@ -26,13 +26,24 @@ const TYPE_MEASUREMENT: u8 = 0x01;
 const TYPE_STATE: u8 = 0x02;
 const TYPE_MLE: u8 = 0x03;
 
-/// One own measurement, as shared (value, sensor kind, stamp, position).
+/// Measurement record flag: `value` is hysteresis-compensated (`ipc_types::MEASUREMENT_COMPENSATED`).
+pub const FLAG_COMPENSATED: u8 = 0x01;
+
+/// One own measurement, as shared (value, sensor kind, stamp, position, and what the receiving
+/// estimator needs to deduplicate and weigh it: the sender's sequence number and f_s).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MeasurementRecord {
+    /// The measuring agent's measurement sequence number (`Measurement::header.seq`), the
+    /// receivers' deduplication key.
+    pub seq: u64,
     /// When the sensor sampled (mission ns).
     pub stamp_ns: u64,
     /// Which sensor.
     pub sensor_kind: SensorKind,
+    /// `FLAG_*` bits (unknown bits are carried, not interpreted).
+    pub flags: u8,
+    /// The sensor's sampling frequency f_s (Hz, sent as f32), used by eq 12.
+    pub sample_rate_hz: f64,
     /// Compensated concentration (sent as f32).
     pub value: f64,
     /// Uncompensated concentration (sent as f32).
@@ -198,9 +209,12 @@ fn encode_record(record: &Record, out: &mut Vec<u8>) -> Result<(), EncodeError> 
         Record::Measurement(m) => {
             out.push(TYPE_MEASUREMENT);
             out.push(m.sensor_kind.code());
+            out.push(m.flags);
+            out.extend_from_slice(&m.seq.to_le_bytes());
             out.extend_from_slice(&m.stamp_ns.to_le_bytes());
             put_f32(out, m.value)?;
             put_f32(out, m.raw_value)?;
+            put_f32(out, m.sample_rate_hz)?;
             for v in m.position_m {
                 put_f32(out, v)?;
             }
@@ -310,15 +324,26 @@ fn decode_record(r: &mut Reader<'_>) -> Result<Record, FrameError> {
         TYPE_MEASUREMENT => {
             let kind = r.u8().ok_or(FrameError::Truncated)?;
             let sensor_kind = SensorKind::from_code(kind).ok_or(FrameError::Malformed)?;
+            let flags = r.u8().ok_or(FrameError::Truncated)?;
+            let seq = r.u64().ok_or(FrameError::Truncated)?;
             let stamp_ns = r.u64().ok_or(FrameError::Truncated)?;
-            let mut v = [0.0; 5];
+            let mut v = [0.0; 6];
             for x in &mut v {
                 *x = r.f32().ok_or(FrameError::Truncated)?;
             }
             if !v.iter().all(|x| x.is_finite()) {
                 return Err(FrameError::NonFinite);
             }
-            Record::Measurement(MeasurementRecord { stamp_ns, sensor_kind, value: v[0], raw_value: v[1], position_m: [v[2], v[3], v[4]] })
+            Record::Measurement(MeasurementRecord {
+                seq,
+                stamp_ns,
+                sensor_kind,
+                flags,
+                value: v[0],
+                raw_value: v[1],
+                sample_rate_hz: v[2],
+                position_m: [v[3], v[4], v[5]],
+            })
         }
         TYPE_STATE => {
             let stamp_ns = r.u64().ok_or(FrameError::Truncated)?;
@@ -412,13 +437,41 @@ mod tests {
     }
 
     #[test]
+    fn measurement_layout_is_as_documented() {
+        let auth = Authenticator::new(b"k");
+        let mut out = Vec::new();
+        let rec = Record::Measurement(MeasurementRecord {
+            seq: 0x0a0b,
+            stamp_ns: 0x0102,
+            sensor_kind: SensorKind::Mps,
+            flags: FLAG_COMPENSATED,
+            sample_rate_hz: 0.5,
+            value: 1.5,
+            raw_value: 2.5,
+            position_m: [3.0, 4.0, 5.0],
+        });
+        encode_frame(&auth, 1, 9, &[rec], 256, &mut out).unwrap();
+        assert_eq!(out.len(), 27 + 43);
+        assert_eq!(&out[11..14], &[0x01, 1, FLAG_COMPENSATED]);
+        assert_eq!(&out[14..22], &0x0a0bu64.to_le_bytes());
+        assert_eq!(&out[22..30], &0x0102u64.to_le_bytes());
+        assert_eq!(&out[30..34], &1.5f32.to_le_bytes());
+        assert_eq!(&out[34..38], &2.5f32.to_le_bytes());
+        assert_eq!(&out[38..42], &0.5f32.to_le_bytes());
+        assert_eq!(&out[42..46], &3.0f32.to_le_bytes());
+        assert_eq!(&out[50..54], &5.0f32.to_le_bytes());
+        let back = decode_frame(&auth, &out, 256).unwrap();
+        assert_eq!(back.records, vec![rec]);
+    }
+
+    #[test]
     fn layout_is_as_documented() {
         let auth = Authenticator::new(b"k");
         let mut out = Vec::new();
         let rec = Record::State(StateRecord { stamp_ns: 0x0102, position_m: [1.0, 2.0, 3.0], velocity_m_s: [0.0; 3] });
         encode_frame(&auth, 7, 0x1122_3344_5566_7788, &[rec], 256, &mut out).unwrap();
         assert_eq!(out.len(), 27 + 33);
-        assert_eq!(&out[..12], &[1, 7, 0x88, 0x77, 0x66, 0x55, 0x44, 0x33, 0x22, 0x11, 1, 2]);
+        assert_eq!(&out[..12], &[VERSION, 7, 0x88, 0x77, 0x66, 0x55, 0x44, 0x33, 0x22, 0x11, 1, 2]);
         assert_eq!(&out[12..14], &[0x02, 0x01]);
         assert_eq!(&out[20..24], &1.0f32.to_le_bytes());
         assert_eq!(&out[44..], &auth.tag(&out[..44]));

@@ -38,7 +38,7 @@ fn a_million_random_and_mutated_frames_never_panic_and_never_deliver() {
             let len = rng.gen_range(0..300);
             buf.extend((0..len).map(|_| rng.gen::<u8>()));
             if let (true, Some(b)) = (rng.gen_bool(0.5), buf.first_mut()) {
-                *b = 1;
+                *b = radio_gateway::wire::VERSION;
             }
         } else {
             // a valid frame mutated: flips, truncation, extension, record-count change
@@ -98,7 +98,7 @@ fn spoofed_replayed_tampered_truncated_oversized_wrong_version_are_counted() {
     assert_eq!(gw.on_frame(&cut[..5], NOW), Err(FrameError::Truncated));
     assert_eq!(gw.on_frame(&vec![1u8; 300], NOW), Err(FrameError::Oversized));
     let mut v2 = cut.clone();
-    v2[0] = 2;
+    v2[0] = radio_gateway::wire::VERSION + 1;
     assert_eq!(gw.on_frame(&v2, NOW), Err(FrameError::WrongVersion));
     // own frame echoed back
     let own = frame(&auth, 9, counter + 5, &[state]);
@@ -139,7 +139,7 @@ fn budget_priorities_and_newest_first_dropping() {
     let mut delivered_meas = Vec::new();
     for k in 0..200u64 {
         let now = 10 * s + k * s / 20; // every 50 ms for 10 s
-        let m = MeasurementRecord { stamp_ns: now, sensor_kind: SensorKind::Mox, value: k as f64, raw_value: 0.0, position_m: [0.0; 3] };
+        let m = MeasurementRecord { seq: k, stamp_ns: now, flags: 1, sample_rate_hz: 2.0, sensor_kind: SensorKind::Mox, value: k as f64, raw_value: 0.0, position_m: [0.0; 3] };
         let _ = gw.push_own_measurement(m);
         gw.push_own_state(StateRecord { stamp_ns: now, position_m: [k as f64, 0.0, 0.0], velocity_m_s: [0.0; 3] }).unwrap();
         if k % 20 == 0 {

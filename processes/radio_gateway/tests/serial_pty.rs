@@ -61,7 +61,7 @@ fn two_gateways_over_a_pty_pair() {
         // a position with bytes that need escaping in its f32 encoding
         ga.push_own_state(StateRecord { stamp_ns: now, position_m: [f64::from(f32::from_le_bytes([0x7E, 0x7D, 0x11, 0x13])), k as f64, 2.0], velocity_m_s: [0.0; 3] })
             .unwrap();
-        ga.push_own_measurement(MeasurementRecord { stamp_ns: now, sensor_kind: SensorKind::Mps, value: k as f64, raw_value: 1.0, position_m: [0.0; 3] })
+        ga.push_own_measurement(MeasurementRecord { seq: k, stamp_ns: now, flags: 1, sample_rate_hz: 0.5, sensor_kind: SensorKind::Mps, value: k as f64, raw_value: 1.0, position_m: [0.0; 3] })
             .unwrap();
         for f in ga.poll_transmit(now) {
             link_a.send(&f).unwrap();

@@ -40,7 +40,7 @@ fn run(loss: f64, seed: u64) -> (Totals, Gateway, Gateway) {
             let x = k as f64 * 0.1 + f64::from(id);
             g.push_own_state(StateRecord { stamp_ns: now, position_m: [x, 0.0, 5.0], velocity_m_s: [2.0, 0.0, 0.0] }).unwrap();
             if k % 5 == 0 {
-                let m = MeasurementRecord { stamp_ns: now, sensor_kind: SensorKind::Mox, value: x, raw_value: x, position_m: [x, 0.0, 5.0] };
+                let m = MeasurementRecord { seq: now / 10_000_000, stamp_ns: now, flags: 1, sample_rate_hz: 2.0, sensor_kind: SensorKind::Mox, value: x, raw_value: x, position_m: [x, 0.0, 5.0] };
                 g.push_own_measurement(m).unwrap();
             }
             if k % 20 == 0 {

@@ -12,15 +12,20 @@ fn f32v() -> impl Strategy<Value = f64> {
 
 fn record() -> impl Strategy<Value = Record> {
     prop_oneof![
-        (any::<u64>(), any::<bool>(), f32v(), f32v(), [f32v(), f32v(), f32v()]).prop_map(|(stamp_ns, mps, value, raw_value, position_m)| {
-            Record::Measurement(MeasurementRecord {
-                stamp_ns,
-                sensor_kind: if mps { SensorKind::Mps } else { SensorKind::Mox },
-                value,
-                raw_value,
-                position_m,
-            })
-        }),
+        ((any::<u64>(), any::<u64>(), any::<u8>(), f32v()), any::<bool>(), f32v(), f32v(), [f32v(), f32v(), f32v()]).prop_map(
+            |((seq, stamp_ns, flags, sample_rate_hz), mps, value, raw_value, position_m)| {
+                Record::Measurement(MeasurementRecord {
+                    seq,
+                    stamp_ns,
+                    sensor_kind: if mps { SensorKind::Mps } else { SensorKind::Mox },
+                    flags,
+                    sample_rate_hz,
+                    value,
+                    raw_value,
+                    position_m,
+                })
+            }
+        ),
         (any::<u64>(), [f32v(), f32v(), f32v()], [f32v(), f32v(), f32v()])
             .prop_map(|(stamp_ns, position_m, velocity_m_s)| Record::State(StateRecord { stamp_ns, position_m, velocity_m_s })),
         (any::<u64>(), proptest::array::uniform8(-1e300f64..1e300))
