@@ -256,6 +256,12 @@ fn ns(seconds: f64) -> u64 {
     }
 }
 
+/// The first multiple of `period_ns` strictly after `t_ns` (period 0 counts as 1 ns).
+fn next_multiple(t_ns: u64, period_ns: u64) -> u64 {
+    let period = period_ns.max(1);
+    (t_ns / period).saturating_add(1).saturating_mul(period)
+}
+
 /// ENU ↔ NED swap (its own inverse): (x, y, z) → (y, x, −z).
 pub fn enu_to_ned(v: [f64; 3]) -> [f64; 3] {
     [v[1], v[0], -v[2]]
@@ -311,9 +317,11 @@ impl Autopilot {
             hold_position_m: p,
             hold_yaw_rad: yaw,
             navigation_error_m: [0.0; 3],
-            next_heartbeat_ns: 0,
-            next_attitude_ns: 0,
-            next_global_ns: 0,
+            // Telemetry on fixed grids (k · period, the first one period after the epoch), so
+            // a lockstep run's wake-ups coincide with other 50 Hz timers instead of interleaving.
+            next_heartbeat_ns: ns(config.heartbeat_period_s).max(1),
+            next_attitude_ns: ns(config.attitude_period_s).max(1),
+            next_global_ns: ns(config.global_position_period_s).max(1),
             sequence: 0,
             outgoing: VecDeque::new(),
             outgoing_bytes: 0,
@@ -669,7 +677,7 @@ impl Autopilot {
     fn telemetry(&mut self, t: u64) {
         let time_boot_ms = (t / 1_000_000) as u32;
         if t >= self.next_heartbeat_ns {
-            self.next_heartbeat_ns = t + ns(self.config.heartbeat_period_s).max(1);
+            self.next_heartbeat_ns = next_multiple(t, ns(self.config.heartbeat_period_s));
             let mut base = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MavModeFlag::MAV_MODE_FLAG_STABILIZE_ENABLED;
             if self.armed {
                 base |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
@@ -689,7 +697,7 @@ impl Autopilot {
         }
         if t >= self.next_global_ns {
             let period = ns(self.config.global_position_period_s).max(1);
-            self.next_global_ns = t + period;
+            self.next_global_ns = next_multiple(t, period);
             self.step_navigation_error(period as f64 / NS_PER_S);
             let s = *self.quad.state();
             let est = self.estimated_position_m();
@@ -712,7 +720,7 @@ impl Autopilot {
             self.send(t, &msg);
         }
         if t >= self.next_attitude_ns {
-            self.next_attitude_ns = t + ns(self.config.attitude_period_s).max(1);
+            self.next_attitude_ns = next_multiple(t, ns(self.config.attitude_period_s));
             let s = *self.quad.state();
             let r = ned_frd_from_enu_flu(rotation_matrix(s.attitude));
             let [roll, pitch, yaw] = euler_zyx(r);

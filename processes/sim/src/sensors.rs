@@ -242,6 +242,50 @@ mod tests {
         assert!((after.raw_value - top * (-1.0f64).exp()).abs() < 1e-12);
     }
 
+    /// Inverts the unity-gain eq 10 lag exactly (what sensor ingest's compensator approximates):
+    /// `u_k = (z_k − a z_{k−1}) / (1 − a)`, with ε_rise when the reading rose (a convex
+    /// combination rises only if the input is above the previous reading).
+    fn invert_lag(lag: &gas_model::SensorLag, previous: f64, current: f64, dt_s: f64) -> f64 {
+        let eps = if current > previous { lag.rise_time_constant_s } else { lag.recovery_time_constant_s };
+        let a = (-dt_s / eps).exp();
+        (current - a * previous) / (1.0 - a)
+    }
+
+    #[test]
+    fn rate_plume_reading_is_the_eq12_count_per_sample_window() {
+        use crate::plume::{RatePlume, RatePlumeConfig};
+        use gas_model::PlumeModel;
+        // The paper's case (a) source; a point 4 m downwind on the axis.
+        let alpha = [25.0, 25.0, 2.5, 500.0, 2.0, 1.5 * std::f64::consts::PI, 0.35, 0.75];
+        let plume = RatePlume::new(alpha, RatePlumeConfig::default());
+        let p = [25.0, 21.0, 2.5];
+        // The estimator's Poisson mean of eq 12: ẑ / f_s, from gas_model directly.
+        let rate = PlumeModel::default().encounter_rate(p, &alpha);
+        assert!(rate > 5.0, "{rate}");
+        for (kind, config, f_s) in [(SensorKind::Mox, SensorConfig::mox(), 2.0), (SensorKind::Mps, SensorConfig::mps(), 0.5)] {
+            let config = SensorConfig { noise_std: 0.0, ..config };
+            let mut sensor = GasSensor::new(kind, config, 0, ChaCha8Rng::seed_from_u64(21));
+            let n = 20_000;
+            let (mut previous, mut sum) = (0.0, 0.0);
+            for _ in 0..n {
+                let s = sensor.sample(&plume, p);
+                // identity calibration: the raw value is the lagged reading itself
+                assert_eq!(s.raw_value, s.true_lagged);
+                let recovered = invert_lag(&config.lag, previous, s.raw_value, config.sample_period_s);
+                previous = s.raw_value;
+                // the reading behind the lag is a whole number of encounters …
+                assert!((recovered - s.true_input).abs() < 1e-6 * (1.0 + s.true_input), "{recovered} vs {}", s.true_input);
+                assert_eq!(s.true_input.fract(), 0.0);
+                sum += s.true_input;
+            }
+            // … whose mean is eq 12's ẑ / f_s (4 standard errors of a Poisson mean).
+            let mean = sum / n as f64;
+            let expected = rate / f_s;
+            let se = (expected / n as f64).sqrt();
+            assert!((mean - expected).abs() < 4.0 * se, "{kind:?}: mean count {mean} vs ẑ/f_s {expected}");
+        }
+    }
+
     #[test]
     fn calibration_and_noise() {
         let config = SensorConfig { calibration_gain: 2.0, calibration_offset: 0.5, ..SensorConfig::mps() };

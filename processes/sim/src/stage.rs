@@ -50,6 +50,60 @@ pub fn udp_port(base: u16, agent: usize, peer_side: bool) -> Option<u16> {
     u16::try_from(port).ok()
 }
 
+/// Why a participant list did not parse.
+#[derive(Debug, thiserror::Error)]
+pub enum ParticipantsError {
+    /// An entry is not `AGENT:STAGE`.
+    #[error("participant {0:?}: expected AGENT:STAGE, e.g. 0:estimator or *:controller")]
+    Syntax(String),
+    /// The agent is not a number below the agent count (or `*`).
+    #[error("participant {entry:?}: agent must be `*` or 0..{agents}")]
+    Agent {
+        /// The entry.
+        entry: String,
+        /// Agents in the mission.
+        agents: usize,
+    },
+    /// The stage name is unknown.
+    #[error("participant {0:?}: unknown stage (sensor_ingest, estimator, waypoint_optimizer, trajectory_planner, controller, radio_gateway, test)")]
+    Stage(String),
+}
+
+/// Every robot stage of every agent: what a full mission's master waits for.
+pub fn all_participants(agents: usize) -> Vec<(u32, StageKind)> {
+    (0..agents as u32).flat_map(|a| StageKind::ROBOT_STAGES.map(|k| (a, k))).collect()
+}
+
+/// Parse a participant list `"0:sensor_ingest,0:estimator,*:controller"` (`*` = every agent of
+/// `agents`; an empty or blank list = no participants). Duplicates are removed; order is
+/// agent, then stage code.
+pub fn parse_participants(text: &str, agents: usize) -> Result<Vec<(u32, StageKind)>, ParticipantsError> {
+    let kinds = StageKind::ROBOT_STAGES.into_iter().chain([StageKind::Test]);
+    let kinds: Vec<StageKind> = kinds.collect();
+    let mut out = std::collections::BTreeSet::new();
+    for entry in text.split(',').map(str::trim).filter(|e| !e.is_empty()) {
+        let (agent, stage) = entry.split_once(':').ok_or_else(|| ParticipantsError::Syntax(entry.to_string()))?;
+        let kind = kinds
+            .iter()
+            .copied()
+            .find(|k| k.name() == stage.trim())
+            .ok_or_else(|| ParticipantsError::Stage(entry.to_string()))?;
+        let agent = agent.trim();
+        let chosen: Vec<u32> = if agent == "*" {
+            (0..agents as u32).collect()
+        } else {
+            match agent.parse::<u32>() {
+                Ok(a) if (a as usize) < agents => vec![a],
+                _ => return Err(ParticipantsError::Agent { entry: entry.to_string(), agents }),
+            }
+        };
+        for a in chosen {
+            out.insert((a, kind.code()));
+        }
+    }
+    Ok(out.into_iter().filter_map(|(a, code)| StageKind::from_code(code).map(|k| (a, k))).collect())
+}
+
 /// Why the simulator stage could not be built.
 #[derive(Debug, thiserror::Error)]
 pub enum SimStageError {
@@ -349,7 +403,7 @@ impl Stage for SimStage {
         if self.finished() {
             return None;
         }
-        let sensor = self.world.first_step_at_or_after(self.world.next_sensor_sample_ns());
+        let sensor = self.world.next_step_at_or_after(self.world.next_sensor_sample_ns());
         let radio = self.world.next_radio_delivery_ns().unwrap_or(u64::MAX);
         let next = self
             .world

@@ -52,8 +52,8 @@ impl core::fmt::Debug for ScriptedCompanion {
 }
 
 impl ScriptedCompanion {
-    /// Set-point period (ns): 20 Hz, well above PX4's 2 Hz minimum.
-    pub const SETPOINT_PERIOD_NS: u64 = 50_000_000;
+    /// Set-point period (ns): 50 Hz, the controller's rate (on the telemetry grid).
+    pub const SETPOINT_PERIOD_NS: u64 = 20_000_000;
     /// Stream time before OFFBOARD + ARM are sent (ns).
     pub const ARM_AT_NS: u64 = 1_500_000_000;
 

@@ -437,19 +437,22 @@ impl World {
     }
 
     /// When the next telemetry message of any agent's autopilot is produced (ns since the
-    /// epoch): the first physics step at or after the earliest one due (`u64::MAX` without agents).
+    /// epoch): the first future physics step at or after the earliest one due (`u64::MAX`
+    /// without agents).
     pub fn next_telemetry_ns(&self) -> u64 {
         let due = self.agents.iter().map(|a| a.autopilot.next_telemetry_ns()).min().unwrap_or(u64::MAX);
-        self.first_step_at_or_after(due)
+        self.next_step_at_or_after(due)
     }
 
-    /// The first physics step time at or after `t_ns` (what `step_to` must reach to process an
-    /// event due at `t_ns`); `u64::MAX` stays `u64::MAX`.
-    pub fn first_step_at_or_after(&self, t_ns: u64) -> u64 {
+    /// The first physics step that has not run yet and is at or after `t_ns`: what `step_to`
+    /// must reach to process an event due at `t_ns`. Never earlier than the next step (an
+    /// event already due is handled by the next step), and `u64::MAX` stays `u64::MAX`.
+    pub fn next_step_at_or_after(&self, t_ns: u64) -> u64 {
         if t_ns == u64::MAX {
             return u64::MAX;
         }
-        t_ns.div_ceil(self.step_ns).saturating_mul(self.step_ns)
+        let next_step = self.time_ns.saturating_add(self.step_ns);
+        t_ns.div_ceil(self.step_ns).saturating_mul(self.step_ns).max(next_step)
     }
 
     /// A radio frame broadcast by agent `from`'s gateway.
@@ -581,8 +584,8 @@ mod tests {
             // within the navigation error (0.3 m / 0.5 m std) of the target
             assert!(d < 2.5, "agent {a} at {:?}", agent.position_m);
         }
-        // Agent 3 hovers 4 m downwind on the plume axis (x = 25): eq 8 ≈ 11/s there; the lagged
-        // MOX reading rises toward it.
+        // Agent 3 hovers 4 m downwind on the plume axis (x = 25): eq 8 ≈ 11/s there, i.e.
+        // ≈ 5.5 encounters per 0.5 s MOX sample window; the lagged MOX reading rises toward it.
         let mox: Vec<&RawSample> =
             samples.iter().filter(|s| s.agent == 3 && s.sensor_kind() == Some(SensorKind::Mox)).collect();
         assert_eq!(mox.len(), 80);

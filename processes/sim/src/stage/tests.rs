@@ -65,6 +65,12 @@ fn vehicles_take_off_and_samples_come_at_the_sensor_rates() {
     let targets = vec![[10.0, 10.0, 2.5], [15.0, 8.0, 3.0]];
     let run = run_in_process(small_scenario(2, 20.0), 5, targets.clone());
     assert_eq!(run.end_ns, 20_000_000_000, "the run ends at the scenario's duration");
+    // Lockstep wake-ups: the 50 Hz telemetry grid (20 ms multiples) carries everything else
+    // (companion 20 ms, samples 0.5 s / 2 s, truth 1 s, all on it): 1000 ticks + the tick at 0.
+    let ticks = &run.recording.activations;
+    assert!(ticks.windows(2).all(|w| w[1] > w[0]));
+    assert_eq!(ticks.len(), 1001, "first ticks {:?}", &ticks[..ticks.len().min(10)]);
+    assert!(ticks.iter().all(|t| t % 20_000_000 == 0));
     // Telemetry reached the companion at 50 Hz (ATTITUDE) for the whole run.
     for a in 0..2 {
         let attitude = run.recording.attitude_messages[a];
@@ -169,4 +175,29 @@ fn ports_and_link_counts() {
     assert!(!sim.finished());
     // first wake-up: ground truth at 0
     assert_eq!(sim.next_wakeup_ns(), Some(0));
+}
+
+#[test]
+fn participant_lists() {
+    assert_eq!(all_participants(2).len(), 12);
+    assert_eq!(all_participants(1)[0], (0, StageKind::SensorIngest));
+    assert!(parse_participants("", 3).unwrap_or_else(|e| panic!("{e}")).is_empty());
+    assert!(parse_participants(" , ", 3).unwrap_or_else(|e| panic!("{e}")).is_empty());
+    let p = parse_participants("1:estimator, 0:sensor_ingest,*:controller,0:test,0:estimator,1:estimator", 2)
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(
+        p,
+        vec![
+            (0, StageKind::SensorIngest),
+            (0, StageKind::Estimator),
+            (0, StageKind::Controller),
+            (0, StageKind::Test),
+            (1, StageKind::Estimator),
+            (1, StageKind::Controller),
+        ]
+    );
+    assert!(matches!(parse_participants("estimator", 2), Err(ParticipantsError::Syntax(_))));
+    assert!(matches!(parse_participants("2:estimator", 2), Err(ParticipantsError::Agent { .. })));
+    assert!(matches!(parse_participants("x:estimator", 2), Err(ParticipantsError::Agent { .. })));
+    assert!(matches!(parse_participants("0:sim", 2), Err(ParticipantsError::Stage(_))));
 }
