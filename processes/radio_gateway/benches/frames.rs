@@ -7,7 +7,7 @@ use radio_gateway::xbee::{encode_transmit_request, XbeeDecoder};
 fn frames(c: &mut Criterion) {
     let auth = Authenticator::new(&[7u8; 32]);
     let records = sample_records();
-    let mut g = c.benchmark_group("frame_250B");
+    let mut g = c.benchmark_group("frame_219B");
     g.throughput(Throughput::Elements(1));
     let mut wire = Vec::with_capacity(256);
     let mut serial = Vec::with_capacity(600);

@@ -11,13 +11,14 @@ fn median(mut v: Vec<f64>) -> f64 {
     v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
 }
 
-/// A representative full frame: state + MLE + 4 measurements (250 bytes).
+/// A representative full frame: state + MLE + 2 measurements (219 bytes; a third would exceed
+/// the 256-byte MTU since wire version 2).
 pub fn sample_records() -> Vec<Record> {
     let mut r = vec![
         Record::State(StateRecord { stamp_ns: 1_000_000_000, position_m: [12.5, -3.25, 4.0], velocity_m_s: [1.5, 0.25, 0.0] }),
         Record::Mle(MleRecord { stamp_ns: 999_000_000, source_terms: [25.0, 25.0, 2.5, 500.0, 2.0, 4.71, 0.35, 0.75] }),
     ];
-    for k in 0..4u64 {
+    for k in 0..2u64 {
         r.push(Record::Measurement(MeasurementRecord {
             seq: 90 + k * 50,
             stamp_ns: 900_000_000 + k * 500_000_000,
@@ -85,8 +86,8 @@ pub fn bench_json(quick: bool) -> serde_json::Value {
     let full = sample_records();
     let small = vec![full[0]];
     serde_json::json!({
-        "encode_auth_frame.full_250B.median_frames_per_s": encode_frames_per_s(&full, frames, reps),
-        "deframe_verify_decode.full_250B.median_frames_per_s": decode_frames_per_s(&full, frames, reps),
+        "encode_auth_frame.full_219B.median_frames_per_s": encode_frames_per_s(&full, frames, reps),
+        "deframe_verify_decode.full_219B.median_frames_per_s": decode_frames_per_s(&full, frames, reps),
         "encode_auth_frame.state_60B.median_frames_per_s": encode_frames_per_s(&small, frames, reps),
         "deframe_verify_decode.state_60B.median_frames_per_s": decode_frames_per_s(&small, frames, reps),
         "compensation.median_ns_per_sample": sensor_ingest::bench::compensation_ns_per_sample(100_000, reps),
