@@ -1,1 +1,195 @@
-fn main() {}
+//! `demait`: the DeMAIT command — missions, campaigns, hot swap, latency, benchmarks, tools.
+
+use anyhow::{bail, Context as _, Result};
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+mod bench_ipc;
+mod launch;
+mod mission;
+mod pictures;
+mod report;
+
+/// Exit code of a subcommand that is not built yet (distinct from failures and config errors).
+const NOT_BUILT_EXIT_CODE: u8 = 3;
+
+#[derive(Parser)]
+#[command(name = "demait", version, about = "Decentralized multi-agent information-theoretic gas-leak search")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run a simulated mission through the real process pipeline.
+    Mission(mission::MissionArgs),
+    /// Run a launch file under the supervisor until SIGTERM (or its primary process exits).
+    Supervise {
+        /// The launch file (TOML).
+        launch: PathBuf,
+    },
+    /// Monte Carlo campaign of in-process trials (Table 2 of the paper).
+    Campaign,
+    /// Replace one running stage with another binary, make-before-break.
+    Swap,
+    /// Print per-hop latency of a running pipeline.
+    Latency,
+    /// Run a benchmark and print its figures.
+    Bench {
+        /// ipc | estimator | mi | trajectory | controller | radio | sensor | sim
+        which: String,
+        /// Print JSON (the default output is JSON too; the flag is kept for scripts).
+        #[arg(long)]
+        json: bool,
+        /// Fewer repetitions (smoke run).
+        #[arg(long)]
+        quick: bool,
+    },
+    /// Offline tools on recorded or hand-made data.
+    #[command(subcommand)]
+    Tool(Tool),
+}
+
+#[derive(Subcommand)]
+enum Tool {
+    /// Run the particle filter over a JSON list of measurements; print the estimate.
+    Estimate {
+        /// JSON measurements (see `estimator::tool`).
+        #[arg(long)]
+        measurements: PathBuf,
+        /// Estimator config (TOML).
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// Mutual information and its gradient for a belief and robot waypoints.
+    Mi {
+        /// Clustered belief JSON.
+        #[arg(long)]
+        belief: PathBuf,
+        /// Robots and waypoints JSON.
+        #[arg(long)]
+        robots: PathBuf,
+        /// Horizon T.
+        #[arg(long)]
+        horizon: usize,
+    },
+    /// Render the MI field and gradient over the area (the paper's Fig 4) as SVG.
+    Infomap {
+        /// Clustered belief JSON.
+        #[arg(long)]
+        belief: PathBuf,
+        /// chemical | range | bearing
+        #[arg(long, default_value = "chemical")]
+        sensor: String,
+        /// Output SVG.
+        #[arg(long, default_value = "map.svg")]
+        out: PathBuf,
+    },
+    /// Minimum-snap trajectory through waypoints.
+    Minsnap {
+        /// Waypoints JSON.
+        #[arg(long)]
+        waypoints: PathBuf,
+        /// Fixed segment times (s), comma separated; default: time allocation.
+        #[arg(long, value_delimiter = ',')]
+        times: Option<Vec<f64>>,
+        /// Polynomial degree.
+        #[arg(long)]
+        degree: Option<usize>,
+        /// Sample times (s), comma separated.
+        #[arg(long, value_delimiter = ',')]
+        samples: Option<Vec<f64>>,
+    },
+    /// Step an ORCA-only simulation.
+    Orca {
+        /// Scenario JSON.
+        #[arg(long)]
+        scenario: PathBuf,
+        /// Steps.
+        #[arg(long, default_value_t = 100)]
+        steps: usize,
+    },
+}
+
+fn read(path: &PathBuf) -> Result<String> {
+    std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))
+}
+
+fn print_json(value: &serde_json::Value) -> Result<()> {
+    println!("{}", serde_json::to_string_pretty(value)?);
+    Ok(())
+}
+
+fn run_tool(tool: Tool) -> Result<()> {
+    match tool {
+        Tool::Estimate { measurements, config } => {
+            let config: estimator::Config = match config {
+                Some(p) => runtime::load_config(&p)?,
+                None => estimator::Config::default(),
+            };
+            print_json(&estimator::tool::estimate_from_json(&read(&measurements)?, config)?)
+        }
+        Tool::Mi { belief, robots, horizon } => {
+            print_json(&waypoint_optimizer::tool::mi_json(&read(&belief)?, &read(&robots)?, horizon)?)
+        }
+        Tool::Infomap { belief, sensor, out } => {
+            let kind: waypoint_optimizer::tool::SensorKind =
+                sensor.parse().map_err(|e| anyhow::anyhow!("--sensor {sensor:?}: {e:?}"))?;
+            let svg = waypoint_optimizer::tool::infomap_svg(&read(&belief)?, kind, &Default::default())?;
+            std::fs::write(&out, svg).with_context(|| format!("cannot write {}", out.display()))?;
+            eprintln!("wrote {}", out.display());
+            Ok(())
+        }
+        Tool::Minsnap { waypoints, times, degree, samples } => {
+            print_json(&trajectory_planner::tool::minsnap_json(&read(&waypoints)?, times, degree, samples)?)
+        }
+        Tool::Orca { scenario, steps } => print_json(&controller::tool::orca_json(&read(&scenario)?, steps)?),
+    }
+}
+
+fn run_bench(which: &str, quick: bool) -> Result<()> {
+    let value = match which {
+        "ipc" => bench_ipc::run(quick)?,
+        "estimator" => estimator::bench::bench_json(quick),
+        "mi" => waypoint_optimizer::bench::bench_json(quick),
+        "trajectory" => trajectory_planner::bench::bench_json(quick),
+        "controller" => controller::bench::bench_json(quick),
+        "radio" => radio_gateway::bench::bench_json(quick),
+        "sensor" => sensor_ingest::bench::bench_json(quick),
+        "sim" => sim::bench::bench_json(quick),
+        other => bail!("unknown benchmark {other:?} (ipc, estimator, mi, trajectory, controller, radio, sensor, sim)"),
+    };
+    print_json(&value)
+}
+
+fn not_built(what: &str, issue: u32) -> ExitCode {
+    eprintln!("demait {what}: not built yet (issue #{issue}); see README.md for what works today");
+    ExitCode::from(NOT_BUILT_EXIT_CODE)
+}
+
+fn main() -> ExitCode {
+    runtime::logging::init("demait");
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Mission(args) => mission::run(args),
+        Command::Supervise { launch } => mission::supervise(&launch),
+        Command::Campaign => return not_built("campaign", 10),
+        Command::Swap => return not_built("swap", 9),
+        Command::Latency => return not_built("latency", 9),
+        Command::Bench { which, json: _, quick } => run_bench(&which, quick),
+        Command::Tool(tool) => run_tool(tool),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            if let Some(config) = e.downcast_ref::<runtime::ConfigError>() {
+                eprintln!("demait: {config}");
+                return ExitCode::from(runtime::CONFIG_EXIT_CODE as u8);
+            }
+            eprintln!("demait: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# The whole test suite: installs what is missing, builds every binary the cross-process tests
+# launch, then runs every crate's tests.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash deploy/setup.sh
+cargo build --workspace --bins --profile test --locked
+cargo test --workspace --locked "$@"

@@ -1,0 +1,543 @@
+//! `demait mission`: a simulated team through the real process pipeline (or, with
+//! `--in-process`, the same stage code in this one process).
+//!
+//! Multi-process: the mission writes the effective scenario, one strict TOML config per stage
+//! and a launch file into the output folder, then supervises 6 stage processes per robot plus
+//! the simulator (`demait-sim`, the lockstep master). It records every robot's `Estimate` and the
+//! ground truth over iceoryx2, stops early once the leak is found (unless `--full`), stops every
+//! process cleanly, and writes `result.json`, `map.svg` and `error.svg`.
+
+use crate::report::{EstimatePoint, Recorder, SuccessCriterion};
+use anyhow::{anyhow, bail, Context as _, Result};
+use ipc_types::{EstimateTopic, GroundTruthTopic, HealthTopic, StageKind};
+use runtime::PortDeclarations;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// Arguments of `demait mission`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct MissionArgs {
+    /// Scenario name (a, b, c, d, d50 … d150, e: see deploy/scenarios) or a TOML file.
+    #[arg(long, default_value = "a")]
+    pub scenario: String,
+    /// Seed of the whole mission.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Team size (default: the scenario's; keeps the first N starts).
+    #[arg(long)]
+    pub agents: Option<usize>,
+    /// mi | raster | clustering
+    #[arg(long, default_value = "mi")]
+    pub planner: String,
+    /// rate | filament (default: the scenario's)
+    #[arg(long)]
+    pub plume: Option<String>,
+    /// Host every stage in this one process (no iceoryx2).
+    #[arg(long)]
+    pub in_process: bool,
+    /// Output directory.
+    #[arg(long, default_value = "mission-out")]
+    pub out: PathBuf,
+    /// Run the whole duration even after the leak is found.
+    #[arg(long)]
+    pub full: bool,
+    /// Simulated duration (s).
+    #[arg(long, default_value_t = 900.0)]
+    pub duration_s: f64,
+    /// Success confirmation window (s).
+    #[arg(long, default_value_t = 30.0)]
+    pub confirm_s: f64,
+    /// Particles per robot (default: the estimator's, 10,000).
+    #[arg(long)]
+    pub particles: Option<usize>,
+}
+
+const SCENARIOS: &[(&str, &str)] = &[
+    ("a", include_str!("../scenarios/a.toml")),
+    ("b", include_str!("../scenarios/b.toml")),
+    ("c", include_str!("../scenarios/c.toml")),
+    ("d", include_str!("../scenarios/d.toml")),
+    ("d50", include_str!("../scenarios/d50.toml")),
+    ("d75", include_str!("../scenarios/d75.toml")),
+    ("d100", include_str!("../scenarios/d100.toml")),
+    ("d125", include_str!("../scenarios/d125.toml")),
+    ("d150", include_str!("../scenarios/d150.toml")),
+    ("e", include_str!("../scenarios/e.toml")),
+];
+
+/// The scenario for a name or file, with the command line's overrides applied.
+pub fn load_scenario(args: &MissionArgs) -> Result<sim::world::Scenario> {
+    let text = match SCENARIOS.iter().find(|(n, _)| *n == args.scenario) {
+        Some((_, t)) => t.to_string(),
+        None => std::fs::read_to_string(&args.scenario)
+            .with_context(|| format!("--scenario {:?} is neither a built-in name nor a readable file", args.scenario))?,
+    };
+    let mut scenario = sim::world::Scenario::from_toml_str(&text).map_err(|e| anyhow!("scenario {}: {e}", args.scenario))?;
+    if let Some(n) = args.agents {
+        if n == 0 || n > scenario.agents.len() {
+            bail!("--agents {n}: the scenario has {} starts", scenario.agents.len());
+        }
+        scenario.agents.truncate(n);
+    }
+    if let Some(p) = &args.plume {
+        scenario.plume = match p.as_str() {
+            "rate" => sim::plume::PlumeKind::Rate,
+            "filament" => sim::plume::PlumeKind::Filament,
+            other => bail!("--plume {other:?}: rate or filament"),
+        };
+    }
+    scenario.duration_s = args.duration_s;
+    scenario.seed = args.seed;
+    scenario.validate().map_err(|e| anyhow!("scenario: {e}"))?;
+    Ok(scenario)
+}
+
+/// Every stage's config for one robot, derived from the scenario.
+#[derive(Debug, Clone)]
+pub struct RobotConfigs {
+    /// Sensor ingest.
+    pub ingest: sensor_ingest::Config,
+    /// Estimator.
+    pub estimator: estimator::stage::StageConfig,
+    /// Waypoint optimizer.
+    pub waypoints: waypoint_optimizer::stage::StageConfig,
+    /// Trajectory planner.
+    pub trajectory: trajectory_planner::Config,
+    /// Controller.
+    pub controller: controller::stage::StageConfig,
+    /// Radio gateway.
+    pub radio: radio_gateway::stage::StageConfig,
+}
+
+/// UDP base ports of a mission (see `demait-sim`'s port convention).
+#[derive(Debug, Clone, Copy)]
+pub struct Ports {
+    /// MAVLink base port.
+    pub mavlink: u16,
+    /// Radio base port.
+    pub radio: u16,
+}
+
+impl Ports {
+    /// Ports unlikely to collide with another mission on this machine.
+    pub fn for_this_process() -> Self {
+        let slot = (std::process::id() % 400) as u16;
+        Self { mavlink: 20_000 + slot * 40, radio: 40_000 + slot * 40 }
+    }
+}
+
+/// The configs of robot `agent` for `scenario`.
+pub fn robot_configs(scenario: &sim::world::Scenario, agent: u32, ports: Ports, particles: Option<usize>) -> RobotConfigs {
+    let (lo, hi) = (scenario.area_min_m, scenario.area_max_m);
+    let mut estimator = estimator::stage::StageConfig::default();
+    estimator.filter.prior.lower[0] = lo[0];
+    estimator.filter.prior.lower[1] = lo[1];
+    estimator.filter.prior.upper[0] = hi[0];
+    estimator.filter.prior.upper[1] = hi[1];
+    if let Some(n) = particles {
+        estimator.filter.particle_count = n;
+    }
+    let mut waypoints = waypoint_optimizer::stage::StageConfig::default();
+    waypoints.optimizer.area_min_m = lo;
+    waypoints.optimizer.area_max_m = hi;
+    let mut controller = controller::stage::StageConfig::default();
+    controller.control.area_min_m = [lo[0], lo[1], 0.0];
+    controller.control.area_max_m = [hi[0], hi[1], controller.control.area_max_m[2]];
+    controller.transport.udp_local_address = format!("127.0.0.1:{}", ports.mavlink + 2 * agent as u16 + 1);
+    controller.transport.udp_autopilot_address = format!("127.0.0.1:{}", ports.mavlink + 2 * agent as u16);
+    controller.mavlink.origin = controller::frames::Geodetic {
+        latitude_deg: scenario.origin.latitude_deg,
+        longitude_deg: scenario.origin.longitude_deg,
+        height_m: scenario.origin.height_m,
+    };
+    let mut radio = radio_gateway::stage::StageConfig::default();
+    radio.link = radio_gateway::stage::LinkConfig::Simulator { base_port: ports.radio };
+    RobotConfigs {
+        ingest: sensor_ingest::Config::default(),
+        estimator,
+        waypoints,
+        trajectory: trajectory_planner::Config::default(),
+        controller,
+        radio,
+    }
+}
+
+/// Everything a mission run produced.
+#[derive(Debug, Default)]
+pub struct Outcome {
+    /// Estimates of every robot.
+    pub recorder: Recorder,
+    /// True source terms.
+    pub truth: [f64; 8],
+    /// True positions over time: (t_s, positions).
+    pub tracks: Vec<(f64, Vec<[f64; 3]>)>,
+    /// Simulated time reached (ns).
+    pub sim_end_ns: u64,
+    /// Latest counters per "a<agent>.<stage>.<name>".
+    pub counters: BTreeMap<String, u64>,
+    /// Stage restarts by the supervisor.
+    pub restarts: u64,
+}
+
+fn stage_seed(seed: u64, agent: u32, stage: StageKind) -> u64 {
+    seed.wrapping_mul(1_000_003).wrapping_add(u64::from(agent) * 100 + u64::from(stage.code()))
+}
+
+fn write_toml<T: Serialize>(path: &Path, value: &T) -> Result<()> {
+    let text = toml::to_string(value).with_context(|| format!("cannot serialize {}", path.display()))?;
+    std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))
+}
+
+fn binary_for(stage: StageKind) -> &'static str {
+    match stage {
+        StageKind::SensorIngest => "demait-sensor-ingest",
+        StageKind::Estimator => "demait-estimator",
+        StageKind::WaypointOptimizer => "demait-waypoint-optimizer",
+        StageKind::TrajectoryPlanner => "demait-trajectory-planner",
+        StageKind::Controller => "demait-controller",
+        StageKind::RadioGateway => "demait-radio-gateway",
+        _ => "demait-sim",
+    }
+}
+
+/// Writes configs and the launch file of a multi-process mission; returns the launch file.
+fn write_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs, prefix: &str, ports: Ports) -> Result<crate::launch::LaunchFile> {
+    use crate::launch::{LaunchFile, ProcessSpec, RestartPolicy, SupervisorSection};
+    let config_dir = out.join("config");
+    std::fs::create_dir_all(&config_dir)?;
+    write_toml(&out.join("scenario.toml"), scenario)?;
+    let mut processes = Vec::new();
+    let env: BTreeMap<String, String> = [("RUST_LOG".to_string(), std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()))].into();
+    for agent in 0..scenario.agents.len() as u32 {
+        let c = robot_configs(scenario, agent, ports, args.particles);
+        let files: [(StageKind, Box<dyn Fn(&Path) -> Result<()>>); 6] = [
+            (StageKind::SensorIngest, Box::new({ let v = c.ingest.clone(); move |p: &Path| write_toml(p, &v) })),
+            (StageKind::Estimator, Box::new({ let v = c.estimator.clone(); move |p: &Path| write_toml(p, &v) })),
+            (StageKind::WaypointOptimizer, Box::new({ let v = c.waypoints.clone(); move |p: &Path| write_toml(p, &v) })),
+            (StageKind::TrajectoryPlanner, Box::new({ let v = c.trajectory.clone(); move |p: &Path| write_toml(p, &v) })),
+            (StageKind::Controller, Box::new({ let v = c.controller.clone(); move |p: &Path| write_toml(p, &v) })),
+            (StageKind::RadioGateway, Box::new({ let v = c.radio.clone(); move |p: &Path| write_toml(p, &v) })),
+        ];
+        for (stage, write) in files {
+            let file = PathBuf::from("config").join(format!("a{agent}_{}.toml", stage.name()));
+            write(&out.join(&file))?;
+            processes.push(ProcessSpec {
+                name: format!("a{agent}_{}", stage.name()),
+                binary: binary_for(stage).into(),
+                args: vec![
+                    "--agent".into(),
+                    agent.to_string(),
+                    "--lockstep".into(),
+                    "--iox-prefix".into(),
+                    prefix.into(),
+                    "--seed".into(),
+                    stage_seed(args.seed, agent, stage).to_string(),
+                ],
+                config: Some(file),
+                restart: RestartPolicy::OnFailure,
+                backoff_ms: 100,
+                max_restarts: 20,
+                restart_window_s: 60.0,
+                env: env.clone(),
+            });
+        }
+    }
+    processes.push(ProcessSpec {
+        name: "sim".into(),
+        binary: "demait-sim".into(),
+        args: vec![
+            "--scenario".into(),
+            out.join("scenario.toml").display().to_string(),
+            "--seed".into(),
+            args.seed.to_string(),
+            "--iox-prefix".into(),
+            prefix.into(),
+            "--mavlink-base-port".into(),
+            ports.mavlink.to_string(),
+            "--radio-base-port".into(),
+            ports.radio.to_string(),
+        ],
+        config: None,
+        restart: RestartPolicy::Never,
+        backoff_ms: 100,
+        max_restarts: 0,
+        restart_window_s: 60.0,
+        env,
+    });
+    let launch = LaunchFile { supervisor: SupervisorSection { stop_grace_s: 5.0, primary: Some("sim".into()) }, processes };
+    write_toml(&out.join("launch.toml"), &launch)?;
+    Ok(launch)
+}
+
+fn estimate_point(e: &ipc_types::Estimate) -> EstimatePoint {
+    EstimatePoint {
+        agent: e.header.agent,
+        stamp_ns: e.header.stamp_ns,
+        mean_m: [e.mean[0], e.mean[1], e.mean[2]],
+        std_m: [e.std[0], e.std[1], e.std[2]],
+    }
+}
+
+fn record_truth(outcome: &mut Outcome, truth: &ipc_types::GroundTruth) {
+    outcome.truth = truth.source;
+    let n = (truth.agent_count as usize).min(ipc_types::MAX_AGENTS);
+    let t_s = truth.header.stamp_ns as f64 * 1e-9;
+    if outcome.tracks.last().is_none_or(|(t, _)| *t < t_s) {
+        outcome.tracks.push((t_s, truth.positions_m[..n].to_vec()));
+    }
+    outcome.sim_end_ns = outcome.sim_end_ns.max(truth.header.stamp_ns);
+}
+
+fn record_health(outcome: &mut Outcome, h: &ipc_types::Health) {
+    let stage = StageKind::from_code(h.stage).map_or("unknown", StageKind::name);
+    for c in h.counters.iter().take((h.counter_count as usize).min(ipc_types::HEALTH_COUNTERS)) {
+        outcome.counters.insert(format!("a{}.{stage}.{}", h.header.agent, ipc_types::name_str(&c.name)), c.value);
+    }
+}
+
+fn found(outcome: &Outcome, criterion: SuccessCriterion, now_ns: u64) -> bool {
+    let truth = [outcome.truth[0], outcome.truth[1], outcome.truth[2]];
+    outcome.recorder.time_to_success_s(truth, criterion, now_ns).is_some()
+}
+
+fn progress(outcome: &Outcome, started: Instant, last: &mut Instant) {
+    if last.elapsed() < Duration::from_secs(2) {
+        return;
+    }
+    *last = Instant::now();
+    let t = outcome.sim_end_ns;
+    let truth = [outcome.truth[0], outcome.truth[1], outcome.truth[2]];
+    let (e, s) = outcome.recorder.team_at(t, truth).unwrap_or((f64::NAN, f64::NAN));
+    eprintln!("  sim {:6.1} s  wall {:5.1} s  error {:6.2} m  std {:6.2} m", t as f64 * 1e-9, started.elapsed().as_secs_f64(), e, s);
+}
+
+fn run_processes(scenario: &sim::world::Scenario, args: &MissionArgs, criterion: SuccessCriterion) -> Result<Outcome> {
+    let prefix = format!("dmm{}_", std::process::id());
+    let ports = Ports::for_this_process();
+    let launch = write_launch(&args.out, scenario, args, &prefix, ports)?;
+    let node = runtime::ipc::tool_node("mission_recorder", Some(&prefix))?;
+    let agents = scenario.agents.len() as u32;
+    let mut estimates = (0..agents).map(|a| runtime::ipc::TopicSubscriber::<EstimateTopic>::new(&node, a)).collect::<Result<Vec<_>, _>>()?;
+    let mut health = (0..agents).map(|a| runtime::ipc::TopicSubscriber::<HealthTopic>::new(&node, a)).collect::<Result<Vec<_>, _>>()?;
+    let mut truth = runtime::ipc::TopicSubscriber::<GroundTruthTopic>::new(&node, 0)?;
+    let mut supervisor = crate::launch::Supervisor::new(launch, args.out.clone());
+    let stop = install_stop_flag();
+    supervisor.start_all()?;
+    let mut outcome = Outcome::default();
+    let started = Instant::now();
+    let mut last_progress = Instant::now();
+    let mut asked_to_stop = false;
+    loop {
+        let primary_exited = supervisor.poll();
+        for s in &mut estimates {
+            s.drain(|e| outcome.recorder.push(estimate_point(e)));
+        }
+        for s in &mut health {
+            s.drain(|h| record_health(&mut outcome, h));
+        }
+        truth.drain(|t| record_truth(&mut outcome, t));
+        if primary_exited {
+            break;
+        }
+        if stop.load(std::sync::atomic::Ordering::Relaxed) && !asked_to_stop {
+            eprintln!("demait mission: interrupted, stopping the simulation");
+            supervisor.signal("sim", libc::SIGTERM);
+            asked_to_stop = true;
+        }
+        if !args.full && !asked_to_stop && found(&outcome, criterion, outcome.sim_end_ns) {
+            supervisor.signal("sim", libc::SIGTERM);
+            asked_to_stop = true;
+        }
+        progress(&outcome, started, &mut last_progress);
+        truth.wait(Duration::from_millis(20));
+    }
+    supervisor.stop_all();
+    for s in &mut estimates {
+        s.drain(|e| outcome.recorder.push(estimate_point(e)));
+    }
+    for s in &mut health {
+        s.drain(|h| record_health(&mut outcome, h));
+    }
+    truth.drain(|t| record_truth(&mut outcome, t));
+    outcome.restarts = supervisor.restarts;
+    if let Some(exit) = supervisor.events.iter().rev().find(|e| e.process == "sim" && e.what == "exited") {
+        if exit.cause != "exit code 0" {
+            bail!("the simulator ended with {}; see the log above", exit.cause);
+        }
+    }
+    Ok(outcome)
+}
+
+fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, criterion: SuccessCriterion) -> Result<Outcome> {
+    use runtime::link::{memory_pair, DatagramLink};
+    let agents = scenario.agents.len() as u32;
+    let ports = Ports::for_this_process();
+    let mut host = runtime::memory::InProcess::new();
+    let (mut sim_mavlink, mut sim_radio): (Vec<Box<dyn DatagramLink>>, Vec<Box<dyn DatagramLink>>) = (Vec::new(), Vec::new());
+    let (mut robot_mavlink, mut robot_radio) = (Vec::new(), Vec::new());
+    for _ in 0..agents {
+        let (a, b) = memory_pair();
+        sim_mavlink.push(Box::new(a));
+        robot_mavlink.push(b);
+        let (a, b) = memory_pair();
+        sim_radio.push(Box::new(a));
+        robot_radio.push(b);
+    }
+    let mut ports_decl = PortDeclarations::new();
+    let sim_stage = sim::stage::SimStage::new(scenario.clone(), args.seed, &mut ports_decl, sim_mavlink, sim_radio)?;
+    host.add(Box::new(sim_stage), ports_decl, 0);
+    for (agent, (mavlink, radio)) in (0..agents).zip(robot_mavlink.into_iter().zip(robot_radio)) {
+        let c = robot_configs(scenario, agent, ports, args.particles);
+        let mut p = PortDeclarations::new();
+        let s = sensor_ingest::stage::SensorIngestStage::new(c.ingest, agent, true, &mut p)?;
+        host.add(Box::new(s), p, 0);
+        let mut p = PortDeclarations::new();
+        let s = estimator::stage::EstimatorStage::new(c.estimator, agent, Some(stage_seed(args.seed, agent, StageKind::Estimator)), &mut p)?;
+        host.add(Box::new(s), p, 0);
+        let mut p = PortDeclarations::new();
+        let s = waypoint_optimizer::stage::WaypointOptimizerStage::new(c.waypoints, agent, &mut p)?;
+        host.add(Box::new(s), p, 0);
+        let mut p = PortDeclarations::new();
+        let s = trajectory_planner::stage::TrajectoryPlannerStage::new(c.trajectory, agent, &mut p)?;
+        host.add(Box::new(s), p, 0);
+        let mut p = PortDeclarations::new();
+        let s = controller::stage::ControllerStage::new_with_link(c.controller, agent, &mut p, Box::new(mavlink))?;
+        host.add(Box::new(s), p, 0);
+        let mut p = PortDeclarations::new();
+        let key = radio_gateway::stage::parse_team_key(&c.radio.team_key_hex)?;
+        let s = radio_gateway::stage::RadioGatewayStage::new_with_link(c.radio.gateway, agent, &key, &mut p, Box::new(radio))?;
+        host.add(Box::new(s), p, 0);
+    }
+    let mut estimates: Vec<_> = (0..agents).map(|a| host.probe::<EstimateTopic>(a)).collect();
+    let mut truth = host.probe::<GroundTruthTopic>(0);
+    let mut outcome = Outcome::default();
+    let started = Instant::now();
+    let mut last_progress = Instant::now();
+    let end_ns = (scenario.duration_s * 1e9) as u64;
+    let full = args.full;
+    host.run(0, end_ns, 100_000_000, |_, now| {
+        for p in &mut estimates {
+            p.drain(|e| outcome.recorder.push(estimate_point(e)));
+        }
+        truth.drain(|t| record_truth(&mut outcome, t));
+        outcome.sim_end_ns = outcome.sim_end_ns.max(now);
+        progress(&outcome, started, &mut last_progress);
+        full || !found(&outcome, criterion, now)
+    })?;
+    for (i, stage) in host.stages().enumerate() {
+        let kind = stage.kind();
+        let agent = if kind == StageKind::Simulator { 0 } else { ((i - 1) / 6) as u32 };
+        stage.counters(&mut |name, value| {
+            outcome.counters.insert(format!("a{agent}.{}.{name}", kind.name()), value);
+        });
+    }
+    Ok(outcome)
+}
+
+fn counter_sum(counters: &BTreeMap<String, u64>, stage: &str, name: &str) -> u64 {
+    counters.iter().filter(|(k, _)| k.split('.').nth(1) == Some(stage) && k.ends_with(&format!(".{name}"))).map(|(_, v)| v).sum()
+}
+
+/// Runs a mission.
+pub fn run(args: MissionArgs) -> Result<()> {
+    if args.planner != "mi" {
+        bail!("--planner {}: only the MI planner is built yet; the raster and clustering baselines come with issue #10", args.planner);
+    }
+    let scenario = load_scenario(&args)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    let criterion = SuccessCriterion { confirmation_s: args.confirm_s, ..SuccessCriterion::default() };
+    eprintln!(
+        "demait mission: scenario {} · {} robots · planner {} · seed {} · {}",
+        scenario.name,
+        scenario.agents.len(),
+        args.planner,
+        args.seed,
+        if args.in_process { "in-process" } else { "processes" }
+    );
+    let started = Instant::now();
+    let outcome = if args.in_process { run_in_process(&scenario, &args, criterion)? } else { run_processes(&scenario, &args, criterion)? };
+    let wall_s = started.elapsed().as_secs_f64();
+    let truth_xyz = [scenario.source.x_m, scenario.source.y_m, scenario.source.z_m];
+    let end = outcome.sim_end_ns;
+    let time_to_success = outcome.recorder.time_to_success_s(truth_xyz, criterion, end);
+    let (final_error, final_std) = outcome.recorder.team_at(end, truth_xyz).unwrap_or((f64::NAN, f64::NAN));
+    let c = &outcome.counters;
+    let delivered = counter_sum(c, "sensor_ingest", "published") + counter_sum(c, "radio_gateway", "measurements_received");
+    let seen = counter_sum(c, "estimator", "observations_accepted") + counter_sum(c, "estimator", "observations_rejected") + counter_sum(c, "estimator", "duplicates");
+    let result = serde_json::json!({
+        "scenario": scenario.name,
+        "seed": args.seed,
+        "agents": scenario.agents.len(),
+        "planner": args.planner,
+        "plume": match scenario.plume { sim::plume::PlumeKind::Rate => "rate", sim::plume::PlumeKind::Filament => "filament" },
+        "host": if args.in_process { "in-process" } else { "processes" },
+        "success": time_to_success.is_some(),
+        "time_to_success_s": time_to_success,
+        "final_error_m": final_error,
+        "final_std_m": final_std,
+        "sim_time_s": end as f64 * 1e-9,
+        "wall_s": wall_s,
+        "digest": outcome.recorder.digest(),
+        "counters": {
+            "measurements_published": counter_sum(c, "sensor_ingest", "published"),
+            "measurements_received": counter_sum(c, "estimator", "observations_accepted"),
+            // delivered to an estimator's inputs (own + relayed) but never folded, rejected or
+            // recognised as a duplicate by it (the last tick's in-flight ones count here too)
+            "measurements_lost": delivered.saturating_sub(seen),
+            "frames_rejected": counter_sum(c, "radio_gateway", "frames_rejected"),
+            "restarts": outcome.restarts,
+        },
+        "stage_counters": c,
+        "timeline": outcome.recorder.timeline(truth_xyz, end, 10.0),
+    });
+    let path = args.out.join("result.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&result)?)?;
+    crate::pictures::write_pictures(&args.out, &scenario, &outcome, truth_xyz)?;
+    println!(
+        "{} after {:.0} s simulated ({:.1} s wall): error {:.2} m, std {:.2} m, time to success {}, digest {}",
+        if time_to_success.is_some() { "FOUND" } else { "NOT FOUND" },
+        end as f64 * 1e-9,
+        wall_s,
+        final_error,
+        final_std,
+        time_to_success.map_or("—".to_string(), |t| format!("{t:.0} s")),
+        outcome.recorder.digest()
+    );
+    println!("wrote {}, map.svg, error.svg", path.display());
+    Ok(())
+}
+
+/// Runs a launch file until SIGTERM/SIGINT or until its primary process exits.
+pub fn supervise(launch_path: &Path) -> Result<()> {
+    let launch = crate::launch::LaunchFile::load(launch_path)?;
+    let base = launch_path.parent().map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("."));
+    let mut supervisor = crate::launch::Supervisor::new(launch, base);
+    let stop = install_stop_flag();
+    supervisor.start_all()?;
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        if supervisor.poll() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    supervisor.stop_all();
+    Ok(())
+}
+
+static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+extern "C" fn on_stop_signal(_: libc::c_int) {
+    STOP.store(true, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// SIGINT/SIGTERM set a flag the supervisor loop polls.
+pub fn install_stop_flag() -> &'static std::sync::atomic::AtomicBool {
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, on_stop_signal as usize);
+        libc::signal(libc::SIGTERM, on_stop_signal as usize);
+    }
+    &STOP
+}
