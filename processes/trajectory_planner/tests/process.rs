@@ -1,6 +1,7 @@
 //! `demait-trajectory-planner` as a process (wall clock, iceoryx2): it receives `Waypoints` and a
 //! `VehicleState`, publishes a `Trajectory` starting at the vehicle's position, and exits 0 on
 //! SIGTERM.
+#![allow(clippy::needless_range_loop)] // index loops over axes read clearer here
 
 use ipc_types::{HealthTopic, TrajectoryTopic, VehicleStateTopic, WaypointsTopic};
 use runtime::ipc::{TopicPublisher, TopicSubscriber};

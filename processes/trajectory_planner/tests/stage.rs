@@ -1,6 +1,7 @@
 //! The stage in-process (`runtime::memory::InProcess`) against a scripted producer of
 //! `VehicleState` and `Waypoints`: successive trajectories join without a jump, the fallback and
 //! failures are counted, nothing infeasible or non-finite is published.
+#![allow(clippy::needless_range_loop)] // index loops over axes read clearer here
 
 use ipc_types::{StageKind, TrajectoryTopic, VehicleStateTopic, WaypointsTopic, MAX_AGENTS, MAX_HORIZON};
 use runtime::memory::InProcess;
@@ -275,7 +276,7 @@ fn waypoints_without_own_row_are_ignored_and_nan_never_published() {
         Event::Waypoints { stamp_ns: 10 * MS, compute_time_ns: 10 * MS, rows: vec![(1, vec![[5.0, 0.0, 2.0]]), (2, vec![[0.0, 5.0, 2.0]])] },
     );
     let nan = waypoints_event(100 * MS, 10 * MS, vec![[5.0, f64::NAN, 2.0]]);
-    let r = run(vec![vehicle, not_ours, nan], 1 * S, false);
+    let r = run(vec![vehicle, not_ours, nan], S, false);
     assert!(r.published.is_empty());
     assert_eq!(counter(&r.host, "waypoints_received"), 2);
     assert_eq!(counter(&r.host, "waypoints_no_row"), 1);
@@ -287,7 +288,7 @@ fn waypoints_wait_for_the_vehicle_state_and_a_past_takeover_moves_to_now() {
     // waypoints first (take-over 50 ms), vehicle state only at 300 ms: planned then, at now
     let wp = waypoints_event(40 * MS, 10 * MS, vec![[4.0, 3.0, 2.0], [8.0, 0.0, 2.0]]);
     let vehicle = (300 * MS, Event::Vehicle { position_m: [1.0, 1.0, 2.0], velocity_m_s: [0.0; 3] });
-    let r = run(vec![wp, vehicle], 1 * S, false);
+    let r = run(vec![wp, vehicle], S, false);
     assert_eq!(r.published.len(), 1);
     let (m, t, _) = &r.published[0];
     // the planner sees the vehicle state on the first tick after it was sent
@@ -302,7 +303,7 @@ fn a_restarted_planner_joins_the_trajectory_from_the_topic_history() {
     // first life: one plan
     let wp1 = waypoints_event(10 * MS, 200 * MS, vec![[6.0, 2.0, 2.0], [10.0, 8.0, 3.0]]);
     let vehicle = (MS, Event::Vehicle { position_m: [0.0, 0.0, 2.0], velocity_m_s: [0.0; 3] });
-    let first_life = run(vec![vehicle.clone(), wp1], 1 * S, false);
+    let first_life = run(vec![vehicle.clone(), wp1], S, false);
     let (message, old, _) = first_life.published[0].clone();
 
     // second life: the history holds that trajectory; the vehicle state is stale (at the start
