@@ -1,5 +1,6 @@
 //! The controller as a runtime stage: `Trajectory` and `NeighborState` in, `VehicleState` out, and
-//! MAVLink to the autopilot through an injected byte [`Link`] (UDP, serial, or in-memory).
+//! MAVLink to the autopilot through an injected [`DatagramLink`] (UDP, serial, or the runtime's
+//! in-memory pair, as the simulator's stage uses).
 //!
 //! Each activation at `now` (the host's clock, the only one):
 //! 1. takes the newest trajectory (validated, else the previous one stays) and every neighbour state;
@@ -16,20 +17,19 @@
 use crate::mavlink_link::{LinkConfig, LinkCounters, LinkSetupError, MavlinkLink, OffboardPhase, VehicleState};
 use crate::neighbours::NeighbourObservation;
 use crate::trajectory::PolynomialTrajectory;
-use crate::transport::{Link, LinkError, SerialLink, UdpLink};
+use crate::transport::{LinkError, SerialLink, StreamAsDatagrams};
 use crate::watchdog::SafetyMode;
 use crate::{Command, Controller, ControllerCounters};
 use ipc_types::{NeighborStateTopic, StageKind, TrajectoryTopic, VehicleStateTopic};
+use runtime::link::{DatagramLink, UdpLink};
 use runtime::{Context, Input, Output, PortDeclarations, Stage, StageError};
 use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
 
-/// Bytes read from the link per receive call: larger than any UDP datagram PX4 sends (MAVLink
-/// frames are ≤ 280 B; PX4 packs several per datagram, below the 1500 B MTU).
-const RECEIVE_CHUNK_BYTES: usize = 2048;
-/// Receive calls per activation at most, so a flooding peer cannot starve the control loop:
-/// 64 × 2 KiB = 128 KiB, ~100× the telemetry of one 20 ms period.
-const MAX_RECEIVES_PER_STEP: usize = 64;
+/// Datagrams read per activation at most, so a flooding peer cannot starve the control loop:
+/// the simulator and PX4 SITL send one MAVLink frame per datagram, ~4 per 20 ms period; 256 is
+/// over a second of telemetry. The rest waits for the next activation (order kept).
+const MAX_RECEIVES_PER_STEP: usize = 256;
 /// Neighbour states kept at most (one per teammate; the id space is untrusted): 2 × MAX_AGENTS.
 const MAX_NEIGHBOURS: usize = 2 * ipc_types::MAX_AGENTS;
 
@@ -109,9 +109,17 @@ pub enum StageBuildError {
     /// The MAVLink configuration is invalid.
     #[error("mavlink config: {0}")]
     Mavlink(#[from] LinkSetupError),
-    /// The transport could not be opened.
+    /// The serial transport could not be opened.
     #[error("transport: {0}")]
     Transport(#[from] LinkError),
+    /// The UDP socket could not be bound.
+    #[error("cannot bind UDP {address}: {source}")]
+    Bind {
+        /// The local address.
+        address: String,
+        /// The cause.
+        source: std::io::Error,
+    },
     /// An address in the transport config does not parse.
     #[error("invalid address {address:?}: {reason}")]
     Address {
@@ -173,7 +181,7 @@ pub struct ControllerStage {
     vehicle_state_out: Output<VehicleStateTopic>,
     controller: Controller,
     mavlink: MavlinkLink,
-    link: Box<dyn Link>,
+    link: Box<dyn DatagramLink>,
     trajectory: Option<PolynomialTrajectory>,
     neighbours: Vec<NeighbourObservation>,
     last_published: Option<VehicleState>,
@@ -181,7 +189,6 @@ pub struct ControllerStage {
     period_ns: u64,
     next_control_ns: u64,
     counters: StageCounters,
-    receive_buffer: Vec<u8>,
 }
 
 fn parse_address(text: &str) -> Result<SocketAddr, StageBuildError> {
@@ -191,17 +198,18 @@ fn parse_address(text: &str) -> Result<SocketAddr, StageBuildError> {
 }
 
 /// Opens the configured transport.
-pub fn open_transport(config: &TransportConfig) -> Result<Box<dyn Link>, StageBuildError> {
+pub fn open_transport(config: &TransportConfig) -> Result<Box<dyn DatagramLink>, StageBuildError> {
     Ok(match config.kind {
         TransportKind::Udp => {
             let peer = if config.udp_autopilot_address.trim().is_empty() { None } else { Some(parse_address(&config.udp_autopilot_address)?) };
-            let link = UdpLink::bind(&config.udp_local_address, peer)?;
+            let local = parse_address(&config.udp_local_address)?;
+            let link = UdpLink::bind(local, peer).map_err(|source| StageBuildError::Bind { address: config.udp_local_address.clone(), source })?;
             tracing::info!(local = ?link.local_addr().ok(), ?peer, "MAVLink over UDP");
             Box::new(link)
         }
         TransportKind::Serial => {
             tracing::info!(path = %config.serial_path, baud = config.serial_baud_rate, "MAVLink over serial");
-            Box::new(SerialLink::open(&config.serial_path, config.serial_baud_rate)?)
+            Box::new(StreamAsDatagrams(SerialLink::open(&config.serial_path, config.serial_baud_rate)?))
         }
     })
 }
@@ -214,7 +222,7 @@ impl ControllerStage {
     }
 
     /// Builds the stage over an injected link (an in-memory one in the in-process host and tests).
-    pub fn new_with_link(mut config: StageConfig, agent: u32, ports: &mut PortDeclarations, link: Box<dyn Link>) -> Result<Self, StageBuildError> {
+    pub fn new_with_link(mut config: StageConfig, agent: u32, ports: &mut PortDeclarations, link: Box<dyn DatagramLink>) -> Result<Self, StageBuildError> {
         if config.control.agent_id != 0 && config.control.agent_id != agent {
             tracing::warn!(config = config.control.agent_id, agent, "control.agent_id differs from --agent: using --agent");
         }
@@ -243,7 +251,6 @@ impl ControllerStage {
             period_ns,
             next_control_ns: 0,
             counters: StageCounters::default(),
-            receive_buffer: vec![0; RECEIVE_CHUNK_BYTES],
         })
     }
 
@@ -317,20 +324,17 @@ impl ControllerStage {
 
     fn read_link(&mut self, now_ns: u64) {
         for _ in 0..MAX_RECEIVES_PER_STEP {
-            let n = match self.link.receive(&mut self.receive_buffer) {
-                Ok(0) => break,
-                Ok(n) => n.min(self.receive_buffer.len()),
+            let datagram = match self.link.try_recv() {
+                Ok(Some(datagram)) => datagram,
+                Ok(None) => break,
                 Err(error) => {
                     self.counters.link_receive_errors += 1;
                     tracing::debug!(%error, "link receive failed");
                     break;
                 }
             };
-            self.counters.link_bytes_received += n as u64;
-            let reply = match self.receive_buffer.get(..n) {
-                Some(bytes) => self.mavlink.feed(now_ns, bytes),
-                None => Vec::new(),
-            };
+            self.counters.link_bytes_received += datagram.len() as u64;
+            let reply = self.mavlink.feed(now_ns, &datagram);
             self.send(&reply);
         }
     }
@@ -427,7 +431,7 @@ impl Stage for ControllerStage {
     }
 
     fn wake_descriptors(&self) -> Vec<i32> {
-        self.link.raw_descriptor().into_iter().collect()
+        self.link.raw_fd().into_iter().collect()
     }
 
     /// At most 16 counters fit a health message together with the host's, most important first:

@@ -1,9 +1,7 @@
 //! Thin byte transports for the MAVLink link: UDP (PX4 SITL, our simulator) and serial (hardware;
 //! `serialport` without libudev). Both are non-blocking on receive.
 
-use std::collections::VecDeque;
 use std::io::{ErrorKind, Read, Write};
-use std::sync::{Arc, Mutex};
 use std::net::{SocketAddr, UdpSocket};
 use std::time::Duration;
 
@@ -122,61 +120,32 @@ impl Link for SerialLink {
     }
 }
 
-/// One end of an in-memory byte link (see [`memory_link_pair`]): for the in-process simulator
-/// host and tests, where the autopilot is a value in the same process.
-#[derive(Debug, Clone)]
-pub struct MemoryLink {
-    inbox: Arc<Mutex<VecDeque<u8>>>,
-    outbox: Arc<Mutex<VecDeque<u8>>>,
-    capacity_bytes: usize,
-}
+/// The in-memory pair the in-process hosts use (the runtime's, shared with the simulator's
+/// stage): `memory_link_pair()` gives two connected [`MemoryLink`] ends.
+pub use runtime::link::{memory_pair as memory_link_pair, MemoryLink};
 
-/// Bytes an in-memory link queues per direction before dropping the oldest: 1 MiB, ~10 s of
-/// 50 Hz telemetry nobody reads (a real UDP socket buffer drops too, just sooner).
-pub const MEMORY_LINK_CAPACITY_BYTES: usize = 1 << 20;
-
-/// Two connected in-memory ends: what one sends the other receives, in order, without loss
-/// (up to [`MEMORY_LINK_CAPACITY_BYTES`] queued per direction).
-pub fn memory_link_pair() -> (MemoryLink, MemoryLink) {
-    let a_to_b = Arc::new(Mutex::new(VecDeque::new()));
-    let b_to_a = Arc::new(Mutex::new(VecDeque::new()));
-    (
-        MemoryLink { inbox: b_to_a.clone(), outbox: a_to_b.clone(), capacity_bytes: MEMORY_LINK_CAPACITY_BYTES },
-        MemoryLink { inbox: a_to_b, outbox: b_to_a, capacity_bytes: MEMORY_LINK_CAPACITY_BYTES },
-    )
-}
-
-impl MemoryLink {
-    /// Bytes waiting to be received at this end.
-    pub fn pending_bytes(&self) -> usize {
-        self.inbox.lock().map_or(0, |q| q.len())
+/// A byte-stream link seen as the runtime's datagram link: each receive is one "datagram" of
+/// whatever bytes were waiting (MAVLink frames are reassembled by the decoder either way).
+impl<L: Link> runtime::link::DatagramLink for StreamAsDatagrams<L> {
+    fn send(&mut self, datagram: &[u8]) -> std::io::Result<()> {
+        self.0.send(datagram).map_err(std::io::Error::other)
     }
 
-    /// Receives everything waiting at this end.
-    pub fn receive_all(&mut self) -> Vec<u8> {
-        self.inbox.lock().map(|mut q| q.drain(..).collect()).unwrap_or_default()
-    }
-}
-
-impl Link for MemoryLink {
-    fn send(&mut self, bytes: &[u8]) -> Result<(), LinkError> {
-        // A poisoned lock means the other end panicked mid-send; the queue itself is still valid.
-        let mut queue = self.outbox.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
-        queue.extend(bytes.iter().copied());
-        let excess = queue.len().saturating_sub(self.capacity_bytes);
-        queue.drain(..excess);
-        Ok(())
-    }
-
-    fn receive(&mut self, buffer: &mut [u8]) -> Result<usize, LinkError> {
-        let mut queue = self.inbox.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
-        let n = buffer.len().min(queue.len());
-        for (dst, src) in buffer.iter_mut().zip(queue.drain(..n)) {
-            *dst = src;
+    fn try_recv(&mut self) -> std::io::Result<Option<Vec<u8>>> {
+        let mut buffer = [0u8; 1024];
+        match self.0.receive(&mut buffer).map_err(std::io::Error::other)? {
+            0 => Ok(None),
+            n => Ok(buffer.get(..n).map(<[u8]>::to_vec)),
         }
-        Ok(n)
+    }
+
+    fn raw_fd(&self) -> Option<i32> {
+        self.0.raw_descriptor()
     }
 }
+
+/// Adapter: a [`Link`] (serial port) used where a `runtime::link::DatagramLink` is expected.
+pub struct StreamAsDatagrams<L: Link>(pub L);
 
 #[cfg(test)]
 mod tests {
@@ -201,31 +170,5 @@ mod tests {
         }
         assert_eq!(&buffer[..received], b"hello");
         a.send(b"back").unwrap();
-    }
-
-    #[test]
-    fn memory_pair_is_an_ordered_duplex_byte_stream() {
-        let (mut a, mut b) = memory_link_pair();
-        a.send(b"abc").unwrap();
-        a.send(b"def").unwrap();
-        b.send(b"xy").unwrap();
-        let mut buffer = [0u8; 4];
-        assert_eq!(b.receive(&mut buffer).unwrap(), 4);
-        assert_eq!(&buffer, b"abcd");
-        assert_eq!(b.pending_bytes(), 2);
-        assert_eq!(b.receive_all(), b"ef");
-        assert_eq!(b.receive(&mut buffer).unwrap(), 0);
-        assert_eq!(a.receive_all(), b"xy");
-        assert!(a.raw_descriptor().is_none());
-    }
-
-    #[test]
-    fn memory_link_drops_the_oldest_beyond_capacity() {
-        let (mut a, mut b) = memory_link_pair();
-        a.send(&vec![1u8; MEMORY_LINK_CAPACITY_BYTES]).unwrap();
-        a.send(&[2u8; 10]).unwrap();
-        let all = b.receive_all();
-        assert_eq!(all.len(), MEMORY_LINK_CAPACITY_BYTES);
-        assert_eq!(&all[all.len() - 10..], &[2u8; 10]);
     }
 }

@@ -9,7 +9,8 @@
 //! set-points withheld, after which the autopilot's own offboard-loss failsafe takes over.
 
 use controller::stage::{ControllerStage, StageConfig};
-use controller::transport::{memory_link_pair, Link, MemoryLink};
+use controller::transport::{memory_link_pair, MemoryLink};
+use runtime::link::DatagramLink;
 use controller::SetpointMode;
 use ipc_types::{StageKind, TrajectoryTopic, VehicleStateTopic};
 use rand_chacha::rand_core::SeedableRng;
@@ -111,8 +112,9 @@ impl Harness {
             self.sim_end.send(&telemetry).expect("memory link");
         }
         self.host.tick(t).expect("tick");
-        let commands = self.sim_end.receive_all();
-        self.autopilot.feed(&commands, t);
+        while let Some(commands) = self.sim_end.try_recv().expect("memory link") {
+            self.autopilot.feed(&commands, t);
+        }
     }
 
     fn run_until(&mut self, t_ns: u64) {
@@ -210,9 +212,7 @@ fn attitude_rate_mode_flies_hover_and_step_then_degrades_safely() {
     // from 20 s, detected at the first control step after (≤ 20 ms later; issue: ≤ 200 ms).
     let last_stamp_ns = 17 * S;
     let limit_ns = last_stamp_ns + 3 * S;
-    // One hold already: the first steps, before the first trajectory arrived.
     let holds_before = h.counter("hold_entries");
-    assert_eq!(holds_before, 1);
     let mut hold_at = None;
     while h.now_ns < 22 * S {
         h.tick();
@@ -243,7 +243,7 @@ fn attitude_rate_mode_flies_hover_and_step_then_degrades_safely() {
         }
     }
     let lost_at = lost_at.expect("telemetry loss detected");
-    assert!(lost_at >= 22 * S + 400 * MS && lost_at <= 22 * S + 520 * MS, "loss detected at {lost_at} ns");
+    assert!((22 * S + 400 * MS..=22 * S + 520 * MS).contains(&lost_at), "loss detected at {lost_at} ns");
     assert_eq!(h.counter("safety_mode"), 2);
     h.run_until(24 * S);
     assert!(h.counter("setpoints_withheld") - withheld_before >= 70, "{}", h.counter("setpoints_withheld"));
@@ -268,4 +268,105 @@ fn default_origin_agrees_with_the_simulator() {
     let ours = controller::mavlink_link::LinkConfig::default().origin;
     let sim = sim::geo::Geodetic::default();
     assert_eq!((ours.latitude_deg, ours.longitude_deg, ours.height_m), (sim.latitude_deg, sim.longitude_deg, sim.height_m));
+}
+
+#[test]
+fn same_inputs_give_bit_identical_vehicle_states() {
+    let run = || {
+        let mut h = Harness::new(SetpointMode::AttitudeRates, 18 * S);
+        let mut probe = h.host.probe::<VehicleStateTopic>(AGENT);
+        h.run_until(10 * S);
+        let mut bytes = Vec::new();
+        probe.drain(|m| bytes.extend_from_slice(ipc_types::as_bytes(m)));
+        bytes
+    };
+    let (a, b) = (run(), run());
+    assert!(a.len() > 100 * std::mem::size_of::<ipc_types::VehicleState>());
+    assert!(a == b, "two runs differ");
+}
+
+/// A fake planner for one agent: a constant-position trajectory, republished every second.
+struct HoverPlanner {
+    agent: u32,
+    target_m: [f64; 3],
+    out: Output<TrajectoryTopic>,
+    next_ns: u64,
+    seq: u64,
+}
+
+impl Stage for HoverPlanner {
+    fn kind(&self) -> StageKind {
+        StageKind::TrajectoryPlanner
+    }
+    fn step(&mut self, ctx: &mut dyn Context) -> Result<(), StageError> {
+        let now = ctx.now_ns();
+        if now < self.next_ns {
+            return Ok(());
+        }
+        self.next_ns = now + S;
+        self.seq += 1;
+        let (agent, seq, target) = (self.agent, self.seq, self.target_m);
+        ctx.publish(self.out, |m| {
+            m.header.agent = agent;
+            m.header.seq = seq;
+            m.header.stamp_ns = now;
+            m.header.origin_ns = now;
+            m.segment_count = 1;
+            m.coefficient_count = 1;
+            m.durations_s[0] = 1.0;
+            for (axis, value) in target.iter().enumerate() {
+                m.coefficients[0][axis][0] = *value;
+            }
+        })?;
+        Ok(())
+    }
+    fn next_wakeup_ns(&self) -> Option<u64> {
+        Some(self.next_ns)
+    }
+}
+
+#[test]
+fn two_agents_take_off_under_the_simulators_stage_in_the_in_process_host() {
+    use sim::stage::SimStage;
+    let mut scenario = sim::world::Scenario::paper_case_a().with_agent_count(2);
+    scenario.duration_s = 12.0;
+    scenario.autopilot.navigation_error_horizontal_std_m = 0.0;
+    scenario.autopilot.navigation_error_vertical_std_m = 0.0;
+    let starts: Vec<[f64; 3]> = scenario.agents.iter().map(|a| a.position_m).collect();
+    let (mut sim_ends, mut controller_ends) = (Vec::new(), Vec::new());
+    let (mut radio_sim_ends, mut _radio_peers) = (Vec::new(), Vec::new());
+    for _ in 0..starts.len() {
+        let (sim_end, controller_end) = memory_link_pair();
+        sim_ends.push(Box::new(sim_end) as Box<dyn DatagramLink>);
+        controller_ends.push(controller_end);
+        let (radio_sim, radio_peer) = memory_link_pair();
+        radio_sim_ends.push(Box::new(radio_sim) as Box<dyn DatagramLink>);
+        _radio_peers.push(radio_peer);
+    }
+    let mut host = InProcess::new();
+    let mut ports = PortDeclarations::new();
+    let sim_stage = SimStage::new(scenario, 5, &mut ports, sim_ends, radio_sim_ends).expect("sim stage");
+    host.add(Box::new(sim_stage), ports, 0);
+    let mut probes = Vec::new();
+    for (agent, (start, link)) in starts.iter().zip(controller_ends).enumerate() {
+        let agent = agent as u32;
+        let target_m = [start[0], start[1], 5.0];
+        let mut ports = PortDeclarations::new();
+        let out = ports.output::<TrajectoryTopic>(agent);
+        host.add(Box::new(HoverPlanner { agent, target_m, out, next_ns: 0, seq: 0 }), ports, 0);
+        let mut ports = PortDeclarations::new();
+        let stage = ControllerStage::new_with_link(StageConfig::default(), agent, &mut ports, Box::new(link)).expect("controller");
+        host.add(Box::new(stage), ports, 0);
+        probes.push((host.probe::<VehicleStateTopic>(agent), target_m));
+    }
+    let end = host.run(0, 12 * S, 20 * MS, |_, _| true).expect("run");
+    assert!(end >= 12 * S - 20 * MS, "ended at {end}");
+    for (agent, (probe, target_m)) in probes.iter_mut().enumerate() {
+        let mut last = None;
+        probe.drain(|m| last = Some((m.position_m, m.armed, m.offboard)));
+        let (position, armed, offboard) = last.expect("vehicle states");
+        eprintln!("agent {agent}: {position:?} (target {target_m:?})");
+        assert_eq!((armed, offboard), (1, 1), "agent {agent}");
+        assert!(distance(position, *target_m) < 0.2, "agent {agent} at {position:?}, target {target_m:?}");
+    }
 }

@@ -147,3 +147,30 @@ fn process_flies_toward_the_published_target_over_udp_and_exits_cleanly_on_sigte
     assert!(final_distance < 0.3, "final distance {final_distance} m (initial {initial_distance} m)");
     assert_eq!(exit, Some(0), "demait-controller did not exit 0 on SIGTERM");
 }
+
+#[test]
+fn invalid_config_exits_with_code_2() {
+    let directory = std::env::temp_dir().join(format!("controller-stage-badconfig-{}", std::process::id()));
+    std::fs::create_dir_all(&directory).expect("temp dir");
+    let cases = [
+        ("unknown_key.toml", "[transport]\nbogus = 1\n".to_string()),
+        ("bad_control.toml", "[control]\nmass_kg = 0.0\n[transport]\nudp_local_address = \"127.0.0.1:0\"\n".to_string()),
+        ("bad_address.toml", "[transport]\nudp_local_address = \"127.0.0.1:0\"\nudp_autopilot_address = \"nowhere\"\n".to_string()),
+    ];
+    for (name, text) in cases {
+        let path = directory.join(name);
+        std::fs::write(&path, text).expect("write config");
+        let prefix = runtime::iox::unique_prefix("ctlbad");
+        let mut child = Command::new(env!("CARGO_BIN_EXE_demait-controller"))
+            .args(["--iox-prefix", &prefix])
+            .arg("--config")
+            .arg(&path)
+            .env("RUST_LOG", "off")
+            .stdin(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("spawn demait-controller");
+        assert_eq!(wait_exit(&mut child, Duration::from_secs(5)), Some(2), "{name}");
+    }
+    let _ = std::fs::remove_dir_all(&directory);
+}
