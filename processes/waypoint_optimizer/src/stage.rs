@@ -52,7 +52,7 @@ impl Default for ComputeTimeModel {
 }
 
 /// The stage's configuration: the optimizer's (TOML table `[optimizer]`) and the compute-time model.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct StageConfig {
     /// The optimizer (eq 23, f_p, bounds, teammate timeout); see [`Config`].
@@ -61,12 +61,6 @@ pub struct StageConfig {
     /// [`DEFAULT_MODELLED_COMPUTE_TIME_S`]: campaigns and tests run on defaults and must be
     /// deterministic; flight launch files set `"measured"`.
     pub compute_time_model: ComputeTimeModel,
-}
-
-impl Default for StageConfig {
-    fn default() -> Self {
-        Self { optimizer: Config::default(), compute_time_model: ComputeTimeModel::default() }
-    }
 }
 
 /// Why the stage could not be built.

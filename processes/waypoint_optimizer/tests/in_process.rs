@@ -62,7 +62,7 @@ fn belief(index: u64) -> ClusterBelief {
 
 /// The belief index published at `t`, if any.
 fn belief_at(t_ns: u64) -> Option<u64> {
-    (t_ns >= BELIEF_START_NS && (t_ns - BELIEF_START_NS) % BELIEF_PERIOD_NS == 0).then(|| (t_ns - BELIEF_START_NS) / BELIEF_PERIOD_NS)
+    (t_ns >= BELIEF_START_NS && (t_ns - BELIEF_START_NS).is_multiple_of(BELIEF_PERIOD_NS)).then(|| (t_ns - BELIEF_START_NS) / BELIEF_PERIOD_NS)
 }
 
 fn belief_origin_ns(t_ns: u64) -> u64 {
