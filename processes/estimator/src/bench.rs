@@ -84,6 +84,32 @@ pub fn time_kmeans(threads: usize, reps: usize, updates: usize) -> f64 {
     })
 }
 
+/// Median times (ms) of writing a 10,000-particle filter into a `Belief` message
+/// (`belief_state::write_belief`, what the stage does into the loaned sample) and of restoring
+/// it (`restore_from_belief`, once per restart).
+pub fn time_belief_codec(reps: usize) -> (f64, f64) {
+    let (mut filter, batches) = update_fixture(10_000, 10, 5);
+    for (k, batch) in batches.into_iter().enumerate() {
+        for o in batch {
+            let _ = filter.push_observation(o);
+        }
+        filter.update((k as u64 + 1) * 500_000_000);
+    }
+    let mut belief = ipc_types::boxed_zeroed::<ipc_types::Belief>();
+    let mut write = Vec::with_capacity(reps);
+    let mut restore = Vec::with_capacity(reps);
+    for _ in 0..reps {
+        let t = Instant::now();
+        let _ = crate::belief_state::write_belief(&filter, &mut belief);
+        write.push(t.elapsed().as_secs_f64() * 1e3);
+        std::hint::black_box(&belief);
+        let t = Instant::now();
+        let _ = std::hint::black_box(crate::belief_state::restore_from_belief(*filter.config(), &belief));
+        restore.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    (median(write), median(restore))
+}
+
 /// Heap bytes held by a filter's state (particles, weights, per-particle log-likelihoods, queue)
 /// plus the struct itself, and the size of its snapshot message.
 pub fn state_bytes(filter: &ParticleFilter) -> (usize, usize) {
@@ -105,11 +131,14 @@ pub fn bench_json(quick: bool) -> serde_json::Value {
     let km2 = time_kmeans(2, kmeans_reps, 20);
     let (filter, _) = update_fixture(10_000, 10, 0);
     let (state, snapshot) = state_bytes(&filter);
+    let (belief_write, belief_restore) = time_belief_codec(if quick { 10 } else { 100 });
     json!({
         "update_10k_x10_1thread.median_ms": one,
         "update_10k_x10_2threads.median_ms": two,
         "kmeans_10k_to_100_1thread.median_ms": km1,
         "kmeans_10k_to_100_2threads.median_ms": km2,
+        "belief_write_10k.median_ms": belief_write,
+        "belief_restore_10k.median_ms": belief_restore,
         "filter_state_10k.bytes": state,
         "snapshot_message.bytes": snapshot,
         "repetitions.update": reps,

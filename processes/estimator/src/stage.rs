@@ -41,15 +41,16 @@ pub struct StageConfig {
     pub filter: Config,
     /// Minimum interval between two `ClusteredBelief` publications (s). 1 s: the waypoint
     /// optimizer replans at f_p = 1 Hz (ARCHITECTURE.md, paper 4.3) and reads only the newest
-    /// clustered belief, while k-means is the costly part of the stage (~3 ms at 10k → 100,
-    /// against ~1.5 ms per update): clustering every update (2.5 Hz per robot, more with team
-    /// data) would be wasted work.
+    /// clustered belief, while k-means is the costly part of the stage: measured 124 ms for
+    /// 10k → 100 against 12 ms per 10k × 10 update (`bench_json(true)`, release, machine under
+    /// heavy build load; the ratio ≈ 10 is what matters). Clustering at every update (2.5 Hz per
+    /// robot, more with team data) would be wasted work.
     pub clustered_belief_min_interval_s: f64,
     /// Minimum interval between two `Belief` publications (s). 0 = after every update: the
     /// belief is what a restarted estimator resumes from, and a belief older than the
-    /// measurement services' history (512 own, 1024 team samples ≈ 2 min) would lose data; the
-    /// publication costs ~0.3 ms at 10k particles (a 720 kB copy into shared memory, measured
-    /// by `stage_publish_cost` in the bench), small next to the update.
+    /// measurement services' history (512 own, 1024 team samples ≈ 2 min) would lose data.
+    /// Writing 10k particles into the loaned sample measured 0.04 ms (`belief_write_10k`,
+    /// same conditions), negligible next to the update.
     pub belief_min_interval_s: f64,
     /// After the first activation, inputs are held back this long (s) waiting for the last
     /// `Belief` to restore from. 0.5 s: in flight iceoryx2 hands history to a new subscriber only
