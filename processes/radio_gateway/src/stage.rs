@@ -131,7 +131,7 @@ pub enum BuildError {
 /// weaken it).
 pub fn parse_team_key(hex: &str) -> Result<Vec<u8>, BuildError> {
     let hex = hex.trim();
-    if hex.len() % 2 != 0 {
+    if !hex.len().is_multiple_of(2) {
         return Err(BuildError::TeamKey("odd number of hex digits"));
     }
     let digit = |c: u8| -> Result<u8, BuildError> {

@@ -44,7 +44,7 @@ impl Stage for Robots {
                     m.velocity_m_s = [1.0, 0.0, 0.0];
                 })?;
                 for (period, kind, rate) in [(500 * MS, 1u32, 2.0), (2 * S, 2, 0.5)] {
-                    if t > 0 && t % period == 0 {
+                    if t > 0 && t.is_multiple_of(period) {
                         ctx.publish(self.measurements[a], |m| {
                             m.header.agent = agent;
                             m.header.seq = t / (10 * MS) + u64::from(kind);
@@ -59,7 +59,7 @@ impl Stage for Robots {
                         })?;
                     }
                 }
-                if t > 0 && t % S == 0 {
+                if t > 0 && t.is_multiple_of(S) {
                     ctx.publish(self.mles[a], |m| {
                         m.header.agent = agent;
                         m.header.seq = t / S;

@@ -161,7 +161,7 @@ fn a_simulated_sensor_powered_before_the_epoch_publishes_at_once() {
                 m.header.stamp_ns = t;
                 m.position_m = [1.0, 2.0, 3.0];
             })?;
-            if t > 0 && t % (500 * MS) == 0 {
+            if t > 0 && t.is_multiple_of(500 * MS) {
                 ctx.publish(self.raw, |m| {
                     m.header.stamp_ns = t;
                     m.sensor_kind = 1;
