@@ -169,8 +169,8 @@ impl core::fmt::Debug for SimStage {
     }
 }
 
-/// Split a byte stream of MAVLink frames into one slice per frame (v2: 0xFD, 12 + len bytes,
-/// + 13 if signed; v1: 0xFE, 8 + len). Anything that does not parse goes out as one final chunk,
+/// Split a byte stream of MAVLink frames into one slice per frame (v2: 0xFD, 12 + len bytes, 13
+/// more if signed; v1: 0xFE, 8 + len). Anything that does not parse goes out as one final chunk,
 /// so no byte is ever dropped.
 pub fn mavlink_frames(bytes: &[u8]) -> Vec<&[u8]> {
     let mut out = Vec::new();
