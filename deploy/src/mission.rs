@@ -83,8 +83,8 @@ pub fn load_scenario(args: &MissionArgs) -> Result<sim::world::Scenario> {
     }
     if let Some(p) = &args.plume {
         scenario.plume = match p.as_str() {
-            "rate" => sim::plume::PlumeKind::Rate,
-            "filament" => sim::plume::PlumeKind::Filament,
+            "rate" => sim::world::PlumeKind::Rate,
+            "filament" => sim::world::PlumeKind::Filament,
             other => bail!("--plume {other:?}: rate or filament"),
         };
     }
@@ -471,7 +471,7 @@ pub fn run(args: MissionArgs) -> Result<()> {
         "seed": args.seed,
         "agents": scenario.agents.len(),
         "planner": args.planner,
-        "plume": match scenario.plume { sim::plume::PlumeKind::Rate => "rate", sim::plume::PlumeKind::Filament => "filament" },
+        "plume": match scenario.plume { sim::world::PlumeKind::Rate => "rate", sim::world::PlumeKind::Filament => "filament" },
         "host": if args.in_process { "in-process" } else { "processes" },
         "success": time_to_success.is_some(),
         "time_to_success_s": time_to_success,
