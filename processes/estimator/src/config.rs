@@ -179,6 +179,12 @@ pub struct Config {
     /// predicts nothing. 1e-12: a count of 1 then costs ln(1e-12) ≈ −28 per observation, strong
     /// evidence against that particle without −∞.
     pub min_expected_count: f64,
+    /// Subtracted from an observation before eq 12's ceiling: the count is ⌈z − d⌉. 0.5 reads
+    /// the nearest integer: the literal ⌈z⌉ (d = 0) turns sensor noise around 0 in clean air into
+    /// a count of 1 about half the time (seen in simulation with MOX σ = 0.05 after
+    /// compensation), which pulls the belief toward wide plumes; for exact integer counts both
+    /// readings agree.
+    pub count_dead_band: f64,
     /// Largest accepted observation value (encounters per sample). 1e6: the default plume peaks at
     /// Q ≤ 1000 /s (Q at r = a), 2000 per sample at 0.5 Hz; anything far above is a sensor fault.
     pub max_value: f64,
@@ -216,6 +222,7 @@ impl Default for Config {
             sensor_dynamics: false,
             plume: PlumeModel::default(),
             min_expected_count: 1e-12,
+            count_dead_band: 0.5,
             max_value: 1e6,
             position_margin_m: 100.0,
             height_range_m: [-10.0, 150.0],
@@ -259,6 +266,7 @@ impl Config {
         }
         let rw = &self.random_walk;
         let non_negative = [
+            ("count_dead_band", self.count_dead_band),
             ("random_walk.along_wind_m", rw.along_wind_m),
             ("random_walk.cross_wind_m", rw.cross_wind_m),
             ("random_walk.height_m", rw.height_m),

@@ -342,14 +342,14 @@ impl ParticleFilter {
                 if source.has_last == 1 && in_sequence {
                     let dt_s = obs.stamp_ns.saturating_sub(source.last_stamp_ns) as f64 * 1e-9;
                     let lag = LagTerm::new(&sensor.lag, source.last_raw_value, dt_s);
-                    PreparedObservation::new(obs.position_m, obs.raw_value, sample_rate_hz, Some(lag))
+                    PreparedObservation::new(obs.position_m, obs.raw_value - self.config.count_dead_band, sample_rate_hz, Some(lag))
                 } else {
                     // No known predecessor (first sample of the source, or one that arrived after
                     // a newer one): eq 11 cannot be applied, use the compensated value lag-free.
-                    PreparedObservation::new(obs.position_m, obs.compensated_value, sample_rate_hz, None)
+                    PreparedObservation::new(obs.position_m, obs.compensated_value - self.config.count_dead_band, sample_rate_hz, None)
                 }
             } else {
-                PreparedObservation::new(obs.position_m, obs.compensated_value, sample_rate_hz, None)
+                PreparedObservation::new(obs.position_m, obs.compensated_value - self.config.count_dead_band, sample_rate_hz, None)
             };
             if in_sequence {
                 source.has_last = 1;
