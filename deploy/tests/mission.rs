@@ -1,0 +1,51 @@
+//! End-to-end: a short simulated mission through the real process pipeline (every stage its own
+//! process, iceoryx2 between them, MAVLink over UDP to the emulated autopilots, radio frames
+//! through the simulated channel), and the same mission in-process: the digests of every
+//! robot's estimate series must be equal, run to run and host to host.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn demait() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_demait"))
+}
+
+fn run_mission(out: &Path, extra: &[&str]) -> serde_json::Value {
+    let _ = std::fs::remove_dir_all(out);
+    let output = Command::new(demait())
+        .args(["mission", "--duration-s", "40", "--full", "--particles", "1500", "--agents", "3", "--seed", "5"])
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run demait mission");
+    assert!(
+        output.status.success(),
+        "mission failed: {}\n{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let text = std::fs::read_to_string(out.join("result.json")).expect("result.json written");
+    assert!(out.join("map.svg").exists() && out.join("error.svg").exists());
+    serde_json::from_str(&text).expect("result.json is JSON")
+}
+
+#[test]
+fn mission_multi_process_and_in_process_agree() {
+    let base = std::env::temp_dir().join(format!("demait_mission_test_{}", std::process::id()));
+    let first = run_mission(&base.join("p1"), &[]);
+    let second = run_mission(&base.join("p2"), &[]);
+    let in_process = run_mission(&base.join("ip"), &["--in-process"]);
+    assert_eq!(first["host"], "processes");
+    assert_eq!(in_process["host"], "in-process");
+    assert_eq!(first["digest"], second["digest"], "two multi-process runs differ");
+    assert_eq!(first["digest"], in_process["digest"], "multi-process and in-process differ");
+    let counters = &first["counters"];
+    assert!(counters["measurements_published"].as_u64().unwrap() > 100, "{counters}");
+    assert_eq!(counters["measurements_lost"], 0, "{counters}");
+    assert_eq!(counters["frames_rejected"], 0, "{counters}");
+    assert!(first["timeline"].as_array().unwrap().len() >= 3);
+    assert!((first["sim_time_s"].as_f64().unwrap() - 40.0).abs() < 0.5);
+    let _ = std::fs::remove_dir_all(&base);
+}
