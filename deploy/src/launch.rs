@@ -214,11 +214,6 @@ impl Supervisor {
         self.running.iter().find(|r| r.spec.name == name).and_then(|r| r.child.as_ref().map(Child::id))
     }
 
-    /// Names of all processes.
-    pub fn names(&self) -> Vec<String> {
-        self.running.iter().map(|r| r.spec.name.clone()).collect()
-    }
-
     /// Reaps exited children and restarts them per policy. Returns true when the primary exited.
     pub fn poll(&mut self) -> bool {
         let mut primary_exited = false;

@@ -536,8 +536,8 @@ extern "C" fn on_stop_signal(_: libc::c_int) {
 pub fn install_stop_flag() -> &'static std::sync::atomic::AtomicBool {
     // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
     unsafe {
-        libc::signal(libc::SIGINT, on_stop_signal as usize);
-        libc::signal(libc::SIGTERM, on_stop_signal as usize);
+        libc::signal(libc::SIGINT, on_stop_signal as extern "C" fn(libc::c_int) as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_stop_signal as extern "C" fn(libc::c_int) as libc::sighandler_t);
     }
     &STOP
 }

@@ -209,8 +209,8 @@ mod tests {
 
     #[test]
     fn plume_length_matches_hand_computation() {
-        // D τ = 0.2625; v²τ/(4D) = 3/1.4 = 2.142857; λ = sqrt(0.2625 / 3.142857) = 0.289010
-        assert_relative_eq!(plume_length_m(2.0, 0.35, 0.75), 0.289_010_5, max_relative = 1e-6);
+        // D τ = 0.2625; v²τ/(4D) = 3/1.4 = 2.142857; λ = sqrt(0.2625 / 3.142857) = 0.289003
+        assert_relative_eq!(plume_length_m(2.0, 0.35, 0.75), 0.289_003_0, max_relative = 1e-6);
     }
 
     #[test]
@@ -218,7 +218,7 @@ mod tests {
         let model = PlumeModel { sensor_radius_m: 1.0 };
         // 5 m downwind (wind toward −y): r = 5, d = 5.
         let rate = model.encounter_rate([25.0, 20.0, 2.5], &TRUTH);
-        let lambda = 0.289_010_5_f64;
+        let lambda = 0.289_003_0_f64;
         let expected = 1.0 * 500.0 / 5.0 * (-5.0 / lambda + 5.0 * 2.0 / 0.7).exp();
         assert_relative_eq!(rate, expected, max_relative = 1e-6);
         // upwind the plume is far weaker than downwind
