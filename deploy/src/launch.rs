@@ -178,7 +178,13 @@ impl Supervisor {
 
     fn log(&mut self, process: &str, what: &str, cause: String) {
         let t_s = self.started.elapsed().as_secs_f64();
-        tracing::info!(process, what, cause = %cause, "supervisor");
+        // Routine starts and clean exits are debug; anything a user must notice is a warning.
+        let routine = what == "started" || (what == "exited" && cause == "exit code 0");
+        if routine {
+            tracing::debug!(process, what, cause = %cause, "supervisor");
+        } else {
+            tracing::warn!(process, what, cause = %cause, "supervisor");
+        }
         self.events.push(SupervisorEvent { t_s, process: process.to_string(), what: what.to_string(), cause });
     }
 
