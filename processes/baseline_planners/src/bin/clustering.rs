@@ -1,0 +1,4 @@
+//! `demait-clustering-planner` (being written).
+fn main() -> std::process::ExitCode {
+    std::process::ExitCode::from(3)
+}

@@ -1,0 +1,4 @@
+//! `demait-raster-planner` (being written).
+fn main() -> std::process::ExitCode {
+    std::process::ExitCode::from(3)
+}
