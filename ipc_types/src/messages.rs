@@ -23,8 +23,9 @@ pub const MAX_POLY_COEFFS: usize = 12;
 pub const BELIEF_STATE_BYTES: usize = 8192;
 /// Named counters in a [`Health`] message.
 pub const HEALTH_COUNTERS: usize = 16;
-/// Latency histograms summarised in a [`Health`] message.
-pub const HEALTH_LATENCIES: usize = 8;
+/// Latency histograms summarised in a [`Health`] message: enough for the estimator's 4 input
+/// hops, 4 output ages, its compute time and its own stage-recorded figures, with room to spare.
+pub const HEALTH_LATENCIES: usize = 24;
 /// Bytes of a fixed-size ASCII name (counters, latency hops), NUL-padded.
 pub const NAME_BYTES: usize = 24;
 /// `next_wakeup_ns` value meaning "no timer pending".
@@ -410,20 +411,48 @@ pub struct NamedCounter {
     pub value: u64,
 }
 
+/// What a [`LatencySummary`] measures (`LatencySummary::kind`).
+pub mod latency_kind {
+    /// An input hop: receive time − `header.sent_ns`, per input topic (`name` = topic name).
+    pub const INPUT_HOP: u32 = 1;
+    /// The stage's own work: the duration of one activation (`name` = `compute`), always wall clock.
+    pub const COMPUTE: u32 = 2;
+    /// The age of the information an output carries: publish time − `header.origin_ns` (the
+    /// sensor sample that started the causal chain), per output topic (`name` = topic name).
+    pub const OUTPUT_AGE: u32 = 3;
+    /// A figure the stage records itself (`Context::record_latency`), e.g. the controller's
+    /// `origin_to_setpoint` (sensor sample → set-point sent to the autopilot).
+    pub const STAGE: u32 = 4;
+}
+
+/// Which clock a [`LatencySummary`] is in (`LatencySummary::clock`).
+pub mod latency_clock {
+    /// Monotonic wall clock: real elapsed time.
+    pub const WALL: u32 = 1;
+    /// The simulator's lockstep clock: simulated time (hops are multiples of the tick spacing,
+    /// not transport delays).
+    pub const SIMULATED: u32 = 2;
+}
+
 /// Summary of one latency histogram in a health message.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend, Zeroable, PlainOldDataWithoutPadding)]
 #[repr(C)]
-#[type_name("demait::LatencySummary::v1")]
+#[type_name("demait::LatencySummary::v2")]
 pub struct LatencySummary {
-    /// Hop name, e.g. `measurement` (input hop) or `compute` (the stage's own work).
+    /// Hop name: the topic name for input hops and output ages (e.g. `measurement`), `compute`,
+    /// or the stage's own name for stage-recorded figures.
     pub name: [u8; NAME_BYTES],
+    /// [`latency_kind`] code.
+    pub kind: u32,
+    /// [`latency_clock`] code.
+    pub clock: u32,
     /// Samples recorded.
     pub count: u64,
-    /// Median (ns).
+    /// Median (ns), within the histogram's precision (3 significant digits).
     pub p50_ns: u64,
-    /// 99th percentile (ns).
+    /// 99th percentile (ns), within the histogram's precision.
     pub p99_ns: u64,
-    /// Maximum (ns).
+    /// Maximum (ns), within the histogram's precision.
     pub max_ns: u64,
 }
 
@@ -442,7 +471,7 @@ pub mod health_state {
 /// A stage's heartbeat with counters and latency summaries.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, Zeroable, PlainOldDataWithoutPadding)]
 #[repr(C)]
-#[type_name("demait::Health::v1")]
+#[type_name("demait::Health::v2")]
 pub struct Health {
     /// Common header; `epoch` is the publishing instance's epoch.
     pub header: Header,
@@ -460,7 +489,8 @@ pub struct Health {
     pub reserved: u32,
     /// Counters (received, rejected, dropped, restarts, degraded modes, …).
     pub counters: [NamedCounter; HEALTH_COUNTERS],
-    /// Latency per input hop and own compute time.
+    /// Latency per input hop, own compute time, output ages and stage-recorded figures, in
+    /// first-recorded order (at most [`HEALTH_LATENCIES`]; later hops are left out).
     pub latencies: [LatencySummary; HEALTH_LATENCIES],
 }
 message!(Health);
@@ -537,6 +567,8 @@ mod tests {
         assert_eq!(core::mem::size_of::<Ping64>(), 64);
         assert!(core::mem::size_of::<Belief>() >= 700_000);
         assert_eq!(core::mem::align_of::<Belief>(), 8);
+        assert_eq!(core::mem::size_of::<LatencySummary>(), 64);
+        assert_eq!(core::mem::size_of::<Health>(), 40 + 24 + 16 * 32 + HEALTH_LATENCIES * 64);
     }
 
     #[test]

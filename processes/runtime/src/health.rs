@@ -1,31 +1,100 @@
 //! Per-stage counters and latency histograms, summarised into [`ipc_types::Health`].
+//!
+//! The hosts record, for every stage, from the message header stamps:
+//! * each **input hop** (`latency_kind::INPUT_HOP`, per input topic): receive time − `sent_ns`;
+//! * the stage's **compute** time per activation (`latency_kind::COMPUTE`), always wall clock;
+//! * each **output age** (`latency_kind::OUTPUT_AGE`, per output topic): publish time −
+//!   `origin_ns`, the age of the information since the sensor sample that started the chain;
+//! * whatever the stage records itself (`latency_kind::STAGE`, [`crate::Context::record_latency`]).
+//!
+//! Host-time quantities (hops, ages, stage figures) are in the host's clock: wall clock in
+//! flight, **simulated time under lockstep** (there a hop is a multiple of the tick spacing, not
+//! a transport delay). Each summary says which ([`ipc_types::latency_clock`]).
 
 use hdrhistogram::Histogram;
-use ipc_types::{fixed_name, Health, LatencySummary, NamedCounter, HEALTH_COUNTERS, HEALTH_LATENCIES};
+use ipc_types::{
+    fixed_name, latency_clock, latency_kind, Health, LatencySummary, NamedCounter, HEALTH_COUNTERS, HEALTH_LATENCIES,
+};
 
-/// Latency histograms (ns, 3 significant digits, up to 1000 s) keyed by hop name, in first-use
-/// order so the health message is stable.
-#[derive(Debug, Default)]
+/// Largest latency a histogram tracks (ns): 1000 s; larger samples are clamped to it.
+pub const MAX_TRACKED_NS: u64 = 1_000_000_000_000;
+/// Significant decimal digits of every histogram: values are exact to 1 part in 1000.
+pub const SIGNIFICANT_DIGITS: u8 = 3;
+
+#[derive(Debug)]
+struct Hop {
+    kind: u32,
+    clock: u32,
+    name: &'static str,
+    histogram: Histogram<u64>,
+}
+
+/// Latency histograms (ns, 3 significant digits, up to 1000 s) keyed by kind and name, in
+/// first-use order so the health message is stable; and host-side counters.
+#[derive(Debug)]
 pub struct HealthRecorder {
-    latencies: Vec<(&'static str, Histogram<u64>)>,
+    latencies: Vec<Hop>,
     host_counters: Vec<(&'static str, u64)>,
+    host_clock: u32,
+}
+
+impl Default for HealthRecorder {
+    fn default() -> Self {
+        Self::new(latency_clock::WALL)
+    }
 }
 
 impl HealthRecorder {
-    /// Records one latency sample.
-    pub fn record(&mut self, hop: &'static str, latency_ns: u64) {
-        let position = match self.latencies.iter().position(|(name, _)| *name == hop) {
+    /// A recorder whose host-time quantities are in `host_clock` (a [`latency_clock`] code).
+    pub fn new(host_clock: u32) -> Self {
+        Self { latencies: Vec::new(), host_counters: Vec::new(), host_clock }
+    }
+
+    /// Sets the clock of host-time quantities recorded from now on (a [`latency_clock`] code).
+    pub fn set_host_clock(&mut self, host_clock: u32) {
+        self.host_clock = host_clock;
+    }
+
+    /// The clock of host-time quantities (a [`latency_clock`] code).
+    pub fn host_clock(&self) -> u32 {
+        self.host_clock
+    }
+
+    fn record_kind(&mut self, kind: u32, clock: u32, name: &'static str, latency_ns: u64) {
+        let position = match self.latencies.iter().position(|h| h.kind == kind && h.name == name) {
             Some(p) => p,
             None => {
-                let Ok(histogram) = Histogram::new_with_bounds(1, 1_000_000_000_000, 3) else {
+                let Ok(histogram) = Histogram::new_with_bounds(1, MAX_TRACKED_NS, SIGNIFICANT_DIGITS) else {
                     return;
                 };
-                self.latencies.push((hop, histogram));
+                self.latencies.push(Hop { kind, clock, name, histogram });
                 self.latencies.len() - 1
             }
         };
-        let histogram = &mut self.latencies[position].1;
-        let _ = histogram.record(latency_ns.clamp(1, 1_000_000_000_000));
+        if let Some(hop) = self.latencies.get_mut(position) {
+            // Clamped into the tracked range, so recording cannot fail.
+            let _ = hop.histogram.record(latency_ns.clamp(1, MAX_TRACKED_NS));
+        }
+    }
+
+    /// Records a figure the stage measured itself (kind `STAGE`, host clock).
+    pub fn record(&mut self, hop: &'static str, latency_ns: u64) {
+        self.record_kind(latency_kind::STAGE, self.host_clock, hop, latency_ns);
+    }
+
+    /// Records an input hop of `topic`: receive time − `header.sent_ns` (host clock).
+    pub fn record_input(&mut self, topic: &'static str, latency_ns: u64) {
+        self.record_kind(latency_kind::INPUT_HOP, self.host_clock, topic, latency_ns);
+    }
+
+    /// Records the wall-clock duration of one activation of the stage.
+    pub fn record_compute(&mut self, duration_ns: u64) {
+        self.record_kind(latency_kind::COMPUTE, latency_clock::WALL, "compute", duration_ns);
+    }
+
+    /// Records the age of an output on `topic`: publish time − `header.origin_ns` (host clock).
+    pub fn record_output_age(&mut self, topic: &'static str, age_ns: u64) {
+        self.record_kind(latency_kind::OUTPUT_AGE, self.host_clock, topic, age_ns);
     }
 
     /// Adds to a host-side counter (received, rejected, publish failures, …).
@@ -41,12 +110,34 @@ impl HealthRecorder {
         self.host_counters.iter().find(|(n, _)| *n == name).map_or(0, |(_, v)| *v)
     }
 
-    /// The histogram of a hop, if any sample was recorded.
+    /// The histogram of the first hop named `hop` (any kind), if any sample was recorded.
     pub fn histogram(&self, hop: &str) -> Option<&Histogram<u64>> {
-        self.latencies.iter().find(|(n, _)| *n == hop).map(|(_, h)| h)
+        self.latencies.iter().find(|h| h.name == hop).map(|h| &h.histogram)
     }
 
-    /// Writes counters (host's, then the stage's) and latency summaries into `health`.
+    /// The histogram of `kind` (a [`latency_kind`] code) named `name`, if any sample was recorded.
+    pub fn histogram_of(&self, kind: u32, name: &str) -> Option<&Histogram<u64>> {
+        self.latencies.iter().find(|h| h.kind == kind && h.name == name).map(|h| &h.histogram)
+    }
+
+    /// Every histogram's summary, in first-recorded order (not truncated).
+    pub fn summaries(&self) -> Vec<LatencySummary> {
+        self.latencies
+            .iter()
+            .map(|h| LatencySummary {
+                name: fixed_name(h.name),
+                kind: h.kind,
+                clock: h.clock,
+                count: h.histogram.len(),
+                p50_ns: h.histogram.value_at_quantile(0.5),
+                p99_ns: h.histogram.value_at_quantile(0.99),
+                max_ns: h.histogram.max(),
+            })
+            .collect()
+    }
+
+    /// Writes counters (host's, then the stage's) and latency summaries (the first
+    /// [`HEALTH_LATENCIES`]) into `health`.
     pub fn fill(&self, health: &mut Health, stage_counters: &[(&'static str, u64)]) {
         let mut counters = [NamedCounter::default(); HEALTH_COUNTERS];
         let all = self.host_counters.iter().chain(stage_counters.iter());
@@ -59,14 +150,8 @@ impl HealthRecorder {
         health.counter_count = n as u32;
         let mut latencies = [LatencySummary::default(); HEALTH_LATENCIES];
         let mut m = 0;
-        for ((name, h), slot) in self.latencies.iter().zip(latencies.iter_mut()) {
-            *slot = LatencySummary {
-                name: fixed_name(name),
-                count: h.len(),
-                p50_ns: h.value_at_quantile(0.5),
-                p99_ns: h.value_at_quantile(0.99),
-                max_ns: h.max(),
-            };
+        for (summary, slot) in self.summaries().into_iter().zip(latencies.iter_mut()) {
+            *slot = summary;
             m += 1;
         }
         health.latencies = latencies;
@@ -77,6 +162,18 @@ impl HealthRecorder {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn filled(r: &HealthRecorder) -> Health {
+        let mut h: Health = *ipc_types::boxed_zeroed::<Health>();
+        r.fill(&mut h, &[]);
+        h
+    }
+
+    /// `reported` is `exact` within hdrhistogram's precision: it reports the highest value
+    /// equivalent to the sample, at most 1 part in 1000 above it.
+    fn within_precision(reported: u64, exact: u64) -> bool {
+        reported >= exact && reported - exact <= exact / 1000
+    }
 
     #[test]
     fn summaries_and_counters() {
@@ -95,7 +192,100 @@ mod tests {
         assert_eq!(h.latency_count, 1);
         let s = h.latencies[0];
         assert_eq!(s.count, 100);
-        assert!((49_000..=51_000).contains(&s.p50_ns), "{}", s.p50_ns);
-        assert!(s.max_ns >= 100_000 && s.max_ns < 100_100);
+        assert!(within_precision(s.p50_ns, 50_000), "{}", s.p50_ns);
+        assert!(within_precision(s.max_ns, 100_000), "{}", s.max_ns);
+    }
+
+    #[test]
+    fn uniform_samples_give_exact_quantiles_within_precision() {
+        // 1000 samples 1 µs … 1000 µs: the median is the 500th (500 µs), p99 the 990th (990 µs).
+        let mut r = HealthRecorder::default();
+        for i in (1..=1000u64).rev() {
+            r.record_input("measurement", i * 1_000);
+        }
+        let s = filled(&r).latencies[0];
+        assert_eq!(s.count, 1000);
+        assert!(within_precision(s.p50_ns, 500_000), "p50 {}", s.p50_ns);
+        assert!(within_precision(s.p99_ns, 990_000), "p99 {}", s.p99_ns);
+        assert!(within_precision(s.max_ns, 1_000_000), "max {}", s.max_ns);
+    }
+
+    #[test]
+    fn tail_decides_p99_by_rank() {
+        // 995 × 1 ms and 5 × 2 s: the 990th sample is 1 ms, so p99 = 1 ms, max = 2 s.
+        let mut r = HealthRecorder::default();
+        for _ in 0..995 {
+            r.record_input("belief", 1_000_000);
+        }
+        for _ in 0..5 {
+            r.record_input("belief", 2_000_000_000);
+        }
+        let s = filled(&r).latencies[0];
+        assert!(within_precision(s.p50_ns, 1_000_000) && within_precision(s.p99_ns, 1_000_000), "{s:?}");
+        assert!(within_precision(s.max_ns, 2_000_000_000), "{s:?}");
+        // 980 × 1 ms and 20 × 2 s: the 990th is in the tail, so p99 = 2 s.
+        let mut r = HealthRecorder::default();
+        for _ in 0..980 {
+            r.record_input("belief", 1_000_000);
+        }
+        for _ in 0..20 {
+            r.record_input("belief", 2_000_000_000);
+        }
+        let s = filled(&r).latencies[0];
+        assert!(within_precision(s.p50_ns, 1_000_000), "{s:?}");
+        assert!(within_precision(s.p99_ns, 2_000_000_000), "{s:?}");
+    }
+
+    #[test]
+    fn kinds_and_clocks_are_labelled() {
+        let mut r = HealthRecorder::new(latency_clock::SIMULATED);
+        r.record_input("measurement", 100_000_000);
+        r.record_compute(2_500);
+        r.record_output_age("estimate", 300_000_000);
+        r.record("measurement_to_estimate", 300_000_000);
+        // an input hop and an output age of the same topic name stay apart
+        r.record_output_age("measurement", 7);
+        let h = filled(&r);
+        assert_eq!(h.latency_count, 5);
+        let got: Vec<(&str, u32, u32, u64)> = h.latencies[..5]
+            .iter()
+            .map(|s| (ipc_types::name_str(&s.name), s.kind, s.clock, s.count))
+            .collect();
+        use latency_clock::{SIMULATED, WALL};
+        use latency_kind::*;
+        assert_eq!(
+            got,
+            vec![
+                ("measurement", INPUT_HOP, SIMULATED, 1),
+                ("compute", COMPUTE, WALL, 1),
+                ("estimate", OUTPUT_AGE, SIMULATED, 1),
+                ("measurement_to_estimate", STAGE, SIMULATED, 1),
+                ("measurement", OUTPUT_AGE, SIMULATED, 1),
+            ]
+        );
+        assert!(within_precision(h.latencies[0].p50_ns, 100_000_000));
+        assert!(within_precision(h.latencies[1].max_ns, 2_500));
+    }
+
+    #[test]
+    fn out_of_range_samples_are_clamped_and_extra_hops_left_out() {
+        let mut r = HealthRecorder::default();
+        r.record_input("zero", 0);
+        r.record_input("huge", u64::MAX);
+        let s = filled(&r);
+        assert_eq!(s.latencies[0].max_ns, 1);
+        assert!(within_precision(s.latencies[1].max_ns, MAX_TRACKED_NS));
+        const NAMES: [&str; HEALTH_LATENCIES + 2] = [
+            "h00", "h01", "h02", "h03", "h04", "h05", "h06", "h07", "h08", "h09", "h10", "h11", "h12", "h13", "h14",
+            "h15", "h16", "h17", "h18", "h19", "h20", "h21", "h22", "h23", "h24", "h25",
+        ];
+        let mut r = HealthRecorder::default();
+        for name in NAMES {
+            r.record(name, 1);
+        }
+        assert_eq!(r.summaries().len(), HEALTH_LATENCIES + 2);
+        let h = filled(&r);
+        assert_eq!(h.latency_count as usize, HEALTH_LATENCIES);
+        assert_eq!(ipc_types::name_str(&h.latencies[HEALTH_LATENCIES - 1].name), NAMES[HEALTH_LATENCIES - 1]);
     }
 }

@@ -155,7 +155,7 @@ impl<T: Topic> IpcInput for TypedInput<T> {
                 kept.push(sample);
                 continue;
             }
-            health.record(T::NAME, now_ns.saturating_sub(header.sent_ns));
+            health.record_input(T::NAME, now_ns.saturating_sub(header.sent_ns));
             f(sample.payload() as &dyn Any);
         }
         self.pending = kept;
@@ -164,7 +164,9 @@ impl<T: Topic> IpcInput for TypedInput<T> {
 
 /// An output port: publisher and its wake-up notifier.
 pub(crate) trait IpcOutput {
-    fn publish(&mut self, sent_ns: u64, epoch: u32, fill: &mut dyn FnMut(&mut dyn Any)) -> Result<(), PublishError>;
+    /// Publishes; returns the `origin_ns` the stage wrote (for the output-age histogram).
+    fn publish(&mut self, sent_ns: u64, epoch: u32, fill: &mut dyn FnMut(&mut dyn Any)) -> Result<u64, PublishError>;
+    fn topic_name(&self) -> &'static str;
     fn update_connections(&self);
 }
 
@@ -205,7 +207,7 @@ fn create_publisher<M: Message>(service: &TopicService<Ipc, M>) -> Result<Publis
 }
 
 impl<T: Topic> IpcOutput for TypedOutput<T> {
-    fn publish(&mut self, sent_ns: u64, epoch: u32, fill: &mut dyn FnMut(&mut dyn Any)) -> Result<(), PublishError> {
+    fn publish(&mut self, sent_ns: u64, epoch: u32, fill: &mut dyn FnMut(&mut dyn Any)) -> Result<u64, PublishError> {
         let name = || self.service.name.clone();
         let mut uninit = self
             .publisher
@@ -227,11 +229,16 @@ impl<T: Topic> IpcOutput for TypedOutput<T> {
         let header = Message::header_mut(sample.payload_mut());
         header.sent_ns = sent_ns;
         header.epoch = epoch;
+        let origin_ns = header.origin_ns;
         sample.send().map_err(|e| PublishError::Send { service: name(), reason: format!("{e:?}") })?;
         self.notifier
             .notify()
             .map_err(|e| PublishError::Send { service: name(), reason: format!("notify: {e:?}") })?;
-        Ok(())
+        Ok(origin_ns)
+    }
+
+    fn topic_name(&self) -> &'static str {
+        T::NAME
     }
 
     fn update_connections(&self) {
@@ -241,6 +248,10 @@ impl<T: Topic> IpcOutput for TypedOutput<T> {
 
 struct IpcContext<'a> {
     now_ns: u64,
+    /// In flight: the clock, so hops are measured at the actual receive and publish instants
+    /// (`sent_ns` is the real publish time, not the activation's start). `None` under lockstep,
+    /// where both are the tick time.
+    wall: Option<WallClock>,
     due_before_ns: Option<u64>,
     epoch: u32,
     inputs: &'a mut [Box<dyn IpcInput>],
@@ -255,12 +266,18 @@ impl Context for IpcContext<'_> {
     }
     fn take_erased(&mut self, index: usize, f: &mut dyn FnMut(&dyn Any)) {
         if let Some(input) = self.inputs.get_mut(index) {
-            input.take(self.now_ns, self.due_before_ns, f, self.health);
+            let received_ns = self.wall.map_or(self.now_ns, |c| c.now_ns());
+            input.take(received_ns, self.due_before_ns, f, self.health);
         }
     }
     fn publish_erased(&mut self, index: usize, fill: &mut dyn FnMut(&mut dyn Any)) -> Result<(), PublishError> {
         let output = self.outputs.get_mut(index).ok_or(PublishError::UnknownPort(index))?;
-        output.publish(self.now_ns, self.epoch, fill)?;
+        let sent_ns = self.wall.map_or(self.now_ns, |c| c.now_ns());
+        let origin_ns = output.publish(sent_ns, self.epoch, fill)?;
+        // origin 0 means "not set" (no sensor sample at exactly the mission epoch).
+        if origin_ns != 0 && origin_ns <= sent_ns {
+            self.health.record_output_age(output.topic_name(), sent_ns - origin_ns);
+        }
         *self.published += 1;
         Ok(())
     }
@@ -326,6 +343,10 @@ impl IpcHost {
         let outputs = ports.outputs.iter().map(|p| p.opener.open_output(&node)).collect::<Result<Vec<_>, _>>()?;
         let health_out = TypedOutput::<ipc_types::HealthTopic>::open(&node, options.agent)?;
         tracing::info!(node = %node_name, inputs = ?ports.input_names(), outputs = ?ports.output_names(), "stage attached");
+        let host_clock = match options.time {
+            TimeSource::Wall(_) => ipc_types::latency_clock::WALL,
+            TimeSource::Lockstep => ipc_types::latency_clock::SIMULATED,
+        };
         Ok(Self {
             stage,
             options,
@@ -333,7 +354,7 @@ impl IpcHost {
             inputs,
             outputs,
             health_out,
-            recorder: HealthRecorder::default(),
+            recorder: HealthRecorder::new(host_clock),
             next_health_ns: 0,
             health_seq: 0,
         })
@@ -346,9 +367,15 @@ impl IpcHost {
 
     fn activate(&mut self, now_ns: u64, due_before_ns: Option<u64>) -> Result<u32, HostError> {
         let mut published = 0;
+        let kind = self.stage.kind();
+        let _span = tracing::debug_span!("step", stage = kind.name(), agent = self.options.agent, now_ns).entered();
         let started = crate::clock::monotonic_ns();
         let mut ctx = IpcContext {
             now_ns,
+            wall: match self.options.time {
+                TimeSource::Wall(clock) => Some(clock),
+                TimeSource::Lockstep => None,
+            },
             due_before_ns,
             epoch: self.options.epoch,
             inputs: &mut self.inputs,
@@ -364,7 +391,7 @@ impl IpcHost {
             }
             Err(e) => return Err(e.into()),
         }
-        self.recorder.record("compute", crate::clock::monotonic_ns().saturating_sub(started));
+        self.recorder.record_compute(crate::clock::monotonic_ns().saturating_sub(started));
         self.recorder.count("activations", 1);
         Ok(published)
     }
@@ -594,11 +621,13 @@ impl<T: Topic> TopicPublisher<T> {
     /// Publishes a message written by `fill`, stamping `sent_ns` and `epoch`.
     pub fn publish(&mut self, sent_ns: u64, epoch: u32, fill: impl FnOnce(&mut T::Msg)) -> Result<(), PublishError> {
         let mut fill = Some(fill);
-        self.inner.publish(sent_ns, epoch, &mut |any| {
-            if let (Some(m), Some(f)) = (any.downcast_mut::<T::Msg>(), fill.take()) {
-                f(m)
-            }
-        })
+        self.inner
+            .publish(sent_ns, epoch, &mut |any| {
+                if let (Some(m), Some(f)) = (any.downcast_mut::<T::Msg>(), fill.take()) {
+                    f(m)
+                }
+            })
+            .map(|_origin_ns| ())
     }
     /// Lets late subscribers receive history now.
     pub fn update_connections(&self) {

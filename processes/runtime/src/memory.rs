@@ -79,6 +79,7 @@ struct MemInput {
 
 struct MemOutput {
     service_name: String,
+    topic_name: &'static str,
     history: usize,
     new_message: fn() -> Box<dyn AnyMessage>,
 }
@@ -89,6 +90,13 @@ struct Hosted {
     outputs: Vec<MemOutput>,
     recorder: HealthRecorder,
     epoch: u32,
+    /// The robot of the stage's first per-robot port (trace labels only; -1 for none).
+    agent: i64,
+}
+
+/// The agent in a per-robot service name `demait/<agent>/<topic>`.
+fn service_agent(service_name: &str) -> Option<u32> {
+    service_name.strip_prefix("demait/")?.split('/').next()?.parse().ok()
 }
 
 struct MemContext<'a> {
@@ -120,7 +128,7 @@ fn take_due(input: &mut MemInput, now_ns: u64, due_before_ns: Option<u64>, recor
             kept.push(message);
             continue;
         }
-        recorder.record(input.topic_name, now_ns.saturating_sub(header.sent_ns));
+        recorder.record_input(input.topic_name, now_ns.saturating_sub(header.sent_ns));
         f(message.as_any());
     }
     input.pending = kept;
@@ -142,6 +150,11 @@ impl Context for MemContext<'_> {
         let header = message.header_mut();
         header.sent_ns = self.now_ns;
         header.epoch = self.epoch;
+        // origin 0 means "not set" (no sensor sample at exactly the mission epoch).
+        let origin_ns = header.origin_ns;
+        if origin_ns != 0 && origin_ns <= self.now_ns {
+            self.recorder.record_output_age(output.topic_name, self.now_ns - origin_ns);
+        }
         self.bus.borrow_mut().publish(&output.service_name, output.history, Rc::from(message));
         *self.published += 1;
         Ok(())
@@ -187,9 +200,18 @@ impl InProcess {
         let outputs = ports
             .outputs
             .iter()
-            .map(|p| MemOutput { service_name: p.service_name.clone(), history: p.qos.history, new_message: p.new_message })
+            .map(|p| MemOutput {
+                service_name: p.service_name.clone(),
+                topic_name: p.topic_name,
+                history: p.qos.history,
+                new_message: p.new_message,
+            })
             .collect();
-        self.stages.push(Hosted { stage, inputs, outputs, recorder: HealthRecorder::default(), epoch });
+        // Every stage here runs on the caller's (simulated) clock.
+        let recorder = HealthRecorder::new(ipc_types::latency_clock::SIMULATED);
+        let agent = ports.outputs.iter().chain(ports.inputs.iter()).find_map(|p| service_agent(&p.service_name));
+        let agent = agent.map_or(-1, i64::from);
+        self.stages.push(Hosted { stage, inputs, outputs, recorder, epoch, agent });
     }
 
     /// Activates every stage at `now_ns` (each sees what was sent before `now_ns`).
@@ -197,6 +219,8 @@ impl InProcess {
         let mut outcome = TickOutcome { next_wakeup_ns: None, published: 0 };
         for hosted in &mut self.stages {
             let mut published = 0;
+            let _span = tracing::debug_span!("step", stage = hosted.stage.kind().name(), agent = hosted.agent, now_ns).entered();
+            let started = crate::clock::monotonic_ns();
             let mut ctx = MemContext {
                 now_ns,
                 epoch: hosted.epoch,
@@ -214,6 +238,7 @@ impl InProcess {
                 }
                 Err(e) => return Err(e),
             }
+            hosted.recorder.record_compute(crate::clock::monotonic_ns().saturating_sub(started));
             outcome.published += published;
             if let Some(w) = hosted.stage.next_wakeup_ns().filter(|&w| w != NO_WAKEUP) {
                 outcome.next_wakeup_ns = Some(outcome.next_wakeup_ns.map_or(w, |o| o.min(w)));
@@ -247,9 +272,16 @@ impl InProcess {
         Probe { queue, _topic: PhantomData }
     }
 
-    /// Health counters and histograms of stage `index`.
+    /// Health counters and histograms of stage `index` (in the order stages were added): input
+    /// hops and output ages in simulated time, compute time in wall-clock time. This host
+    /// publishes no Health message; its owner reads the recorders here.
     pub fn recorder(&self, index: usize) -> Option<&HealthRecorder> {
         self.stages.get(index).map(|h| &h.recorder)
+    }
+
+    /// Every hosted stage with its recorder, in activation order.
+    pub fn recorders(&self) -> impl Iterator<Item = (&dyn Stage, &HealthRecorder)> {
+        self.stages.iter().map(|h| (h.stage.as_ref(), &h.recorder))
     }
 
     /// The hosted stages, in activation order.

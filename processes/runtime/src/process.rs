@@ -5,7 +5,7 @@ use crate::config::{load_config, CONFIG_EXIT_CODE};
 use crate::ipc::{HostOptions, IpcHost, TimeSource};
 use crate::stage::{PortDeclarations, Stage};
 use serde::de::DeserializeOwned;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 /// Arguments every stage process accepts (the supervisor passes them).
@@ -35,6 +35,53 @@ pub struct StageArgs {
     /// Seed for the stage's RNG (overrides the config's).
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Write the tracing spans (one per stage step) to this file as Chrome-trace / Perfetto JSON.
+    #[arg(long)]
+    pub trace: Option<PathBuf>,
+}
+
+/// Keeps the Chrome-trace writer alive; dropping it writes the end of the JSON and closes the
+/// file (a process killed before that leaves a file without its closing `]`).
+pub struct TraceGuard {
+    _flush: tracing_chrome::FlushGuard,
+}
+
+impl core::fmt::Debug for TraceGuard {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str("TraceGuard")
+    }
+}
+
+/// Name of the event each trace starts with: its `monotonic_ns` argument is `CLOCK_MONOTONIC`
+/// at that event, so traces of several processes can be put on one time axis (their `ts` are
+/// microseconds since each process's own trace start).
+pub const TRACE_CLOCK_EVENT: &str = "trace_clock";
+
+/// Installs logging (stderr, `RUST_LOG`, default `info`) and, with `trace`, a Chrome-trace
+/// layer writing to that file: every `runtime` span and event at debug level and above (the
+/// hosts' `step` spans with stage kind and agent) plus everything at info level and above.
+pub fn init_tracing(process_name: &str, trace: Option<&Path>) -> Result<Option<TraceGuard>, std::io::Error> {
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
+    use tracing_subscriber::Layer;
+    let Some(path) = trace else {
+        crate::logging::init(process_name);
+        return Ok(None);
+    };
+    let file = std::fs::File::create(path)?;
+    let (chrome, flush) = tracing_chrome::ChromeLayerBuilder::new()
+        .writer(std::io::BufWriter::new(file))
+        .include_args(true)
+        .include_locations(false)
+        .build();
+    let env = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let fmt = tracing_subscriber::fmt::layer().with_writer(std::io::stderr).with_target(false).with_filter(env);
+    let targets = tracing_subscriber::filter::Targets::new()
+        .with_default(tracing::Level::INFO)
+        .with_target("runtime", tracing::Level::DEBUG);
+    let _ = tracing_subscriber::registry().with(fmt).with(chrome.with_filter(targets)).try_init();
+    tracing::debug!(monotonic_ns = crate::clock::monotonic_ns(), process = process_name, "trace_clock");
+    Ok(Some(TraceGuard { _flush: flush }))
 }
 
 /// Parses arguments, loads the config (exit 2 on any config error), builds the stage with
@@ -45,8 +92,14 @@ where
     F: FnOnce(&StageArgs, C, &mut PortDeclarations) -> Result<Box<dyn Stage>, Box<dyn std::error::Error>>,
 {
     use clap::Parser;
-    crate::logging::init(process_name);
     let args = StageArgs::parse();
+    let _trace = match init_tracing(process_name, args.trace.as_deref()) {
+        Ok(guard) => guard,
+        Err(e) => {
+            eprintln!("{process_name}: cannot write the trace {:?}: {e}", args.trace);
+            return ExitCode::from(CONFIG_EXIT_CODE as u8);
+        }
+    };
     let config: C = match &args.config {
         Some(path) => match load_config(path) {
             Ok(c) => c,
