@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 mod bench_ipc;
+mod campaign;
 mod launch;
 mod mission;
 mod pictures;
@@ -31,7 +32,7 @@ enum Command {
         launch: PathBuf,
     },
     /// Monte Carlo campaign of in-process trials (Table 2 of the paper).
-    Campaign,
+    Campaign(campaign::CampaignArgs),
     /// Replace one running stage with another binary, make-before-break.
     Swap,
     /// Print per-hop latency of a running pipeline.
@@ -175,7 +176,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Mission(args) => mission::run(args),
         Command::Supervise { launch } => mission::supervise(&launch),
-        Command::Campaign => return not_built("campaign", 10),
+        Command::Campaign(args) => campaign::run(args),
         Command::Swap => return not_built("swap", 9),
         Command::Latency => return not_built("latency", 9),
         Command::Bench { which, json: _, quick } => run_bench(&which, quick),

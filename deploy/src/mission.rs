@@ -52,6 +52,9 @@ pub struct MissionArgs {
     /// Particles per robot (default: the estimator's, 10,000).
     #[arg(long)]
     pub particles: Option<usize>,
+    /// Print no progress lines while running (campaign trials run many missions at once).
+    #[arg(long)]
+    pub quiet: bool,
 }
 
 const SCENARIOS: &[(&str, &str)] = &[
@@ -370,7 +373,13 @@ fn run_processes(scenario: &sim::world::Scenario, args: &MissionArgs, criterion:
     Ok(outcome)
 }
 
-fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, criterion: SuccessCriterion) -> Result<Outcome> {
+/// Runs a mission with every stage in this process (no iceoryx2), lockstep on the simulated
+/// clock; `demait campaign` runs its trials through here.
+pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, criterion: SuccessCriterion) -> Result<Outcome> {
+    // campaign guard: until the baselines are wired below, refuse rather than run MI under their name
+    if args.planner != "mi" {
+        bail!("--planner {}: the in-process mission builds only the MI waypoint stage yet", args.planner);
+    }
     use runtime::link::{memory_pair, DatagramLink};
     let agents = scenario.agents.len() as u32;
     let ports = Ports::for_this_process();
@@ -423,7 +432,9 @@ fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, criterion
         }
         truth.drain(|t| record_truth(&mut outcome, t));
         outcome.sim_end_ns = outcome.sim_end_ns.max(now);
-        progress(&outcome, started, &mut last_progress);
+        if !args.quiet {
+            progress(&outcome, started, &mut last_progress);
+        }
         full || !found(&outcome, criterion, now)
     })?;
     for (i, stage) in host.stages().enumerate() {

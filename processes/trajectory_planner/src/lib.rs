@@ -26,6 +26,7 @@
 #![warn(missing_docs)]
 
 pub mod bench;
+mod endpoint;
 mod poly;
 mod qp;
 pub mod stage;
@@ -89,6 +90,20 @@ pub struct Config {
     /// Waypoints closer than this (m) to the previous one are dropped: below GPS/controller
     /// resolution, and near-zero segments only make the trajectory loop.
     pub min_waypoint_spacing_m: f64,
+    /// Begin a replan from a start with non-zero acceleration, jerk or snap with a transition
+    /// segment to a knot with free position and velocity and zero acceleration, jerk and snap
+    /// (see [`TrajectoryPlanner::plan`]); `true`: with κ = 2 it raised the feasible share of
+    /// 200 random moving-start replans from 62 % to 90 % (`replan_success_rate_from_moving_states`).
+    pub transition_segment: bool,
+    /// Initial guess of the transition segment's duration in s (the allocation optimises it);
+    /// 0.5 s ≈ the time scale over which the controller's attitude loop settles.
+    pub transition_guess_s: f64,
+    /// κ of the lower bound T_i ≥ κ·d_i/v_max on every waypoint segment of a moving-start
+    /// replan (from rest κ = 1). From a moving start the speed of a min-snap segment does not
+    /// fall as 1/T when it is stretched, so the allocation must not start far beyond v_max:
+    /// on 200 random moving-start replans κ = 1 / 1.5 / 2 / 2.46 / 3 gave 145 / 168 / 180 /
+    /// 183 / 185 feasible. 2 keeps the mean hop speed ≤ v_max/2 and most of the gain.
+    pub moving_start_speed_factor: f64,
 }
 
 impl Default for Config {
@@ -105,6 +120,9 @@ impl Default for Config {
             relative_tolerance: 1e-10,
             max_stretch_rounds: 20,
             min_waypoint_spacing_m: 0.01,
+            transition_segment: true,
+            transition_guess_s: 0.5,
+            moving_start_speed_factor: 2.0,
         }
     }
 }
@@ -122,6 +140,8 @@ impl Config {
             ("max_speed_m_s", self.max_speed_m_s),
             ("gravity_m_s2", self.gravity_m_s2),
             ("relative_tolerance", self.relative_tolerance),
+            ("transition_guess_s", self.transition_guess_s),
+            ("moving_start_speed_factor", self.moving_start_speed_factor),
         ];
         for (field, value) in positive {
             if !(value.is_finite() && value > 0.0) {
@@ -355,12 +375,17 @@ pub struct Planned {
     pub stretch_rounds: u32,
     /// Peak speed, thrust and acceleration of the trajectory.
     pub extrema: Extrema,
+    /// The first segment is a transition to a free knot (moving start), not a waypoint hop:
+    /// the trajectory has one more segment than waypoints.
+    pub transition_segment: bool,
 }
 
 /// The trajectory planner (plain struct: no I/O, no clock).
 #[derive(Debug, Clone)]
 pub struct TrajectoryPlanner {
     config: Config,
+    /// Closed-form evaluator of the time allocation (degree 9 only).
+    endpoint: Option<endpoint::EndpointForm>,
 }
 
 /// Prepared problem shared by plan and solve_fixed_times.
@@ -386,7 +411,8 @@ impl TrajectoryPlanner {
     /// Creates a planner after validating `config`.
     pub fn new(config: Config) -> Result<Self, PlanError> {
         config.validate()?;
-        Ok(Self { config })
+        let endpoint = if config.degree == endpoint::DEGREE { Some(endpoint::EndpointForm::new()?) } else { None };
+        Ok(Self { config, endpoint })
     }
 
     /// The configuration.
@@ -478,6 +504,7 @@ impl TrajectoryPlanner {
             end_condition: self.config.end_condition,
             start,
             waypoints,
+            transition: false,
         }
     }
 
@@ -532,6 +559,7 @@ impl TrajectoryPlanner {
             iterations: 0,
             stretch_rounds: 0,
             extrema,
+            transition_segment: false,
         })
     }
 
@@ -541,19 +569,41 @@ impl TrajectoryPlanner {
     /// `start_ns` (the previous trajectory's [`Trajectory::state_at_ns`] at waypoint publish time +
     /// measured compute time, or the vehicle state at rest for the first plan). `waypoints` are
     /// passed in order; the trajectory ends on the last one.
+    ///
+    /// From a start with non-zero acceleration, jerk or snap (a replan taking over a moving
+    /// trajectory) and [`Config::transition_segment`] set, the trajectory begins with a
+    /// transition segment that ends on a knot with free (continuous) position and velocity and
+    /// zero acceleration, jerk and snap; [`Planned::transition_segment`] says so. Why: in a
+    /// segment of duration T the start acceleration a₀, jerk j₀ and snap s₀ contribute speeds
+    /// ~a₀T, j₀T², s₀T³, so stretching a moving-start plan can make it faster, not slower (38 %
+    /// of random moving-start replans ended infeasible). After the transition only the knot
+    /// velocity remains, whose contribution to the speed does not grow with T, so stretching
+    /// the waypoint segments converges. Its duration is one more allocation variable (lower
+    /// bound [`Config::min_segment_time_s`]) and the stretch leaves it alone. Waypoint segments
+    /// of a moving start are bounded below by [`Config::moving_start_speed_factor`]·d/v_max.
+    /// When stretching still fails, a small grid of time scalings (all waypoint segments,
+    /// the first one, the transition) is searched for the feasible candidate of least cost.
+    /// The time allocation and that search use the closed-form solve of [`endpoint`] (degree 9);
+    /// the published coefficients are clarabel's, solved at the chosen times and re-checked.
     pub fn plan(&self, start_state: [[f64; 3]; 5], waypoints: &[[f64; 3]], start_ns: u64) -> Result<Planned, PlanError> {
         let config = &self.config;
         let prepared = self.prepare(&start_state, waypoints, true)?;
-        let segments = prepared.waypoints.len();
         let start_at_rest = start_state[1..].iter().all(|v| norm(*v) == 0.0);
+        let start_curved = start_state[2..].iter().any(|v| norm(*v) != 0.0);
+        let transition = config.transition_segment && start_curved && prepared.waypoints.len() < MAX_SEGMENTS;
+        let segments = prepared.waypoints.len() + usize::from(transition);
 
         // lower bounds and the per-hop rest-to-rest optimum as the initial guess
         let mut lower = Vec::with_capacity(segments);
         let mut guess = Vec::with_capacity(segments);
+        if transition {
+            lower.push(config.min_segment_time_s);
+            guess.push(config.min_segment_time_s.max(config.transition_guess_s));
+        }
         let mut previous = prepared.origin;
         for w in &prepared.waypoints {
             let d = distance(previous, *w);
-            let lb = config.min_segment_time_s.max(d / config.max_speed_m_s);
+            let lb = config.min_segment_time_s.max(self.speed_bound_factor(start_at_rest) * d / config.max_speed_m_s);
             let optimum = (7.0 * REST_TO_REST_SNAP_CONSTANT * d * d / config.time_weight).powf(0.125);
             lower.push(lb);
             guess.push(lb.max(optimum));
@@ -561,14 +611,26 @@ impl TrajectoryPlanner {
         }
         let time_scale = guess.iter().sum::<f64>() / segments as f64;
         let length = Self::length_scale(&prepared, time_scale);
-        let problem = self.scaled_problem(&prepared, length, time_scale);
+        let mut problem = self.scaled_problem(&prepared, length, time_scale);
+        problem.transition = transition;
         let cost_factor = length * length * time_scale.powi(-7);
+        // the evaluator of the allocation and the stretch search: closed form for degree 9,
+        // clarabel otherwise; the published solution is always clarabel's
+        let evaluate = |s: &[f64]| -> Result<qp::ScaledSolution, QpError> {
+            match &self.endpoint {
+                Some(form) => form.solve(&problem, s),
+                None => qp::solve(&problem, s),
+            }
+        };
 
-        let allocation = allocate_times(&problem, &guess, &lower, time_scale, cost_factor, config)?;
+        let allocation = allocate_times(&evaluate, &guess, &lower, time_scale, cost_factor, config)?;
         let mut s = allocation.s;
+        let allocated_s = s.clone();
+        let mut scanned = false;
         let mut solution = allocation.solution;
         let mut rounds = 0;
         let mut previous_violation = f64::INFINITY;
+        let mut published_solve = self.endpoint.is_none();
         loop {
             let times: Vec<f64> = s.iter().map(|v| v * time_scale).collect();
             let trajectory = Self::to_trajectory(&prepared, &solution, &times, length, start_ns)?;
@@ -576,8 +638,15 @@ impl TrajectoryPlanner {
             let speed_ratio = extrema.max_speed_m_s / config.max_speed_m_s;
             let thrust_ok = extrema.max_thrust_m_s2 <= config.max_thrust_m_s2;
             if speed_ratio <= 1.0 && thrust_ok {
+                if !published_solve {
+                    // the closed form chose the times: solve the published QP with clarabel
+                    // there and check it again (it agrees to ~1e-10, so this rarely stretches)
+                    solution = qp::solve(&problem, &s)?;
+                    published_solve = true;
+                    continue;
+                }
                 let snap_cost = cost_factor * solution.cost;
-                tracing::debug!(segments, iterations = allocation.evaluations, rounds, snap_cost, "trajectory planned");
+                tracing::debug!(segments, iterations = allocation.evaluations, rounds, snap_cost, transition, "trajectory planned");
                 return Ok(Planned {
                     trajectory,
                     snap_cost,
@@ -586,6 +655,7 @@ impl TrajectoryPlanner {
                     iterations: allocation.evaluations,
                     stretch_rounds: rounds,
                     extrema,
+                    transition_segment: transition,
                 });
             }
             if rounds >= config.max_stretch_rounds {
@@ -598,10 +668,10 @@ impl TrajectoryPlanner {
             }
             // Uniform stretch by α scales speed by 1/α and acceleration by 1/α² when the shape
             // is invariant (rest start); ‖a‖ ≤ f_max − g is sufficient for ‖a − g‖ ≤ f_max.
-            // From a moving start the shape is not invariant: long segments must cancel the
-            // start jerk and snap, whose displacement grows like T³ and T⁴, so stretching can
-            // make things worse. There the step is capped at 2× and a round that raises the
-            // violation ends the search with a clear error (the old trajectory stays in force).
+            // From a moving start the shape is not invariant: the start velocity, acceleration,
+            // jerk and snap do not scale, so the step is capped at 2× and a round that raises
+            // the violation ends the search with a clear error (the old trajectory stays in
+            // force). The transition segment is not stretched: its job is to be short.
             let thrust_factor = if thrust_ok {
                 1.0
             } else {
@@ -615,15 +685,30 @@ impl TrajectoryPlanner {
                 max_thrust_m_s2: extrema.max_thrust_m_s2,
             };
             if !start_at_rest {
-                if violation > previous_violation {
+                if violation > previous_violation || rounds + 1 >= config.max_stretch_rounds {
                     tracing::debug!(rounds, violation, previous_violation, "stretching diverges from this moving start");
-                    return Err(infeasible());
+                    if scanned {
+                        return Err(infeasible());
+                    }
+                    scanned = true;
+                    match self.scan_for_feasible(&prepared, length, time_scale, &evaluate, &allocated_s, transition) {
+                        Some((found_s, found)) => {
+                            s = found_s;
+                            solution = found;
+                            published_solve = self.endpoint.is_none();
+                            previous_violation = f64::INFINITY;
+                            rounds += 1;
+                            continue;
+                        }
+                        None => return Err(infeasible()),
+                    }
                 }
                 factor = factor.min(2.0);
             }
             previous_violation = violation;
-            s.iter_mut().for_each(|v| *v *= factor);
-            solution = match qp::solve(&problem, &s) {
+            s.iter_mut().skip(usize::from(transition)).for_each(|v| *v *= factor);
+            let next = if published_solve { qp::solve(&problem, &s) } else { evaluate(&s) };
+            solution = match next {
                 Ok(solution) => solution,
                 Err(e) => {
                     tracing::debug!(%e, rounds, "QP failed while stretching");
@@ -635,6 +720,79 @@ impl TrajectoryPlanner {
     }
 }
 
+impl TrajectoryPlanner {
+    /// κ of the lower bound T_i ≥ κ·d_i / v_max: 1 from rest (uniform stretching fixes any
+    /// excess exactly there), [`Config::moving_start_speed_factor`] from a moving start.
+    fn speed_bound_factor(&self, start_at_rest: bool) -> f64 {
+        if start_at_rest {
+            1.0
+        } else {
+            self.config.moving_start_speed_factor
+        }
+    }
+
+    /// Searches segment times near the allocation `allocated_s` for a feasible trajectory
+    /// from a moving start, where uniform stretching fails: the start acceleration, jerk and
+    /// snap displace a segment of duration T by ~a₀T², j₀T³, s₀T⁴, so the speed can *grow*
+    /// with T and the remedy may be shorter, not longer, times. Candidates scale the waypoint
+    /// segments together, the first waypoint segment alone and the transition segment; the
+    /// feasible candidate of lowest J + k_t·ΣT wins.
+    fn scan_for_feasible(
+        &self,
+        prepared: &Prepared,
+        length_m: f64,
+        time_scale_s: f64,
+        evaluate: &dyn Fn(&[f64]) -> Result<qp::ScaledSolution, QpError>,
+        allocated_s: &[f64],
+        transition: bool,
+    ) -> Option<(Vec<f64>, qp::ScaledSolution)> {
+        let config = &self.config;
+        let offset = usize::from(transition);
+        let lower_s = config.min_segment_time_s / time_scale_s;
+        let cost_factor = length_m * length_m * time_scale_s.powi(-7);
+        let mut best: Option<(f64, Vec<f64>, qp::ScaledSolution)> = None;
+        let mut tried = 0;
+        for all in SCAN_ALL_FACTORS {
+            for first in SCAN_FIRST_FACTORS {
+                for transition_factor in if transition { &SCAN_TRANSITION_FACTORS[..] } else { &[1.0][..] } {
+                    let mut s = allocated_s.to_vec();
+                    for (i, v) in s.iter_mut().enumerate() {
+                        let factor = if i < offset {
+                            *transition_factor
+                        } else if i == offset {
+                            all * first
+                        } else {
+                            all
+                        };
+                        *v = (*v * factor).max(lower_s);
+                    }
+                    tried += 1;
+                    let Ok(solution) = evaluate(&s) else { continue };
+                    let objective = cost_factor * solution.cost + config.time_weight * time_scale_s * s.iter().sum::<f64>();
+                    if best.as_ref().is_some_and(|(b, _, _)| *b <= objective) {
+                        continue;
+                    }
+                    let times: Vec<f64> = s.iter().map(|v| v * time_scale_s).collect();
+                    let Ok(trajectory) = Self::to_trajectory(prepared, &solution, &times, length_m, 0) else { continue };
+                    let e = trajectory.extrema(config.gravity_m_s2);
+                    if e.max_speed_m_s <= config.max_speed_m_s && e.max_thrust_m_s2 <= config.max_thrust_m_s2 {
+                        best = Some((objective, s, solution));
+                    }
+                }
+            }
+        }
+        tracing::debug!(tried, found = best.is_some(), "feasibility scan from a moving start");
+        best.map(|(_, s, solution)| (s, solution))
+    }
+}
+
+/// Scale factors of all waypoint segments tried by the feasibility scan.
+const SCAN_ALL_FACTORS: [f64; 9] = [1.0, 0.85, 0.7, 0.55, 0.4, 0.3, 1.2, 1.5, 2.0];
+/// Extra scale factors of the first waypoint segment.
+const SCAN_FIRST_FACTORS: [f64; 6] = [1.0, 0.7, 0.5, 0.35, 1.5, 2.0];
+/// Scale factors of the transition segment.
+const SCAN_TRANSITION_FACTORS: [f64; 4] = [1.0, 2.0, 4.0, 8.0];
+
 struct Allocation {
     s: Vec<f64>,
     solution: qp::ScaledSolution,
@@ -642,10 +800,17 @@ struct Allocation {
 }
 
 /// Minimises J + k_t·ΣT over log segment times with NLopt SLSQP and the exact gradient.
-fn allocate_times(problem: &qp::ScaledProblem, guess_s: &[f64], lower_s: &[f64], time_scale_s: f64, cost_factor: f64, config: &Config) -> Result<Allocation, PlanError> {
+fn allocate_times(
+    evaluate: &dyn Fn(&[f64]) -> Result<qp::ScaledSolution, QpError>,
+    guess_s: &[f64],
+    lower_s: &[f64],
+    time_scale_s: f64,
+    cost_factor: f64,
+    config: &Config,
+) -> Result<Allocation, PlanError> {
     let n = guess_s.len();
     let s0: Vec<f64> = guess_s.iter().map(|t| t / time_scale_s).collect();
-    let first = qp::solve(problem, &s0)?;
+    let first = evaluate(&s0)?;
     let objective = |cost: f64, s: &[f64]| cost_factor * cost + config.time_weight * time_scale_s * s.iter().sum::<f64>();
     let f0 = objective(first.cost, &s0).max(f64::MIN_POSITIVE);
 
@@ -659,7 +824,7 @@ fn allocate_times(problem: &qp::ScaledProblem, guess_s: &[f64], lower_s: &[f64],
     let callback = |u: &[f64], gradient: Option<&mut [f64]>, state: &mut State| -> f64 {
         let s: Vec<f64> = u.iter().map(|v| v.exp()).collect();
         state.evaluations += 1;
-        match qp::solve(problem, &s) {
+        match evaluate(&s) {
             Ok(solution) => {
                 let value = objective(solution.cost, &s);
                 if let Some(g) = gradient {

@@ -49,6 +49,16 @@ pub(crate) struct ScaledProblem {
     pub start: [[f64; 3]; 5],
     /// Waypoints in units of L relative to the start position; one per segment end.
     pub waypoints: Vec<[f64; 3]>,
+    /// A leading transition segment ends at a free knot (position and derivatives 1–4 free,
+    /// continuous) before the first waypoint segment; see `TrajectoryPlanner::plan`.
+    pub transition: bool,
+}
+
+impl ScaledProblem {
+    /// Number of polynomial segments: one per waypoint plus the transition segment.
+    pub fn segment_count(&self) -> usize {
+        self.waypoints.len() + usize::from(self.transition)
+    }
 }
 
 /// One linear equality row shared by the three axes.
@@ -77,7 +87,8 @@ pub(crate) struct ScaledSolution {
 
 fn build_rows(problem: &ScaledProblem, s: &[f64]) -> Vec<Row> {
     let n = problem.degree;
-    let m = problem.waypoints.len();
+    let m = problem.segment_count();
+    let offset = usize::from(problem.transition);
     let mut rows = Vec::with_capacity(6 * m + 4);
     let scaled = |row: Vec<f64>, seg: usize, r: usize, sign: f64| -> Vec<(usize, usize, f64)> {
         let factor = sign * s[seg].powi(-(r as i32));
@@ -95,8 +106,23 @@ fn build_rows(problem: &ScaledProblem, s: &[f64]) -> Vec<Row> {
             rhs: problem.start[r],
         });
     }
-    for (i, waypoint) in problem.waypoints.iter().enumerate() {
-        // segment i ends on waypoint i
+    if problem.transition {
+        // the transition segment ends on a free knot: position and velocity free and
+        // continuous, acceleration, jerk and snap 0 on both sides
+        for r in 0..=1 {
+            let mut entries = scaled(poly::derivative_row(n, r, 1.0), 0, r, 1.0);
+            entries.extend(scaled(poly::derivative_row(n, r, 0.0), 1, r, -1.0));
+            rows.push(Row { entries, order: r, rhs: [0.0; 3] });
+        }
+        for r in 2..=CONTINUITY_ORDER {
+            for (seg, tau) in [(0, 1.0), (1, 0.0)] {
+                rows.push(Row { entries: scaled(poly::derivative_row(n, r, tau), seg, r, 1.0), order: r, rhs: [0.0; 3] });
+            }
+        }
+    }
+    for (w, waypoint) in problem.waypoints.iter().enumerate() {
+        // segment i ends on waypoint w
+        let i = w + offset;
         rows.push(Row {
             entries: scaled(poly::derivative_row(n, 0, 1.0), i, 0, 1.0),
             order: 0,
@@ -136,17 +162,24 @@ fn build_rows(problem: &ScaledProblem, s: &[f64]) -> Vec<Row> {
 pub(crate) fn solve(problem: &ScaledProblem, s: &[f64]) -> Result<ScaledSolution, QpError> {
     let n = problem.degree;
     let per_segment = n + 1;
-    let m = problem.waypoints.len();
+    let m = problem.segment_count();
+    if s.len() != m {
+        return Err(QpError::Setup(format!("{} segment times for {m} segments", s.len())));
+    }
     let vars_per_axis = m * per_segment;
     let rows = build_rows(problem, s);
     let rows_per_axis = rows.len();
     let hessian = poly::snap_hessian_unit(n);
 
-    // P: upper triangle of blockdiag over axes and segments of 2·s_i⁻⁷·H (clarabel minimises ½xᵀPx)
+    // Variables y = x / s_i^3.5 per segment: then P = blockdiag(2·H) whatever the times (the
+    // s_i⁻⁷ weights span 1e11 when a 0.2 s transition segment meets 20 s hops, which stalls
+    // the interior point method), and A's columns carry s_i^3.5.
+    let variable_scale: Vec<f64> = s.iter().map(|d| d.powf(3.5)).collect();
+    // P: upper triangle of blockdiag over axes and segments of 2·H (clarabel minimises ½yᵀPy)
     let (mut pi, mut pj, mut pv) = (Vec::new(), Vec::new(), Vec::new());
     for axis in 0..3 {
-        for (seg, &duration) in s.iter().enumerate() {
-            let weight = 2.0 * duration.powi(-7);
+        for seg in 0..m {
+            let weight = 2.0;
             let base = axis * vars_per_axis + seg * per_segment;
             for j in 4..=n {
                 for k in j..=n {
@@ -163,7 +196,7 @@ pub(crate) fn solve(problem: &ScaledProblem, s: &[f64]) -> Result<ScaledSolution
             for &(seg, k, value) in &row.entries {
                 ai.push(axis * rows_per_axis + r);
                 aj.push(axis * vars_per_axis + seg * per_segment + k);
-                av.push(value);
+                av.push(value * variable_scale[seg]);
             }
             b.push(row.rhs[axis]);
         }
@@ -192,6 +225,9 @@ pub(crate) fn solve(problem: &ScaledProblem, s: &[f64]) -> Result<ScaledSolution
         other => return Err(QpError::NotSolved(format!("{other:?}"))),
     }
     let mut x = solver.solution.x.clone();
+    for (index, value) in x.iter_mut().enumerate() {
+        *value *= variable_scale[(index % vars_per_axis) / per_segment];
+    }
     let z = solver.solution.z.clone();
     if x.iter().chain(z.iter()).any(|v| !v.is_finite()) {
         return Err(QpError::NonFinite);
@@ -278,6 +314,7 @@ mod tests {
             end_condition: end,
             start: [[0.0; 3], [0.3, -0.2, 0.1], [0.05, 0.0, -0.1], [0.0; 3], [0.0; 3]],
             waypoints: vec![[1.0, 0.2, 0.0], [1.5, 1.0, 0.3], [0.7, 1.4, 0.2], [0.0, 1.0, -0.3]],
+            transition: false,
         }
     }
 

@@ -183,7 +183,9 @@ fn derivatives_zero_to_four_continuous_at_interior_waypoints() {
     for degree in [9, 10, 11] {
         let p = planner(Config { degree, ..Config::default() });
         let planned = p.plan(moving_start(), &example_waypoints(), 0).unwrap();
+        assert!(planned.transition_segment, "a start with acceleration, jerk and snap gets a transition segment");
         let segs = &planned.trajectory.segments;
+        assert_eq!(segs.len(), example_waypoints().len() + 1);
         for (i, pair) in segs.windows(2).enumerate() {
             for r in 0..=4 {
                 let end = pair[0].evaluate(pair[0].duration_s, r);
@@ -192,8 +194,12 @@ fn derivatives_zero_to_four_continuous_at_interior_waypoints() {
                     assert!((end[d] - start[d]).abs() < 1e-9, "degree {degree} waypoint {i} derivative {r}: {} vs {}", end[d], start[d]);
                 }
             }
-            // and the junction is on the waypoint
-            let w = example_waypoints()[i];
+            // and the junction is on the waypoint (the first junction of a moving start is
+            // the transition segment's free knot)
+            let Some(waypoint_index) = i.checked_sub(usize::from(planned.transition_segment)) else {
+                continue;
+            };
+            let w = example_waypoints()[waypoint_index];
             let at = pair[0].evaluate(pair[0].duration_s, 0);
             assert!((0..3).all(|d| (at[d] - w[d]).abs() < 1e-9));
         }
@@ -405,6 +411,8 @@ fn replan_success_rate_from_moving_states() {
         }
     }
     eprintln!("replans from moving states: {ok}/{total} feasible");
-    // measured 124/200 with uniform stretching (known limitation, see the report): guard at 50 %
-    assert!(ok * 2 >= total, "only {ok}/{total} replans feasible");
+    // measured 124/200 with uniform stretching alone; 180/200 with the transition segment,
+    // the moving-start bound κ = 2 and the scan (Config docs): guard at 85 %
+    assert!(ok * 100 >= total * 85, "only {ok}/{total} replans feasible");
 }
+

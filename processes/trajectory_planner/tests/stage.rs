@@ -263,9 +263,9 @@ fn successive_trajectories_join_without_a_jump() {
         }
     }
     assert!(checked_full >= 3, "too few replans checked on all five derivatives");
-    // this scenario exercises the fallback (measured: see the report); a change in the library
-    // that removes the need for it shows up here
-    assert!(resets >= 1, "scenario no longer exercises the jerk/snap fallback");
+    // this scenario needed the jerk/snap fallback before moving-start replans began with a
+    // transition segment; now every replan keeps derivatives 0–4 continuous (14 of 14)
+    assert_eq!((resets, failed), (0, 0), "moving-start replans fell back or failed");
 }
 
 #[test]

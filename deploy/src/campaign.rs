@@ -1,0 +1,635 @@
+//! `demait campaign`: a Monte Carlo study of in-process trials (the paper's Table 2), in parallel
+//! across cores, shardable across machines (`--shard I/N`, then `demait campaign merge`).
+//!
+//! Every trial is `demait mission --in-process --full` (the same stage code, lockstep on the
+//! simulated clock, no iceoryx2) with its own seed, derived from (campaign seed, trial index)
+//! only: the same trial index gets the same seed (and, for a randomized campaign, the same
+//! source) under every planner, so the planners are compared on the same draws, and no result
+//! depends on the thread count, the shard layout or the order in which trials finish.
+//!
+//! Outputs in `--out DIR`:
+//! - `trials-I-of-N.json`: the shard's per-trial records and wall times (always written);
+//! - for a whole campaign (no `--shard`, or after `merge`): `summary.json` (no wall times, so two
+//!   runs with one seed give the same file byte for byte), `timing.json` (wall times),
+//!   `success.svg`, `box.svg`.
+
+mod pictures;
+pub mod summary;
+
+use crate::mission::{self, MissionArgs};
+use crate::report::SuccessCriterion;
+use anyhow::{anyhow, bail, Context as _, Result};
+use clap::Parser as _;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+use summary::{summarize, trial_metrics, PlannerSummary, TrialRecord};
+
+/// The planners a campaign can compare, in the order `all` runs them.
+pub const PLANNERS: [&str; 3] = ["mi", "raster", "clustering"];
+
+/// Version of the shard file format.
+const SHARD_FORMAT: u32 = 1;
+
+/// Arguments of `demait campaign`.
+#[derive(Debug, Clone, clap::Args)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct CampaignArgs {
+    /// `merge`: combine shard results into one summary.
+    #[command(subcommand)]
+    pub command: Option<CampaignCommand>,
+    /// Run trials.
+    #[command(flatten)]
+    pub run: RunArgs,
+}
+
+/// Subcommands of `demait campaign`.
+#[derive(Debug, Clone, clap::Subcommand)]
+pub enum CampaignCommand {
+    /// Merge the shard files (trials-I-of-N.json) found in DIRs into one summary.
+    Merge {
+        /// Folders holding shard files.
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
+        /// Output folder (summary.json, timing.json, success.svg, box.svg).
+        #[arg(long, default_value = "campaign-out")]
+        out: PathBuf,
+    },
+}
+
+/// Arguments of a campaign run.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
+    /// Scenario name (a, b, c, d, d50 … d150, e: see deploy/scenarios) or a TOML file.
+    #[arg(long, default_value = "a")]
+    pub scenario: String,
+    /// mi | raster | clustering | all (comma-separated lists work too: mi,raster).
+    #[arg(long, default_value = "mi")]
+    pub planner: String,
+    /// Trials per planner.
+    #[arg(long, default_value_t = 100)]
+    pub trials: u64,
+    /// Campaign seed: trial i's seed is derived from (seed, i) only.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Run only the trials with index % N == I and write a shard file (e.g. 0/4).
+    #[arg(long)]
+    pub shard: Option<String>,
+    /// Output directory.
+    #[arg(long, default_value = "campaign-out")]
+    pub out: PathBuf,
+    /// Particles per robot (default: the estimator's, 10,000).
+    #[arg(long)]
+    pub particles: Option<usize>,
+    /// rate | filament (default: the scenario's).
+    #[arg(long)]
+    pub plume: Option<String>,
+    /// Team size (default: the scenario's; keeps the first N starts; Table 2(c) uses 1–5).
+    #[arg(long)]
+    pub agents: Option<usize>,
+    /// Draw the source terms per trial over Table 2(e)'s ranges (always on for scenario e).
+    #[arg(long)]
+    pub random_source: bool,
+    /// Trials run at once (a rayon pool of this many threads; default: the cores).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Simulated duration of every trial (s).
+    #[arg(long, default_value_t = 900.0)]
+    pub duration_s: f64,
+    /// Success confirmation window (s), as `demait mission`.
+    #[arg(long, default_value_t = 30.0)]
+    pub confirm_s: f64,
+}
+
+/// What the campaign was (equal in every shard of one campaign; the head of summary.json).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CampaignInfo {
+    /// `--scenario` as given.
+    pub scenario: String,
+    /// The scenario's own name.
+    pub scenario_name: String,
+    /// rate | filament.
+    pub plume: String,
+    /// Team size.
+    pub agents: usize,
+    /// Search area lower-left corner (m).
+    pub area_min_m: [f64; 2],
+    /// Search area upper-right corner (m).
+    pub area_max_m: [f64; 2],
+    /// Planners, in run order.
+    pub planners: Vec<String>,
+    /// Trials per planner.
+    pub trials: u64,
+    /// Campaign seed.
+    pub seed: u64,
+    /// Simulated duration of every trial (s).
+    pub duration_s: f64,
+    /// Confirmation window of *found* (s).
+    pub confirmation_s: f64,
+    /// Eq 34 bound (m).
+    pub error_bound_m: f64,
+    /// Eq 35 bound (m).
+    pub std_bound_m: f64,
+    /// Particles per robot (`null`: the estimator's default).
+    pub particles: Option<usize>,
+    /// Source terms drawn per trial over Table 2(e)'s ranges.
+    pub random_source: bool,
+    /// Step of the curves (s).
+    pub curve_step_s: f64,
+}
+
+/// `summary.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    /// What was run.
+    pub campaign: CampaignInfo,
+    /// Per planner.
+    pub planners: BTreeMap<String, PlannerSummary>,
+}
+
+/// Wall time of one trial (kept out of summary.json: it differs run to run).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrialTiming {
+    /// Planner.
+    pub planner: String,
+    /// Trial index.
+    pub index: u64,
+    /// Wall time of the trial (s).
+    pub wall_s: f64,
+}
+
+/// How one shard ran.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShardRun {
+    /// [I, N].
+    pub shard: [u64; 2],
+    /// Trials run at once.
+    pub jobs: usize,
+    /// Trials in this shard (all planners).
+    pub trials: usize,
+    /// Wall time of the whole shard (s).
+    pub wall_s: f64,
+}
+
+/// `trials-I-of-N.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShardFile {
+    /// Format version.
+    pub format: u32,
+    /// The campaign.
+    pub campaign: CampaignInfo,
+    /// How this shard ran.
+    pub run: ShardRun,
+    /// Per-trial records (planner order, then index).
+    pub results: Vec<TrialRecord>,
+    /// Per-trial wall times.
+    pub timing: Vec<TrialTiming>,
+}
+
+/// Runs `demait campaign`.
+pub fn run(args: CampaignArgs) -> Result<()> {
+    match args.command {
+        Some(CampaignCommand::Merge { dirs, out }) => merge(&dirs, &out),
+        None => run_trials(&args.run),
+    }
+}
+
+fn splitmix64(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// The seed of trial `index` (a bijection of the index for one campaign seed, so trial seeds
+/// never repeat within a campaign).
+pub fn trial_seed(campaign_seed: u64, index: u64) -> u64 {
+    splitmix64(splitmix64(campaign_seed) ^ index)
+}
+
+/// Table 2(e)'s ranges, [lower, upper] per term, in the order z_s, Q, v, θ (deg), D, τ (x_s and
+/// y_s span the search area). The paper's D and τ ranges start at 0; they start at the
+/// estimator prior's 0.01 here (D = 0 or τ = 0 makes eq 9's λ 0/0, and the truth should lie in
+/// the prior's support).
+pub const RANDOM_SOURCE_RANGES: [[f64; 2]; 6] = [[1.0, 3.0], [0.0, 1000.0], [0.0, 10.0], [0.0, 360.0], [0.01, 2.5], [0.01, 2.5]];
+
+/// The source terms of a randomized trial: uniform over Table 2(e)'s ranges, from the trial seed
+/// (a stream of its own, independent of every stage's).
+pub fn draw_source(seed: u64, area_min_m: [f64; 2], area_max_m: [f64; 2]) -> sim::world::SourceTerms {
+    let mut state = splitmix64(seed ^ 0x534F_5552_4345_5F45); // "SOURCE_E"
+    let mut uniform = |lo: f64, hi: f64| {
+        state = splitmix64(state);
+        lo + (state >> 11) as f64 * (1.0 / (1u64 << 53) as f64) * (hi - lo)
+    };
+    let x_m = uniform(area_min_m[0], area_max_m[0]);
+    let y_m = uniform(area_min_m[1], area_max_m[1]);
+    let r = RANDOM_SOURCE_RANGES;
+    sim::world::SourceTerms {
+        x_m,
+        y_m,
+        z_m: uniform(r[0][0], r[0][1]),
+        release_rate: uniform(r[1][0], r[1][1]),
+        wind_speed_m_s: uniform(r[2][0], r[2][1]),
+        wind_direction_deg: uniform(r[3][0], r[3][1]),
+        diffusivity_m2_s: uniform(r[4][0], r[4][1]),
+        lifetime_s: uniform(r[5][0], r[5][1]),
+    }
+}
+
+/// `--planner` as a list of planners.
+pub fn parse_planners(text: &str) -> Result<Vec<String>> {
+    let mut out: Vec<String> = Vec::new();
+    for name in text.split(',').map(str::trim) {
+        let names: Vec<&str> = if name == "all" { PLANNERS.to_vec() } else { vec![name] };
+        for n in names {
+            if !PLANNERS.contains(&n) {
+                bail!("--planner {n:?}: mi, raster, clustering or all");
+            }
+            if !out.iter().any(|o| o == n) {
+                out.push(n.to_string());
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// `--shard I/N` as (I, N); no shard is 0/1.
+pub fn parse_shard(text: Option<&str>) -> Result<(u64, u64)> {
+    let Some(text) = text else { return Ok((0, 1)) };
+    let (i, n) = text.split_once('/').ok_or_else(|| anyhow!("--shard {text:?}: expected I/N, e.g. 0/4"))?;
+    let (i, n): (u64, u64) = (i.trim().parse().context("--shard: I")?, n.trim().parse().context("--shard: N")?);
+    if n == 0 || i >= n {
+        bail!("--shard {text:?}: need 0 <= I < N");
+    }
+    Ok((i, n))
+}
+
+/// `demait mission`'s arguments with their defaults (so fields added to `MissionArgs` later
+/// take their defaults here too).
+#[derive(clap::Parser)]
+struct MissionDefaults {
+    #[command(flatten)]
+    args: MissionArgs,
+}
+
+fn mission_args(a: &RunArgs, planner: &str, seed: u64) -> Result<MissionArgs> {
+    let mut m = MissionDefaults::try_parse_from(["demait-campaign-trial"]).map_err(|e| anyhow!("mission defaults: {e}"))?.args;
+    m.scenario = a.scenario.clone();
+    m.seed = seed;
+    m.agents = a.agents;
+    m.planner = planner.to_string();
+    m.plume = a.plume.clone();
+    m.in_process = true;
+    m.out = a.out.clone();
+    m.full = true;
+    m.duration_s = a.duration_s;
+    m.confirm_s = a.confirm_s;
+    m.particles = a.particles;
+    m.quiet = true;
+    Ok(m)
+}
+
+fn plume_name(kind: sim::world::PlumeKind) -> &'static str {
+    match kind {
+        sim::world::PlumeKind::Rate => "rate",
+        sim::world::PlumeKind::Filament => "filament",
+    }
+}
+
+struct Trial<'a> {
+    args: &'a RunArgs,
+    base: &'a sim::world::Scenario,
+    random_source: bool,
+    criterion: SuccessCriterion,
+}
+
+impl Trial<'_> {
+    fn run(&self, planner: &str, index: u64) -> Result<(TrialRecord, TrialTiming)> {
+        let seed = trial_seed(self.args.seed, index);
+        let margs = mission_args(self.args, planner, seed)?;
+        let mut scenario = self.base.clone();
+        scenario.seed = seed;
+        if self.random_source {
+            scenario.source = draw_source(seed, scenario.area_min_m, scenario.area_max_m);
+        }
+        let started = Instant::now();
+        let outcome = mission::run_in_process(&scenario, &margs, self.criterion)
+            .with_context(|| format!("trial {index} (planner {planner}, seed {seed})"))?;
+        let wall_s = started.elapsed().as_secs_f64();
+        let truth = [scenario.source.x_m, scenario.source.y_m, scenario.source.z_m];
+        let m = trial_metrics(&outcome.recorder, truth, self.criterion, outcome.sim_end_ns);
+        let record = TrialRecord {
+            index,
+            seed,
+            planner: planner.to_string(),
+            agents: scenario.agents.len(),
+            source: scenario.source,
+            found: m.time_to_success_s.is_some(),
+            time_to_success_s: m.time_to_success_s,
+            final_error_m: m.final_error_std_m.map(|(e, _)| e),
+            final_std_m: m.final_error_std_m.map(|(_, s)| s),
+            holding_intervals_ns: m.holding_intervals_ns,
+            sim_time_s: outcome.sim_end_ns as f64 * 1e-9,
+            digest: outcome.recorder.digest(),
+        };
+        Ok((record, TrialTiming { planner: planner.to_string(), index, wall_s }))
+    }
+}
+
+/// A progress bar on stderr (hidden when stderr is not a terminal; plain lines then, every 5 %).
+struct Progress {
+    bar: indicatif::ProgressBar,
+    tty: bool,
+    total: u64,
+    done: std::sync::atomic::AtomicU64,
+    started: Instant,
+}
+
+impl Progress {
+    fn new(total: u64) -> Self {
+        use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+        use std::io::IsTerminal as _;
+        let tty = std::io::stderr().is_terminal();
+        let bar = ProgressBar::with_draw_target(Some(total), if tty { ProgressDrawTarget::stderr() } else { ProgressDrawTarget::hidden() });
+        if let Ok(style) = ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} trials · {msg} · ETA {eta}") {
+            bar.set_style(style.progress_chars("=> "));
+        }
+        bar.enable_steady_tick(std::time::Duration::from_secs(1));
+        Self { bar, tty, total, done: 0.into(), started: Instant::now() }
+    }
+
+    fn tick(&self) {
+        let done = self.done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+        let elapsed = self.started.elapsed().as_secs_f64();
+        let rate = done as f64 / elapsed.max(1e-9);
+        self.bar.set_message(format!("{:.2} trials/min", rate * 60.0));
+        self.bar.inc(1);
+        let every = (self.total / 20).max(1);
+        if !self.tty && (done % every == 0 || done == self.total) {
+            let eta = (self.total - done) as f64 / rate.max(1e-12);
+            eprintln!("demait campaign: {done}/{} trials · {:.2} trials/min · ETA {:.0} s", self.total, rate * 60.0, eta);
+        }
+    }
+}
+
+fn run_trials(a: &RunArgs) -> Result<()> {
+    let planners = parse_planners(&a.planner)?;
+    let (shard, shards) = parse_shard(a.shard.as_deref())?;
+    if a.trials == 0 {
+        bail!("--trials 0: nothing to run");
+    }
+    let base = mission::load_scenario(&mission_args(a, "mi", a.seed)?)?;
+    let random_source = a.random_source || a.scenario == "e";
+    let criterion = SuccessCriterion { confirmation_s: a.confirm_s, ..SuccessCriterion::default() };
+    let info = CampaignInfo {
+        scenario: a.scenario.clone(),
+        scenario_name: base.name.clone(),
+        plume: plume_name(base.plume).into(),
+        agents: base.agents.len(),
+        area_min_m: base.area_min_m,
+        area_max_m: base.area_max_m,
+        planners: planners.clone(),
+        trials: a.trials,
+        seed: a.seed,
+        duration_s: a.duration_s,
+        confirmation_s: criterion.confirmation_s,
+        error_bound_m: criterion.error_bound_m,
+        std_bound_m: criterion.std_bound_m,
+        particles: a.particles,
+        random_source,
+        curve_step_s: summary::CURVE_STEP_S,
+    };
+    let jobs: Vec<(&str, u64)> =
+        (0..a.trials).filter(|i| i % shards == shard).flat_map(|i| planners.iter().map(move |p| (p.as_str(), i))).collect();
+    let threads = a.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from)).max(1);
+    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+    eprintln!(
+        "demait campaign: scenario {} · {} robots · {} plume · planners {} · {} of {} trials each (shard {shard}/{shards}) · seed {} · {threads} jobs",
+        base.name,
+        base.agents.len(),
+        info.plume,
+        planners.join(","),
+        jobs.len() / planners.len().max(1),
+        a.trials,
+        a.seed
+    );
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().context("thread pool")?;
+    let trial = Trial { args: a, base: &base, random_source, criterion };
+    let progress = Progress::new(jobs.len() as u64);
+    let started = Instant::now();
+    let results: Vec<(TrialRecord, TrialTiming)> = pool.install(|| {
+        jobs.par_iter()
+            .map(|&(planner, index)| {
+                let r = trial.run(planner, index);
+                progress.tick();
+                r
+            })
+            .collect::<Result<Vec<_>>>()
+    })?;
+    progress.bar.finish_and_clear();
+    let run = ShardRun { shard: [shard, shards], jobs: threads, trials: results.len(), wall_s: started.elapsed().as_secs_f64() };
+    let (mut records, mut timing): (Vec<TrialRecord>, Vec<TrialTiming>) = results.into_iter().unzip();
+    sort_records(&planners, &mut records, &mut timing);
+    let file = ShardFile { format: SHARD_FORMAT, campaign: info.clone(), run: run.clone(), results: records, timing };
+    let shard_path = a.out.join(format!("trials-{shard}-of-{shards}.json"));
+    std::fs::write(&shard_path, serde_json::to_string_pretty(&file)?).with_context(|| format!("cannot write {}", shard_path.display()))?;
+    if shards == 1 {
+        write_outputs(&a.out, &info, file.results, file.timing, vec![run])?;
+    } else {
+        println!(
+            "wrote {} ({} trials, {:.1} s wall); merge every shard with `demait campaign merge DIR... --out DIR`",
+            shard_path.display(),
+            run.trials,
+            run.wall_s
+        );
+    }
+    Ok(())
+}
+
+fn sort_records(planners: &[String], records: &mut [TrialRecord], timing: &mut [TrialTiming]) {
+    let rank = |p: &str| planners.iter().position(|q| q == p).unwrap_or(usize::MAX);
+    records.sort_by_key(|r| (rank(&r.planner), r.index));
+    timing.sort_by_key(|t| (rank(&t.planner), t.index));
+}
+
+/// Writes summary.json, timing.json and the pictures of a whole campaign.
+fn write_outputs(out: &Path, info: &CampaignInfo, records: Vec<TrialRecord>, timing: Vec<TrialTiming>, runs: Vec<ShardRun>) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut by_planner: BTreeMap<String, Vec<TrialRecord>> = info.planners.iter().map(|p| (p.clone(), Vec::new())).collect();
+    for r in records {
+        by_planner.entry(r.planner.clone()).or_default().push(r);
+    }
+    let planners: BTreeMap<String, PlannerSummary> = by_planner.into_iter().map(|(p, rs)| (p, summarize(rs, info.duration_s))).collect();
+    let summary = Summary { campaign: info.clone(), planners };
+    let path = out.join("summary.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&summary)? + "\n").with_context(|| format!("cannot write {}", path.display()))?;
+    let mut mean_wall: BTreeMap<&str, (f64, usize)> = BTreeMap::new();
+    for t in &timing {
+        let e = mean_wall.entry(t.planner.as_str()).or_default();
+        e.0 += t.wall_s;
+        e.1 += 1;
+    }
+    let mean_wall: BTreeMap<&str, f64> = mean_wall.into_iter().map(|(p, (s, n))| (p, s / n.max(1) as f64)).collect();
+    let timing_json = serde_json::json!({ "mean_trial_wall_s": mean_wall, "runs": runs, "trials": timing });
+    std::fs::write(out.join("timing.json"), serde_json::to_string_pretty(&timing_json)? + "\n")?;
+    let title = format!("{} ({}, {} robots)", info.scenario_name, info.plume, info.agents);
+    pictures::write_pictures(out, &summary.planners, info.duration_s, &title)?;
+    for (name, s) in &summary.planners {
+        let at = |m: &BTreeMap<String, Option<f64>>, k: &str| m.get(k).copied().flatten().map_or("—".to_string(), |v| format!("{:.0} %", v * 100.0));
+        println!(
+            "{name}: {} trials · found {}/{} · found at 300/600/900 s: {} / {} / {} · holding: {} / {} / {} · median {} · 80 % at {} · {:.1} s wall per trial",
+            s.trials,
+            s.found,
+            s.trials,
+            at(&s.success_rate_at_s, "300"),
+            at(&s.success_rate_at_s, "600"),
+            at(&s.success_rate_at_s, "900"),
+            at(&s.holding_rate_at_s, "300"),
+            at(&s.holding_rate_at_s, "600"),
+            at(&s.holding_rate_at_s, "900"),
+            s.median_time_to_success_s.map_or("—".into(), |t| format!("{t:.0} s")),
+            s.time_to_80_percent_s.map_or("never".into(), |t| format!("{t:.0} s")),
+            mean_wall.get(name.as_str()).copied().unwrap_or(f64::NAN),
+        );
+    }
+    println!("wrote {}, timing.json, success.svg, box.svg", path.display());
+    Ok(())
+}
+
+fn is_shard_file(name: &str) -> bool {
+    name.strip_prefix("trials-").and_then(|r| r.strip_suffix(".json")).is_some_and(|r| {
+        r.split_once("-of-").is_some_and(|(i, n)| i.parse::<u64>().is_ok() && n.parse::<u64>().is_ok())
+    })
+}
+
+/// `demait campaign merge DIR... --out DIR`.
+fn merge(dirs: &[PathBuf], out: &Path) -> Result<()> {
+    let mut files = Vec::new();
+    for dir in dirs {
+        for entry in std::fs::read_dir(dir).with_context(|| format!("cannot read {}", dir.display()))? {
+            let path = entry?.path();
+            if path.file_name().and_then(|n| n.to_str()).is_some_and(is_shard_file) {
+                files.push(path);
+            }
+        }
+    }
+    files.sort();
+    let Some(first) = files.first() else { bail!("no trials-I-of-N.json in {dirs:?}") };
+    let read = |p: &Path| -> Result<ShardFile> {
+        let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
+        let file: ShardFile = serde_json::from_str(&text).with_context(|| format!("{} is not a shard file", p.display()))?;
+        if file.format != SHARD_FORMAT {
+            bail!("{}: shard format {} (this demait reads {SHARD_FORMAT})", p.display(), file.format);
+        }
+        Ok(file)
+    };
+    let info = read(first)?.campaign;
+    let (mut records, mut timing, mut runs) = (Vec::new(), Vec::new(), Vec::new());
+    let mut seen = std::collections::BTreeSet::new();
+    for path in &files {
+        let file = read(path)?;
+        if file.campaign != info {
+            bail!("{} belongs to another campaign than {}:\n{:?}\nvs\n{:?}", path.display(), first.display(), file.campaign, info);
+        }
+        for r in &file.results {
+            if !seen.insert((r.planner.clone(), r.index)) {
+                bail!("trial {} of planner {} appears twice (in {} and before): merge each shard once", r.index, r.planner, path.display());
+            }
+        }
+        records.extend(file.results);
+        timing.extend(file.timing);
+        runs.push(file.run);
+    }
+    let mut missing = Vec::new();
+    for p in &info.planners {
+        for i in 0..info.trials {
+            if !seen.contains(&(p.clone(), i)) {
+                missing.push(format!("{p}#{i}"));
+            }
+        }
+    }
+    if !missing.is_empty() {
+        let shown: Vec<&String> = missing.iter().take(10).collect();
+        bail!("{} trials missing (first: {shown:?}): are all shards there?", missing.len());
+    }
+    eprintln!("demait campaign merge: {} shard files, {} trials", files.len(), records.len());
+    sort_records(&info.planners, &mut records, &mut timing);
+    runs.sort_by_key(|r| r.shard);
+    write_outputs(out, &info, records, timing, runs)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn trial_seeds_are_distinct_and_depend_only_on_seed_and_index() {
+        let seeds: std::collections::BTreeSet<u64> = (0..10_000).map(|i| trial_seed(1, i)).collect();
+        assert_eq!(seeds.len(), 10_000);
+        assert_eq!(trial_seed(1, 7), trial_seed(1, 7));
+        assert_ne!(trial_seed(1, 7), trial_seed(2, 7));
+    }
+
+    #[test]
+    fn random_sources_cover_table_2e() {
+        let draws: Vec<_> = (0..2000).map(|i| draw_source(trial_seed(3, i), [0.0, 0.0], [100.0, 100.0])).collect();
+        let check = |name: &str, v: &dyn Fn(&sim::world::SourceTerms) -> f64, lo: f64, hi: f64| {
+            let (min, max) = draws.iter().map(v).fold((f64::MAX, f64::MIN), |(a, b), x| (a.min(x), b.max(x)));
+            let mean = draws.iter().map(v).sum::<f64>() / draws.len() as f64;
+            assert!(min >= lo && max < hi, "{name}: [{min}, {max}] outside [{lo}, {hi})");
+            // uniform: spans nearly the whole range, mean near the middle (σ of the mean ≈ 0.6 % of the range)
+            assert!(min < lo + 0.01 * (hi - lo) && max > hi - 0.01 * (hi - lo), "{name}: [{min}, {max}]");
+            assert!((mean - (lo + hi) / 2.0).abs() < 0.03 * (hi - lo), "{name}: mean {mean}");
+        };
+        check("x", &|s| s.x_m, 0.0, 100.0);
+        check("y", &|s| s.y_m, 0.0, 100.0);
+        check("z", &|s| s.z_m, 1.0, 3.0);
+        check("Q", &|s| s.release_rate, 0.0, 1000.0);
+        check("v", &|s| s.wind_speed_m_s, 0.0, 10.0);
+        check("theta", &|s| s.wind_direction_deg, 0.0, 360.0);
+        check("D", &|s| s.diffusivity_m2_s, 0.01, 2.5);
+        check("tau", &|s| s.lifetime_s, 0.01, 2.5);
+        assert_eq!(draw_source(5, [0.0; 2], [100.0; 2]), draw_source(5, [0.0; 2], [100.0; 2]));
+    }
+
+    #[test]
+    fn planners_and_shards_parse() {
+        assert_eq!(parse_planners("all").unwrap(), vec!["mi", "raster", "clustering"]);
+        assert_eq!(parse_planners("raster,mi,raster").unwrap(), vec!["raster", "mi"]);
+        assert!(parse_planners("astar").is_err());
+        assert_eq!(parse_shard(None).unwrap(), (0, 1));
+        assert_eq!(parse_shard(Some("2/4")).unwrap(), (2, 4));
+        assert!(parse_shard(Some("4/4")).is_err());
+        assert!(parse_shard(Some("1/0")).is_err());
+        assert!(parse_shard(Some("1")).is_err());
+        assert!(is_shard_file("trials-0-of-2.json") && !is_shard_file("summary.json") && !is_shard_file("trials-a-of-2.json"));
+    }
+
+    #[test]
+    fn mission_defaults_parse() {
+        let a = RunArgs {
+            scenario: "b".into(),
+            planner: "mi".into(),
+            trials: 1,
+            seed: 1,
+            shard: None,
+            out: "x".into(),
+            particles: Some(300),
+            plume: None,
+            agents: Some(2),
+            random_source: false,
+            jobs: None,
+            duration_s: 60.0,
+            confirm_s: 30.0,
+        };
+        let m = mission_args(&a, "raster", 9).unwrap();
+        assert!(m.in_process && m.full && m.quiet);
+        assert_eq!((m.scenario.as_str(), m.planner.as_str(), m.seed, m.particles, m.agents), ("b", "raster", 9, Some(300), Some(2)));
+    }
+}

@@ -1,0 +1,97 @@
+//! `demait campaign` end to end, on small campaigns (2 robots, 300 particles, 60 s trials):
+//! one seed gives the same summary.json byte for byte (also with a different thread count), two
+//! shards merged give the unsharded summary, and a campaign of every planner runs.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn demait() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_demait"))
+}
+
+/// The small campaign every test runs (a, 2 robots, 300 particles, 60 s; trials given apart).
+const SMALL: [&str; 10] = ["--scenario", "a", "--agents", "2", "--particles", "300", "--duration-s", "60", "--seed", "11"];
+
+fn campaign(out: &Path, extra: &[&str]) {
+    let output = Command::new(demait())
+        .arg("campaign")
+        .args(SMALL)
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run demait campaign");
+    assert!(
+        output.status.success(),
+        "campaign {extra:?} failed: {}\n{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+}
+
+fn read(path: &Path) -> String {
+    std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("demait_campaign_{name}_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+#[test]
+fn same_seed_same_summary_and_shards_merge_to_it() {
+    let base = scratch("determinism");
+    let (one, two) = (base.join("jobs1"), base.join("jobs2"));
+    campaign(&one, &["--trials", "3", "--jobs", "1"]);
+    campaign(&two, &["--trials", "3", "--jobs", "2"]);
+    let summary = read(&one.join("summary.json"));
+    assert_eq!(summary, read(&two.join("summary.json")), "one seed, two thread counts, two summaries");
+    for f in ["timing.json", "success.svg", "box.svg", "trials-0-of-1.json"] {
+        assert!(one.join(f).exists(), "{f} not written");
+    }
+
+    let value: serde_json::Value = serde_json::from_str(&summary).expect("summary is JSON");
+    let mi = &value["planners"]["mi"];
+    assert_eq!(mi["trials"], 3);
+    let results = mi["results"].as_array().expect("results");
+    assert_eq!(results.iter().map(|r| r["index"].as_u64().unwrap()).collect::<Vec<_>>(), vec![0, 1, 2]);
+    let digests: std::collections::BTreeSet<&str> = results.iter().map(|r| r["digest"].as_str().unwrap()).collect();
+    assert_eq!(digests.len(), 3, "every trial has its own seed, so its own estimates");
+    assert!(results.iter().all(|r| (r["sim_time_s"].as_f64().unwrap() - 60.0).abs() < 0.2), "every trial runs the full duration");
+    assert_eq!(mi["success_curve"].as_array().unwrap().len(), 7); // 0, 10, … 60 s
+    assert!(mi["success_rate_at_s"]["300"].is_null(), "past the 60 s duration");
+    assert!(summary.find("wall").is_none(), "wall times belong in timing.json");
+
+    // two shards, in two folders, merged
+    let (s0, s1, merged) = (base.join("s0"), base.join("s1"), base.join("merged"));
+    campaign(&s0, &["--trials", "3", "--shard", "0/2"]);
+    campaign(&s1, &["--trials", "3", "--shard", "1/2"]);
+    assert!(!s0.join("summary.json").exists(), "a shard alone is not a summary");
+    let output = Command::new(demait()).args(["campaign", "merge"]).arg(&s0).arg(&s1).arg("--out").arg(&merged).output().expect("merge");
+    assert!(output.status.success(), "merge failed: {}", String::from_utf8_lossy(&output.stderr));
+    assert_eq!(read(&merged.join("summary.json")), summary, "2 shards merged differ from the unsharded campaign");
+
+    // a missing shard is an error, not a smaller summary
+    let output = Command::new(demait()).args(["campaign", "merge"]).arg(&s0).arg("--out").arg(base.join("bad")).output().expect("merge");
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("missing"));
+    let _ = std::fs::remove_dir_all(&base);
+}
+
+#[test]
+#[ignore = "needs baselines"]
+fn every_planner_runs() {
+    let out = scratch("all");
+    campaign(&out, &["--planner", "all", "--trials", "1"]);
+    let value: serde_json::Value = serde_json::from_str(&read(&out.join("summary.json"))).expect("summary is JSON");
+    for p in ["mi", "raster", "clustering"] {
+        assert_eq!(value["planners"][p]["trials"], 1, "{p}");
+        assert_eq!(value["planners"][p]["results"][0]["planner"], p);
+    }
+    // the same trial index is the same draw for every planner
+    let seed = &value["planners"]["mi"]["results"][0]["seed"];
+    assert_eq!(&value["planners"]["raster"]["results"][0]["seed"], seed);
+    let _ = std::fs::remove_dir_all(&out);
+}
