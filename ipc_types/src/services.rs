@@ -210,7 +210,10 @@ topic!(
 );
 topic!(
     /// The full belief, for restart and for viewers. Large: one history sample, small buffers.
-    BeliefTopic, open_belief, Belief, "belief", Scope::Agent, agent_qos(1, 1, 3)
+    /// Three publishers: the estimator, its replacement during a restart or swap, and the
+    /// supervisor's belief keeper (which holds the history a killed estimator's publisher loses).
+    BeliefTopic, open_belief, Belief, "belief", Scope::Agent,
+    Qos { max_publishers: 3, ..agent_qos(1, 1, 4) }
 );
 topic!(
     /// The clustered belief for the waypoint planner.

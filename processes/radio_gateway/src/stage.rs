@@ -242,6 +242,8 @@ pub struct AdapterCounters {
     pub own_rejected: u64,
     /// Team messages whose publish failed.
     pub publish_failures: u64,
+    /// Own measurements from service history older than the restart re-send window.
+    pub history_skipped: u64,
 }
 
 /// The radio gateway stage of one robot.
@@ -256,8 +258,17 @@ pub struct RadioGatewayStage {
     neighbor_state: Output<NeighborStateTopic>,
     mle_in: Output<MleInTopic>,
     next_wakeup_ns: Option<u64>,
+    /// Time of the first step (a restarted gateway's start).
+    first_step_ns: Option<u64>,
     counters: AdapterCounters,
 }
+
+/// A restarted gateway re-sends only the own measurements published in the last second before
+/// its first step: what was published while it was down (the restart goal is 200 ms), not the
+/// 512 samples of history the measurement service replays to a new subscriber. Those its
+/// teammates already have, or lost on the radio long ago and would reject as too old; a
+/// 512-sample burst would also congest the radio.
+pub const RESTART_RESEND_WINDOW_NS: u64 = 1_000_000_000;
 
 impl core::fmt::Debug for RadioGatewayStage {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
@@ -327,6 +338,7 @@ impl RadioGatewayStage {
             neighbor_state: ports.output::<NeighborStateTopic>(agent),
             mle_in: ports.output::<MleInTopic>(agent),
             next_wakeup_ns: None,
+            first_step_ns: None,
             counters: AdapterCounters::default(),
         })
     }
@@ -406,7 +418,17 @@ impl Stage for RadioGatewayStage {
             }
         }
         let mut own = Vec::new();
-        ctx.take(self.own_measurement, |m| own.push(measurement_record(m)));
+        let first_step_ns = *self.first_step_ns.get_or_insert(now);
+        let resend_from_ns = first_step_ns.saturating_sub(RESTART_RESEND_WINDOW_NS);
+        let mut skipped = 0;
+        ctx.take(self.own_measurement, |m| {
+            if m.header.sent_ns < resend_from_ns {
+                skipped += 1;
+            } else {
+                own.push(measurement_record(m));
+            }
+        });
+        self.counters.history_skipped += skipped;
         for record in own {
             let Some(record) = record else {
                 self.counters.unknown_sensor_kind += 1;
@@ -460,6 +482,7 @@ impl Stage for RadioGatewayStage {
         out("measurements_dropped", c.measurements_dropped_full + c.measurements_dropped_stale);
         out("link_errors", self.counters.link_receive_errors + self.counters.link_send_errors);
         out("own_rejected", self.counters.own_rejected + self.counters.unknown_sensor_kind);
+        out("history_skipped", self.counters.history_skipped);
         out("publish_failures", self.counters.publish_failures);
     }
 }

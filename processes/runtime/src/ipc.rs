@@ -513,7 +513,8 @@ impl IpcHost {
                 clock.advance_to(tick.header.stamp_ns);
                 let now = clock.now_ns();
                 let published = if tick.header.seq == 0 || tick.shutdown != 0 { 0 } else { self.activate(now, Some(now))? };
-                self.publish_health(now, health_state::READY);
+                // The last health carries the final counters (a mission's accounting reads them).
+                self.publish_health(now, if tick.shutdown != 0 { health_state::STOPPING } else { health_state::READY });
                 let next_wakeup_ns = self.stage.next_wakeup_ns().unwrap_or(NO_WAKEUP);
                 let seq = tick.header.seq;
                 let ack = ack_out.publish(now, self.options.epoch, &mut |any| {

@@ -12,12 +12,14 @@
 //!
 //! # Sequence numbers
 //!
-//! `header.seq` is one sequence per robot across both sensors, strictly increasing; it is the
-//! estimator's deduplication key (per agent and sensor, a 128-wide window). It is
-//! `max(previous + 1, stamp_ns / SEQ_QUANTUM_NS)`: normally the sample time in 10 ms units, so a
-//! restarted ingest process continues above the numbers it used before (a plain counter would
-//! restart at 1 and the estimator would reject everything as too old), while bursts faster than
-//! 100 Hz still get distinct numbers.
+//! `header.seq` is one sequence per robot *and sensor*, strictly increasing; with the sensor kind
+//! it is the estimator's deduplication key (per agent and sensor, a 128-wide window). It is
+//! `max(previous of this sensor + 1, stamp_ns / SEQ_QUANTUM_NS)`: normally the sample time in
+//! 10 ms units, so a restarted ingest process gives a replayed sample the number it had before
+//! (a plain counter would restart at 1 and the estimator would reject everything as too old;
+//! one sequence shared by both sensors numbered a replay differently whenever the MOX and the
+//! MPS sampled in the same 10 ms, which they do every 2 s), while bursts faster than 100 Hz
+//! still get distinct numbers.
 
 use crate::ingest::{Measurement, SensorIngest};
 use crate::driver::{DriverCounters, PortDriver};
@@ -68,7 +70,8 @@ pub struct SensorIngestStage {
     source: SampleSource,
     vehicle_state: Input<VehicleStateTopic>,
     measurement: Output<MeasurementTopic>,
-    last_seq: u64,
+    /// Last sequence number used, per sensor kind (index `SensorKind::code`).
+    last_seq: [u64; 2],
     poll_interval_ns: u64,
     next_poll_ns: Option<u64>,
     counters: AdapterCounters,
@@ -127,7 +130,7 @@ impl SensorIngestStage {
         let measurement = ports.output::<MeasurementTopic>(agent);
         let poll_s = config.serial_poll_interval_s;
         let poll_interval_ns = if poll_s.is_finite() && poll_s > 0.0 { (poll_s * 1e9) as u64 } else { 50_000_000 };
-        Ok(Self { agent, ingest, source, vehicle_state, measurement, last_seq: 0, poll_interval_ns, next_poll_ns: None, counters: AdapterCounters::default() })
+        Ok(Self { agent, ingest, source, vehicle_state, measurement, last_seq: [0; 2], poll_interval_ns, next_poll_ns: None, counters: AdapterCounters::default() })
     }
 
     /// The algorithm (counters, for tests and reports).
@@ -148,14 +151,15 @@ impl SensorIngestStage {
         }
     }
 
-    fn next_seq(&mut self, stamp_ns: u64) -> u64 {
-        let seq = (stamp_ns / SEQ_QUANTUM_NS).max(self.last_seq.saturating_add(1));
-        self.last_seq = seq;
+    fn next_seq(&mut self, stamp_ns: u64, sensor: crate::SensorKind) -> u64 {
+        let last = &mut self.last_seq[usize::from(sensor.code() != 0)];
+        let seq = (stamp_ns / SEQ_QUANTUM_NS).max(last.saturating_add(1));
+        *last = seq;
         seq
     }
 
     fn publish(&mut self, ctx: &mut dyn Context, m: &Measurement) -> Result<(), StageError> {
-        let seq = self.next_seq(m.stamp_ns);
+        let seq = self.next_seq(m.stamp_ns, m.sensor_kind);
         let agent = self.agent;
         let result = ctx.publish(self.measurement, |message| fill_measurement(message, agent, seq, m));
         if result.is_err() {

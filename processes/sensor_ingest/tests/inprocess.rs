@@ -112,11 +112,12 @@ fn publishes_after_warm_up_with_interpolated_positions() {
     // MPS: no warm-up, every 2 s from 2.007 s to 28.007 s
     assert_eq!(mps.first().map(|m| m.header.stamp_ns), Some(2 * S + SAMPLE_OFFSET_NS));
     assert_eq!(mps.len(), 14);
-    let mut last_seq = 0;
+    let mut last_seq = [0u64; 3];
     for m in &got {
         assert_eq!(m.header.agent, AGENT);
-        assert!(m.header.seq > last_seq, "seq strictly increasing");
-        last_seq = m.header.seq;
+        let last = &mut last_seq[m.sensor_kind as usize % 3];
+        assert!(m.header.seq > *last, "seq strictly increasing per sensor");
+        *last = m.header.seq;
         assert_eq!(m.header.origin_ns, m.header.stamp_ns);
         assert_eq!(m.flags, MEASUREMENT_COMPENSATED);
         let t = m.header.stamp_ns;
