@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 mod bench_ipc;
+mod control;
 mod campaign;
 mod launch;
 mod mission;
@@ -31,6 +32,10 @@ enum Command {
         /// The launch file (TOML).
         launch: PathBuf,
     },
+    /// Status of every process of a running supervisor (its control service).
+    Status(control::StatusArgs),
+    /// Command a running supervisor: restart, stop or start one process.
+    Ctl(control::CtlArgs),
     /// Monte Carlo campaign of in-process trials (Table 2 of the paper).
     Campaign(campaign::CampaignArgs),
     /// Replace one running stage with another binary, make-before-break.
@@ -176,6 +181,8 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Mission(args) => mission::run(args),
         Command::Supervise { launch } => mission::supervise(&launch),
+        Command::Status(args) => control::status_cli(args),
+        Command::Ctl(args) => control::ctl_cli(args),
         Command::Campaign(args) => campaign::run(args),
         Command::Swap => return not_built("swap", 9),
         Command::Latency => return not_built("latency", 9),

@@ -244,6 +244,7 @@ fn write_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs,
                 max_restarts: 20,
                 restart_window_s: 60.0,
                 env: env.clone(),
+                ..ProcessSpec::new("", "")
             });
         }
     }
@@ -268,8 +269,15 @@ fn write_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs,
         max_restarts: 0,
         restart_window_s: 60.0,
         env,
+        ..ProcessSpec::new("", "")
     });
-    let launch = LaunchFile { supervisor: SupervisorSection { stop_grace_s: 5.0, primary: Some("sim".into()) }, processes };
+    let launch = LaunchFile { supervisor: SupervisorSection {
+            stop_grace_s: 5.0,
+            primary: Some("sim".into()),
+            // the supervisor pre-creates the mission's services and cleans dead nodes under its prefix
+            iox_prefix: Some(prefix.into()),
+            ..SupervisorSection::default()
+        }, processes };
     write_toml(&out.join("launch.toml"), &launch)?;
     Ok(launch)
 }
@@ -508,23 +516,12 @@ pub fn run(args: MissionArgs) -> Result<()> {
     crate::pictures::write_pictures(&args.out, &scenario, &outcome, truth_xyz)?;
     println!(
         "{} after {:.0} s simulated ({:.1} s wall): error {:.2} m, std {:.2} m, time to success {}, digest {}",
-        if time_to_success.is_some() { "FOUND" } else { "NOT FOUND" },
-        end as f64 * 1e-9,
-        wall_s,
-        final_error,
-        final_std,
-        time_to_success.map_or("—".to_string(), |t| format!("{t:.0} s")),
-        outcome.recorder.digest()
-    );
-    println!("wrote {}, map.svg, error.svg", path.display());
-    Ok(())
+        if time_to_success.is_some() { "FO/// Runs a launch file until SIGTERM/SIGINT or until its primary process exits.
+pub fn supervise(launch_path: &Path) -> Result<()> {
+    crate::launch::supervise(launch_path, install_stop_flag())
 }
 
-/// Runs a launch file until SIGTERM/SIGINT or until its primary process exits.
-pub fn supervise(launch_path: &Path) -> Result<()> {
-    let launch = crate::launch::LaunchFile::load(launch_path)?;
-    let base = launch_path.parent().map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("."));
-    let mut supervisor = crate::launch::Supervisor::new(launch, base);
+launch, base);
     let stop = install_stop_flag();
     supervisor.start_all()?;
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
