@@ -1,4 +1,9 @@
-//! `demait-clustering-planner` (being written).
+//! `demait-clustering-planner`: the clustering baseline as its own process.
+
+use baseline_planners::{clustering, stage::ClusteringStage};
+
 fn main() -> std::process::ExitCode {
-    std::process::ExitCode::from(3)
+    runtime::process::run_stage::<clustering::Config, _>("demait-clustering-planner", |args, config, ports| {
+        Ok(Box::new(ClusteringStage::new(config, args.agent, ports)?))
+    })
 }

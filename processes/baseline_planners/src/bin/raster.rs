@@ -1,4 +1,9 @@
-//! `demait-raster-planner` (being written).
+//! `demait-raster-planner`: the raster-scanning baseline as its own process.
+
+use baseline_planners::{raster, stage::RasterStage};
+
 fn main() -> std::process::ExitCode {
-    std::process::ExitCode::from(3)
+    runtime::process::run_stage::<raster::Config, _>("demait-raster-planner", |args, config, ports| {
+        Ok(Box::new(RasterStage::new(config, args.agent, ports)?))
+    })
 }
