@@ -8,6 +8,7 @@ use std::process::ExitCode;
 mod bench_ipc;
 mod control;
 mod campaign;
+mod latency;
 mod launch;
 mod mission;
 mod pictures;
@@ -40,8 +41,8 @@ enum Command {
     Campaign(campaign::CampaignArgs),
     /// Replace one running stage with another binary, make-before-break.
     Swap,
-    /// Print per-hop latency of a running pipeline.
-    Latency,
+    /// Print per-hop latency of a running pipeline (p50 / p99 / max, from its stages' health).
+    Latency(latency::LatencyArgs),
     /// Run a benchmark and print its figures.
     Bench {
         /// ipc | estimator | mi | trajectory | controller | radio | sensor | sim
@@ -176,8 +177,19 @@ fn not_built(what: &str, issue: u32) -> ExitCode {
 }
 
 fn main() -> ExitCode {
-    runtime::logging::init("demait");
     let cli = Cli::parse();
+    // An in-process mission's stage spans are in this process: its --trace is written here.
+    let own_trace = match &cli.command {
+        Command::Mission(args) if args.in_process => args.trace.clone(),
+        _ => None,
+    };
+    let _trace = match runtime::process::init_tracing("demait", own_trace.as_deref()) {
+        Ok(guard) => guard,
+        Err(e) => {
+            eprintln!("demait: cannot write the trace {own_trace:?}: {e}");
+            return ExitCode::from(runtime::CONFIG_EXIT_CODE as u8);
+        }
+    };
     let result = match cli.command {
         Command::Mission(args) => mission::run(args),
         Command::Supervise { launch } => mission::supervise(&launch),
@@ -185,7 +197,7 @@ fn main() -> ExitCode {
         Command::Ctl(args) => control::ctl_cli(args),
         Command::Campaign(args) => campaign::run(args),
         Command::Swap => return not_built("swap", 9),
-        Command::Latency => return not_built("latency", 9),
+        Command::Latency(args) => latency::run(&args),
         Command::Bench { which, json: _, quick } => run_bench(&which, quick),
         Command::Tool(tool) => run_tool(tool),
     };

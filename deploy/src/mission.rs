@@ -52,6 +52,10 @@ pub struct MissionArgs {
     /// Particles per robot (default: the estimator's, 10,000).
     #[arg(long)]
     pub particles: Option<usize>,
+    /// Write the stage-step tracing spans as Chrome-trace / Perfetto JSON to this file (each
+    /// stage process writes DIR/trace/<process>.json; they are merged onto one time axis here).
+    #[arg(long, value_name = "FILE")]
+    pub trace: Option<PathBuf>,
     /// Print no progress lines while running (campaign trials run many missions at once).
     #[arg(long)]
     pub quiet: bool,
@@ -182,6 +186,8 @@ pub struct Outcome {
     pub counters: BTreeMap<String, u64>,
     /// Stage restarts by the supervisor.
     pub restarts: u64,
+    /// Latest latency summaries of every stage (for `latency.json`).
+    pub latency: BTreeMap<crate::latency::StageKey, crate::latency::StageLatency>,
 }
 
 fn stage_seed(seed: u64, agent: u32, stage: StageKind) -> u64 {
@@ -237,7 +243,10 @@ fn write_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs,
                     prefix.into(),
                     "--seed".into(),
                     stage_seed(args.seed, agent, stage).to_string(),
-                ],
+                ]
+                .into_iter()
+                .chain(crate::latency::trace_args(args.trace.is_some(), out, &format!("a{agent}_{}", stage.name()))?)
+                .collect(),
                 config: Some(file),
                 restart: RestartPolicy::OnFailure,
                 backoff_ms: 100,
@@ -302,6 +311,7 @@ fn record_truth(outcome: &mut Outcome, truth: &ipc_types::GroundTruth) {
 }
 
 fn record_health(outcome: &mut Outcome, h: &ipc_types::Health) {
+    crate::latency::keep_latest(&mut outcome.latency, h);
     let stage = StageKind::from_code(h.stage).map_or("unknown", StageKind::name);
     for c in h.counters.iter().take((h.counter_count as usize).min(ipc_types::HEALTH_COUNTERS)) {
         outcome.counters.insert(format!("a{}.{stage}.{}", h.header.agent, ipc_types::name_str(&c.name)), c.value);
@@ -452,6 +462,11 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
             outcome.counters.insert(format!("a{agent}.{}.{name}", kind.name()), value);
         });
     }
+    for (i, (stage, recorder)) in host.recorders().enumerate() {
+        let kind = stage.kind();
+        let agent = if kind == StageKind::Simulator { 0 } else { ((i - 1) / 6) as u32 };
+        outcome.latency.insert((agent, kind.code()), crate::latency::StageLatency::from_recorder(agent, kind, recorder));
+    }
     Ok(outcome)
 }
 
@@ -511,6 +526,10 @@ pub fn run(args: MissionArgs) -> Result<()> {
         "stage_counters": c,
         "timeline": outcome.recorder.timeline(truth_xyz, end, 10.0),
     });
+    crate::latency::write_json(&args.out, &outcome.latency)?;
+    if let (Some(trace), false) = (&args.trace, args.in_process) {
+        crate::latency::merge_trace_dir(&args.out.join("trace"), trace)?;
+    }
     let path = args.out.join("result.json");
     std::fs::write(&path, serde_json::to_string_pretty(&result)?)?;
     crate::pictures::write_pictures(&args.out, &scenario, &outcome, truth_xyz)?;
