@@ -137,6 +137,17 @@ pub struct ParticleFilter {
     pub(crate) lle_indices: Vec<usize>,
 }
 
+/// (sin θ, cos θ) of every particle.
+fn sin_cos_theta(particles: &[[f64; SOURCE_TERM_COUNT]]) -> Vec<[f64; 2]> {
+    particles
+        .iter()
+        .map(|a| {
+            let (s, c) = a[5].sin_cos();
+            [s, c]
+        })
+        .collect()
+}
+
 /// Draws one particle from the uniform prior.
 fn sample_prior(prior: &PriorRanges, rng: &mut ChaCha8Rng) -> [f64; SOURCE_TERM_COUNT] {
     let mut a = [0.0; SOURCE_TERM_COUNT];
@@ -301,26 +312,29 @@ impl ParticleFilter {
             LocationTermMode::EveryUpdate => (self.max_observation.map(|m| m.1), None),
             LocationTermMode::Single => (self.max_observation.map(|m| m.1), self.location_term_applied),
         };
-        let log_likelihood = self.log_likelihoods(&prepared, chi_now, chi_previous);
+        // sin/cos θ of every particle, once per update: the likelihood, the estimate and the
+        // prediction all use the θ the particles hold now (resampling permutes them along).
+        let mut trig = sin_cos_theta(&self.particles);
+        let log_likelihood = self.log_likelihoods(&prepared, chi_now, chi_previous, &trig);
         let best = log_likelihood.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         let collapsed = !best.is_finite()
             || best / (prepared.len() as f64) < self.config.collapse_log_likelihood_per_observation;
         let mut reset = false;
         if collapsed || !self.reweight(&log_likelihood) {
-            self.reset_around_observations(&prepared);
+            trig = self.reset_around_observations(&prepared);
             reset = true;
         } else {
             self.last_log_likelihood = log_likelihood;
         }
         self.location_term_applied = chi_now;
 
-        let estimate = self.estimate(now_ns, batch.len() as u64);
+        let estimate = self.estimate(now_ns, batch.len() as u64, &trig);
         self.last_mle = Some(estimate.mle);
         let resampled = estimate.effective_sample_size <= self.config.ess_threshold_fraction * self.particles.len() as f64;
         if resampled {
-            self.resample();
+            self.resample(&mut trig);
         }
-        self.predict();
+        self.predict(&trig);
         self.select_lles();
         self.last_update_stamp_ns = Some(now_ns);
         Some(UpdateOutput { estimate, resampled, reset, rejected })
@@ -368,22 +382,26 @@ impl ParticleFilter {
         prepared: &[PreparedObservation],
         chi_now: Option<[f64; 3]>,
         chi_previous: Option<[f64; 3]>,
+        trig: &[[f64; 2]],
     ) -> Vec<f64> {
         let plume = self.config.plume;
         let min = self.config.min_expected_count;
         let ln_min = min.ln();
         let std = self.config.max_location_std_m;
+        let norm = likelihood::location_normalization(&std);
         let mut out = vec![0.0; self.particles.len()];
         out.par_chunks_mut(PARALLEL_CHUNK)
-            .zip(self.particles.par_chunks(PARALLEL_CHUNK))
-            .for_each(|(out, particles)| {
+            .zip(self.particles.par_chunks(PARALLEL_CHUNK).zip(trig.par_chunks(PARALLEL_CHUNK)))
+            .for_each(|(out, (particles, trig))| {
+                let columns = likelihood::ParticleColumns::new(particles, trig);
+                likelihood::poisson_log_likelihood_columns(&plume, &columns, prepared, min, ln_min, out);
                 for (o, alpha) in out.iter_mut().zip(particles) {
-                    let mut ll = likelihood::poisson_log_likelihood(&plume, alpha, prepared, min, ln_min);
+                    let mut ll = *o;
                     if let Some(chi) = chi_now {
-                        ll += likelihood::location_log_likelihood(&chi, alpha, &std);
+                        ll += likelihood::location_log_likelihood_normalized(&chi, alpha, &std, norm);
                     }
                     if let Some(chi) = chi_previous {
-                        ll -= likelihood::location_log_likelihood(&chi, alpha, &std);
+                        ll -= likelihood::location_log_likelihood_normalized(&chi, alpha, &std, norm);
                     }
                     *o = ll;
                 }
@@ -442,7 +460,8 @@ impl ParticleFilter {
     /// std γ, reflected into the prior. The new particles are then weighted by this batch's
     /// Poisson likelihood only: the Gaussian on χ is the proposal, so it cancels in the
     /// importance weight. If even that fails the weights stay uniform.
-    fn reset_around_observations(&mut self, prepared: &[PreparedObservation]) {
+    /// Returns sin/cos θ of the new particles.
+    fn reset_around_observations(&mut self, prepared: &[PreparedObservation]) -> Vec<[f64; 2]> {
         self.counters.resets += 1;
         tracing::warn!(resets = self.counters.resets, "no particle explains the observations: belief reset");
         let prior = self.config.prior;
@@ -459,7 +478,8 @@ impl ParticleFilter {
             self.particles[i] = a;
         }
         self.weights = vec![1.0 / n as f64; n];
-        let ll = self.log_likelihoods(prepared, None, None);
+        let trig = sin_cos_theta(&self.particles);
+        let ll = self.log_likelihoods(prepared, None, None, &trig);
         let best = ll.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         if best.is_finite() && self.reweight(&ll) {
             self.last_log_likelihood = ll;
@@ -467,19 +487,19 @@ impl ParticleFilter {
             self.weights = vec![1.0 / n as f64; n];
             self.last_log_likelihood = vec![0.0; n];
         }
+        trig
     }
 
     /// Eq 4 mean, per-term std, eq 5 MLE, eq 13 ESS, all summed in index order.
-    fn estimate(&self, now_ns: u64, observation_count: u64) -> Estimate {
+    fn estimate(&self, now_ns: u64, observation_count: u64, trig: &[[f64; 2]]) -> Estimate {
         let circular = self.config.prior.wind_direction_is_circular();
         let mut mean = [0.0; SOURCE_TERM_COUNT];
         let (mut sin_sum, mut cos_sum) = (0.0, 0.0);
         let mut best = 0;
-        for (i, (a, &w)) in self.particles.iter().zip(&self.weights).enumerate() {
+        for (i, ((a, &w), &[s, c])) in self.particles.iter().zip(&self.weights).zip(trig).enumerate() {
             for j in 0..SOURCE_TERM_COUNT {
                 mean[j] += w * a[j];
             }
-            let (s, c) = a[5].sin_cos();
             sin_sum += w * s;
             cos_sum += w * c;
             if w > self.weights[best] {
@@ -510,13 +530,14 @@ impl ParticleFilter {
         }
     }
 
-    /// Systematic resampling; the weights become uniform.
-    fn resample(&mut self) {
+    /// Systematic resampling; the weights become uniform (`trig` follows the particles).
+    fn resample(&mut self, trig: &mut Vec<[f64; 2]>) {
         let n = self.particles.len();
         let mut ancestors = vec![0; n];
         resample::systematic_resample(&self.weights, &mut ancestors, &mut self.rng);
         self.particles = ancestors.iter().map(|&a| self.particles[a]).collect();
         self.last_log_likelihood = ancestors.iter().map(|&a| self.last_log_likelihood[a]).collect();
+        *trig = ancestors.iter().map(|&a| trig[a]).collect();
         self.weights = vec![1.0 / n as f64; n];
         self.counters.resamples += 1;
     }
@@ -524,15 +545,15 @@ impl ParticleFilter {
     /// Eq 7 prediction: a Gaussian random walk whose x/y covariance is rotated by each particle's
     /// own θ (along-wind σ_xs, cross-wind σ_ys), then folded back into the prior support
     /// (reflection; θ wraps when the prior is the full circle).
-    fn predict(&mut self) {
+    /// `trig`: sin/cos of each particle's θ before the step.
+    fn predict(&mut self, trig: &[[f64; 2]]) {
         let rw = self.config.random_walk;
         let prior = self.config.prior;
         let circular = prior.wind_direction_is_circular();
         let sigma = [rw.height_m, rw.rate, rw.wind_speed_m_s, rw.wind_direction_rad, rw.diffusivity_m2_s, rw.lifetime_s];
-        for a in &mut self.particles {
+        for (a, &[s, c]) in self.particles.iter_mut().zip(trig) {
             let n_along: f64 = self.rng.sample(StandardNormal);
             let n_cross: f64 = self.rng.sample(StandardNormal);
-            let (s, c) = a[5].sin_cos();
             let (da, dc) = (rw.along_wind_m * n_along, rw.cross_wind_m * n_cross);
             a[0] = reflect(a[0] + c * da - s * dc, prior.lower[0], prior.upper[0]);
             a[1] = reflect(a[1] + s * da + c * dc, prior.lower[1], prior.upper[1]);

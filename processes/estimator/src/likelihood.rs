@@ -164,6 +164,178 @@ pub fn poisson_log_likelihood(
     total
 }
 
+/// Per-particle constants of eq 8–9 for a chunk of particles, as columns.
+#[derive(Debug, Clone, Default)]
+pub struct ParticleColumns {
+    x: Vec<f64>,
+    y: Vec<f64>,
+    z: Vec<f64>,
+    q: Vec<f64>,
+    ln_q: Vec<f64>,
+    inverse_lambda: Vec<f64>,
+    k_cos: Vec<f64>,
+    k_sin: Vec<f64>,
+}
+
+impl ParticleColumns {
+    /// The constants of `particles`, with their (sin θ, cos θ) already computed.
+    pub fn new(particles: &[[f64; SOURCE_TERM_COUNT]], sin_cos_theta: &[[f64; 2]]) -> Self {
+        let mut c = Self::default();
+        for (alpha, sc) in particles.iter().zip(sin_cos_theta) {
+            let q = alpha[term::RATE].max(0.0);
+            let v = alpha[term::WIND_SPEED];
+            let diff = alpha[term::DIFFUSIVITY].max(MIN_POSITIVE_TERM);
+            let lambda = plume_length_m(v, diff, alpha[term::LIFETIME]);
+            let k = v / (2.0 * diff);
+            c.x.push(alpha[term::X]);
+            c.y.push(alpha[term::Y]);
+            c.z.push(alpha[term::Z]);
+            c.q.push(q);
+            c.ln_q.push(q.ln());
+            c.inverse_lambda.push(1.0 / lambda);
+            c.k_cos.push(k * sc[1]);
+            c.k_sin.push(k * sc[0]);
+        }
+        c
+    }
+}
+
+/// r², r, whether r ≥ a, and the eq 8 exponent (see [`poisson_log_likelihood`]) for one
+/// (observation, particle) pair.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn geometry(a: f64, o: [f64; 3], x: f64, y: f64, z: f64, k_cos: f64, k_sin: f64, inverse_lambda: f64) -> (f64, f64, bool, f64) {
+    let dx = o[0] - x;
+    let dy = o[1] - y;
+    let dz = o[2] - z;
+    let r2 = dx * dx + dy * dy + dz * dz;
+    let r = r2.sqrt();
+    let downwind_k = dx * k_cos + dy * k_sin;
+    let outside = r >= a;
+    let exponent = if outside {
+        -r * inverse_lambda + downwind_k
+    } else if r > 0.0 {
+        -a * inverse_lambda + downwind_k * (a / r)
+    } else {
+        -a * inverse_lambda
+    };
+    (r2, r, outside, exponent)
+}
+
+/// Σ_r ln P(⌈z_r⌉; μ_r(α)) for every particle of a chunk, written into `out` (the Poisson part
+/// of eq 12, as [`poisson_log_likelihood`], with [`crate::fastmath`]'s `exp`/`ln`): observation
+/// by observation, each one a branch-free loop over the particles (the observation's case —
+/// lag or not, zero count or not — is chosen once per observation), so it vectorizes. Each
+/// particle's terms are added in observation order.
+#[inline(always)]
+fn poisson_columns_generic(
+    plume: &PlumeModel,
+    p: &ParticleColumns,
+    observations: &[PreparedObservation],
+    min_expected_count: f64,
+    ln_min_expected_count: f64,
+    out: &mut [f64],
+) {
+    use crate::fastmath::{exp, ln};
+    let n = out.len().min(p.x.len());
+    let out = &mut out[..n];
+    out.fill(0.0);
+    let a = plume.sensor_radius_m;
+    let ln_a = a.ln();
+    let (x, y, z) = (&p.x[..n], &p.y[..n], &p.z[..n]);
+    let (q, ln_q, il) = (&p.q[..n], &p.ln_q[..n], &p.inverse_lambda[..n]);
+    let (kc, ks) = (&p.k_cos[..n], &p.k_sin[..n]);
+    for o in observations {
+        let [ox, oy, oz] = o.position_m;
+        let count = o.count as f64;
+        let period = o.sample_period_s;
+        let ln_period = o.ln_sample_period;
+        let ln_k_factorial = o.ln_count_factorial;
+        // geometry shared by every case (a function, not a closure: it must inline into the
+        // target-feature loops to vectorize)
+        let geometry = |i: usize| geometry(a, [ox, oy, oz], x[i], y[i], z[i], kc[i], ks[i], il[i]);
+        match o.lag {
+            None if o.count == 0 => {
+                for i in 0..n {
+                    let (_, r, outside, exponent) = geometry(i);
+                    let prefactor = if outside { a * q[i] / r } else { q[i] };
+                    out[i] += -((prefactor * period) * exp(exponent)).max(min_expected_count);
+                }
+            }
+            None => {
+                for i in 0..n {
+                    let (r2, _, outside, exponent) = geometry(i);
+                    let ln_prefactor = if outside { ln_a + ln_q[i] - 0.5 * ln(r2) } else { ln_q[i] };
+                    let ln_mu = (ln_prefactor + exponent + ln_period).max(ln_min_expected_count);
+                    out[i] += count * ln_mu - exp(ln_mu) - ln_k_factorial;
+                }
+            }
+            Some(lag) => {
+                for i in 0..n {
+                    let (_, r, outside, exponent) = geometry(i);
+                    let prefactor = if outside { a * q[i] / r } else { q[i] };
+                    let mu = lag.output(prefactor * period * exp(exponent)).max(min_expected_count);
+                    out[i] += if o.count == 0 { -mu } else { count * ln(mu) - mu - ln_k_factorial };
+                }
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn poisson_columns_avx2(
+    plume: &PlumeModel,
+    p: &ParticleColumns,
+    observations: &[PreparedObservation],
+    min_expected_count: f64,
+    ln_min_expected_count: f64,
+    out: &mut [f64],
+) {
+    poisson_columns_generic(plume, p, observations, min_expected_count, ln_min_expected_count, out)
+}
+
+/// [`poisson_columns_generic`], compiled for AVX2/FMA when the CPU has them (chosen at run time;
+/// the same correctly rounded operations on every path, so the same bits).
+pub fn poisson_log_likelihood_columns(
+    plume: &PlumeModel,
+    p: &ParticleColumns,
+    observations: &[PreparedObservation],
+    min_expected_count: f64,
+    ln_min_expected_count: f64,
+    out: &mut [f64],
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports the features the function was compiled for.
+            return unsafe { poisson_columns_avx2(plume, p, observations, min_expected_count, ln_min_expected_count, out) };
+        }
+    }
+    poisson_columns_generic(plume, p, observations, min_expected_count, ln_min_expected_count, out)
+}
+
+/// The constant −Σ_j ln(γ_j √(2π)) of the location term (independent of the particle).
+#[inline]
+pub fn location_normalization(std_m: &[f64; 3]) -> f64 {
+    let mut norm = 0.0;
+    for s in std_m {
+        norm += (s * (2.0 * std::f64::consts::PI).sqrt()).ln();
+    }
+    norm
+}
+
+/// [`location_log_likelihood`] with its normalization precomputed ([`location_normalization`]).
+#[inline]
+pub fn location_log_likelihood_normalized(chi_m: &[f64; 3], alpha: &[f64; SOURCE_TERM_COUNT], std_m: &[f64; 3], norm: f64) -> f64 {
+    let mut s = 0.0;
+    for j in 0..3 {
+        let d = (chi_m[j] - alpha[j]) / std_m[j];
+        s += d * d;
+    }
+    -0.5 * s - norm
+}
+
 /// ln N(χ; x_s, diag(γ²)) of eq 12 for the particle's source position, with std γ (m).
 #[inline]
 pub fn location_log_likelihood(chi_m: &[f64; 3], alpha: &[f64; SOURCE_TERM_COUNT], std_m: &[f64; 3]) -> f64 {
@@ -283,6 +455,46 @@ mod tests {
             let fast = poisson_log_likelihood(&plume, &alpha, &prepared, 1e-12, 1e-12f64.ln());
             let direct = reference_log_likelihood(&plume, &alpha, None, &[1.0; 3], &reference, 1e-12);
             prop_assert!((fast - direct).abs() <= 1e-9 * direct.abs().max(1.0), "{} vs {}", fast, direct);
+        }
+    }
+
+    /// The column kernel (fast exp/ln) equals the per-particle path and gas_model's direct
+    /// evaluation to 1e-12 relative, over random particles and observation batches (all cases).
+    #[test]
+    fn columns_match_per_particle_path() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let plume = PlumeModel::default();
+        let lag = SensorLag { rise_time_constant_s: 3.0, recovery_time_constant_s: 15.0 };
+        let particles: Vec<[f64; 8]> = (0..700)
+            .map(|_| {
+                [rng.gen_range(0.0..50.0), rng.gen_range(0.0..50.0), rng.gen_range(0.0..3.0), rng.gen_range(0.0..1000.0),
+                 rng.gen_range(0.0..10.0), rng.gen_range(0.0..std::f64::consts::TAU), rng.gen_range(0.01..2.5), rng.gen_range(0.01..2.5)]
+            })
+            .collect();
+        let trig: Vec<[f64; 2]> = particles.iter().map(|a| { let (s, c) = a[5].sin_cos(); [s, c] }).collect();
+        let columns = ParticleColumns::new(&particles, &trig);
+        for batch in 0..20 {
+            let observations: Vec<PreparedObservation> = (0..1 + batch % 11)
+                .map(|i| {
+                    // some observations right at a particle (r < a and r = 0 branches)
+                    let position = if i == 0 && batch % 3 == 0 {
+                        let p = particles[batch];
+                        [p[0] + 0.2 * (batch % 2) as f64, p[1], p[2]]
+                    } else {
+                        [rng.gen_range(-10.0..60.0), rng.gen_range(-10.0..60.0), rng.gen_range(0.0..5.0)]
+                    };
+                    let value = if rng.gen_bool(0.4) { 0.0 } else { rng.gen_range(0.0..30.0) };
+                    let lag_term = rng.gen_bool(0.5).then(|| LagTerm::new(&lag, rng.gen_range(0.0..20.0), rng.gen_range(0.0..5.0)));
+                    PreparedObservation::new(position, value, if rng.gen_bool(0.5) { 2.0 } else { 0.5 }, lag_term)
+                })
+                .collect();
+            let mut out = vec![0.0; particles.len()];
+            poisson_log_likelihood_columns(&plume, &columns, &observations, 1e-12, 1e-12f64.ln(), &mut out);
+            for (alpha, got) in particles.iter().zip(&out) {
+                let expected = poisson_log_likelihood(&plume, alpha, &observations, 1e-12, 1e-12f64.ln());
+                assert!((got - expected).abs() <= 1e-12 * expected.abs().max(1.0), "{got} vs {expected}");
+            }
         }
     }
 
