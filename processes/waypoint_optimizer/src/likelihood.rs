@@ -65,6 +65,16 @@ pub trait Likelihood: Sync {
     /// with its spatial gradient.
     fn predict(&self, position: [f64; 3], alpha: &SourceTerms) -> Prediction;
 
+    /// Predictions of one cluster at every position of `positions`, written into `out` (same
+    /// order; the shorter of the two lengths is filled). Equal to calling [`Self::predict`] per
+    /// position, which is the default; a likelihood with per-cluster constants (the chemical
+    /// model's λ, sin θ, cos θ) overrides it to compute them once per cluster.
+    fn predict_row(&self, positions: &[[f64; 3]], alpha: &SourceTerms, out: &mut [Prediction]) {
+        for (o, &p) in out.iter_mut().zip(positions) {
+            *o = self.predict(p, alpha);
+        }
+    }
+
     /// The separable terms of the premetric at mean `mean` (see the module table).
     fn separable_terms(&self, mean: f64) -> SeparableTerms;
 
@@ -125,6 +135,73 @@ impl PoissonChemical {
     }
 }
 
+impl PoissonChemical {
+    /// Eq 8's rate and gradient → this model's Poisson mean and its gradient.
+    #[inline]
+    fn prediction(&self, rate: f64, gradient: [f64; 3], period: f64, floor: f64) -> Prediction {
+        let mut out = Prediction::default();
+        if rate.is_finite() && gradient.iter().all(|g| g.is_finite()) {
+            out.mean[0] = rate * period + floor;
+            out.gradient[0] = [gradient[0] * period, gradient[1] * period, gradient[2] * period];
+        } else {
+            out.mean[0] = floor;
+        }
+        out
+    }
+}
+
+/// `gas_model::PlumeModel::encounter_rate_and_gradient` with the per-cluster constants (λ via
+/// `gas_model::plume_length_m`, sin θ, cos θ, v/2D, Q) computed once per cluster instead of
+/// once per position: the same operations in the same order, so the results are bit-identical
+/// to gas_model's (tested), at about a third of the cost per position (no sin_cos, no λ).
+#[derive(Debug, Clone, Copy)]
+struct PreparedPlume {
+    source: [f64; 3],
+    sensor_radius_m: f64,
+    rate: f64,
+    lambda: f64,
+    sin: f64,
+    cos: f64,
+    k: f64,
+}
+
+impl PreparedPlume {
+    fn new(plume: &PlumeModel, alpha: &SourceTerms) -> Self {
+        use gas_model::term;
+        let diff = alpha[term::DIFFUSIVITY].max(gas_model::MIN_POSITIVE_TERM);
+        let v = alpha[term::WIND_SPEED];
+        let (sin, cos) = alpha[term::WIND_DIRECTION].sin_cos();
+        Self {
+            source: [alpha[term::X], alpha[term::Y], alpha[term::Z]],
+            sensor_radius_m: plume.sensor_radius_m,
+            rate: alpha[term::RATE].max(0.0),
+            lambda: gas_model::plume_length_m(v, diff, alpha[term::LIFETIME]),
+            sin,
+            cos,
+            k: v / (2.0 * diff),
+        }
+    }
+
+    #[inline]
+    fn rate_and_gradient(&self, position: [f64; 3]) -> (f64, [f64; 3]) {
+        let a = self.sensor_radius_m;
+        let dx = position[0] - self.source[0];
+        let dy = position[1] - self.source[1];
+        let dz = position[2] - self.source[2];
+        let r_true = (dx * dx + dy * dy + dz * dz).sqrt();
+        let (q, lambda, s, c, k) = (self.rate, self.lambda, self.sin, self.cos, self.k);
+        if r_true >= a {
+            let downwind = dx * c + dy * s;
+            let rate = a * q / r_true * (-r_true / lambda + downwind * k).exp();
+            let radial = -(1.0 / r_true + 1.0 / lambda) / r_true;
+            (rate, [rate * (radial * dx + k * c), rate * (radial * dy + k * s), rate * (radial * dz)])
+        } else {
+            // inside the sensor radius (or a NaN distance): the caller asks gas_model
+            (f64::NAN, [f64::NAN; 3])
+        }
+    }
+}
+
 impl Likelihood for PoissonChemical {
     fn channel_count(&self) -> usize {
         1
@@ -132,15 +209,19 @@ impl Likelihood for PoissonChemical {
 
     fn predict(&self, position: [f64; 3], alpha: &SourceTerms) -> Prediction {
         let (rate, gradient) = self.plume.encounter_rate_and_gradient(position, alpha);
-        let period = self.period_s();
-        let mut out = Prediction::default();
-        if rate.is_finite() && gradient.iter().all(|g| g.is_finite()) {
-            out.mean[0] = rate * period + self.floor();
-            out.gradient[0] = [gradient[0] * period, gradient[1] * period, gradient[2] * period];
-        } else {
-            out.mean[0] = self.floor();
+        self.prediction(rate, gradient, self.period_s(), self.floor())
+    }
+
+    fn predict_row(&self, positions: &[[f64; 3]], alpha: &SourceTerms, out: &mut [Prediction]) {
+        let prepared = PreparedPlume::new(&self.plume, alpha);
+        let (period, floor) = (self.period_s(), self.floor());
+        for (o, &p) in out.iter_mut().zip(positions) {
+            let (rate, gradient) = prepared.rate_and_gradient(p);
+            // the rare clamped case (within the sensor radius of the source, or a non-finite
+            // distance) goes through gas_model itself
+            let (rate, gradient) = if rate.is_nan() { self.plume.encounter_rate_and_gradient(p, alpha) } else { (rate, gradient) };
+            *o = self.prediction(rate, gradient, period, floor);
         }
-        out
     }
 
     fn separable_terms(&self, mean: f64) -> SeparableTerms {
@@ -333,6 +414,9 @@ impl Likelihood for SensorModel {
     fn predict(&self, position: [f64; 3], alpha: &SourceTerms) -> Prediction {
         dispatch!(self, m => m.predict(position, alpha))
     }
+    fn predict_row(&self, positions: &[[f64; 3]], alpha: &SourceTerms, out: &mut [Prediction]) {
+        dispatch!(self, m => m.predict_row(positions, alpha, out))
+    }
     fn separable_terms(&self, mean: f64) -> SeparableTerms {
         dispatch!(self, m => m.separable_terms(mean))
     }
@@ -361,6 +445,46 @@ mod tests {
                 let g = l.premetric_gradient(mi, mj, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]);
                 assert_relative_eq!(g[0], ti.da - ti.df * tj.g, max_relative = 1e-9, epsilon = 1e-9);
                 assert_relative_eq!(g[1], tj.db - ti.f * tj.dg, max_relative = 1e-9, epsilon = 1e-9);
+            }
+        }
+    }
+
+    /// The prepared per-cluster plume gives bit-identical predictions to gas_model's
+    /// per-position eq 8 (including the clamped case inside the sensor radius, the source
+    /// itself, underflow far away and degenerate D, τ, Q).
+    #[test]
+    fn predict_row_is_bit_identical_to_predict() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let models = [SensorModel::Chemical(PoissonChemical::default()), SensorModel::Range(GaussianRange::default()), SensorModel::Bearing(GaussianBearing::default())];
+        for case in 0..300 {
+            let mut alpha: SourceTerms = [
+                rng.gen_range(0.0..50.0),
+                rng.gen_range(0.0..50.0),
+                rng.gen_range(1.0..4.0),
+                rng.gen_range(0.0..1000.0),
+                rng.gen_range(0.0..4.0),
+                rng.gen_range(-7.0..7.0),
+                rng.gen_range(0.0..2.0),
+                rng.gen_range(0.0..5.0),
+            ];
+            if case % 10 == 0 {
+                alpha[6] = 0.0; // D at the floor
+                alpha[7] = -1.0; // τ below the floor
+                alpha[3] = -5.0; // negative Q clamps to 0
+            }
+            let mut positions: Vec<[f64; 3]> = (0..40).map(|_| [rng.gen_range(-20.0..70.0), rng.gen_range(-20.0..70.0), rng.gen_range(0.0..5.0)]).collect();
+            positions.push([alpha[0], alpha[1], alpha[2]]);
+            positions.push([alpha[0] + 0.3, alpha[1] - 0.2, alpha[2] + 0.1]);
+            positions.push([alpha[0] + 1e4, alpha[1], alpha[2]]);
+            for model in &models {
+                let mut row = vec![Prediction::default(); positions.len()];
+                model.predict_row(&positions, &alpha, &mut row);
+                for (p, got) in positions.iter().zip(&row) {
+                    let want = model.predict(*p, &alpha);
+                    let bits = |x: &Prediction| (x.mean.map(f64::to_bits), x.gradient.map(|g| g.map(f64::to_bits)));
+                    assert_eq!(bits(got), bits(&want), "{model:?} {alpha:?} {p:?}");
+                }
             }
         }
     }

@@ -26,7 +26,7 @@
 //! and `0 ≤ MI ≤ H(w)`. Non-finite intermediate values (which the likelihoods should not
 //! produce) are replaced by 0, and a non-finite total gives MI = 0 with a zero gradient.
 
-use crate::likelihood::{Likelihood, SourceTerms, MAX_CHANNELS};
+use crate::likelihood::{Likelihood, Prediction, SourceTerms, MAX_CHANNELS};
 use nalgebra::{DMatrixView, DMatrixViewMut};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -78,6 +78,9 @@ impl ClusterBelief {
 
 /// Number of per-(cluster, column) values cached: a, b, f, g, a′, b′, f′, g′, ∂μ (3).
 const TERMS: usize = 11;
+
+/// Positions per `predict_row` call in pass 1 (a stack buffer; T·R ≤ 100 in flight).
+const PREDICTION_CHUNK: usize = 32;
 
 /// Rows per rayon task in pass 1 (task overhead ~1 µs exceeds the work of fewer rows).
 const ROWS_PER_TASK: usize = 4;
@@ -191,25 +194,31 @@ impl Workspace {
             .for_each(|(i, (row, (a_sum, b_sum)))| {
                 let alpha = &belief.centroids[idx[i]];
                 let (blk, grads) = row.split_at_mut(8 * k_cols);
-                for (p, &pos) in positions.iter().enumerate() {
-                    let pred = likelihood.predict(pos, alpha);
-                    for c in 0..channels {
-                        let k = p * channels + c;
-                        let mut mean = pred.mean[c];
-                        let mut grad = pred.gradient[c];
-                        if !mean.is_finite() {
-                            mean = 0.0;
-                            grad = [0.0; 3];
-                        }
-                        let t = likelihood.separable_terms(mean);
-                        let vals = [t.a, t.b, t.f, t.g, t.da, t.db, t.df, t.dg].map(finite_or_zero);
-                        for (q, v) in vals.into_iter().enumerate() {
-                            blk[q * k_cols + k] = v;
-                        }
-                        for (axis, g) in grad.into_iter().enumerate() {
-                            // flush what would be subnormal in the products to 0
-                            let g = finite_or_zero(g);
-                            grads[3 * k + axis] = if g.abs() < 1e-200 { 0.0 } else { g };
+                // predictions in stack-buffered chunks: no allocation, per-cluster constants
+                // computed once per chunk by the likelihood
+                let mut buffer = [Prediction::default(); PREDICTION_CHUNK];
+                for (chunk_index, chunk) in positions.chunks(PREDICTION_CHUNK).enumerate() {
+                    likelihood.predict_row(chunk, alpha, &mut buffer[..chunk.len()]);
+                    for (offset, pred) in buffer[..chunk.len()].iter().enumerate() {
+                        let p = chunk_index * PREDICTION_CHUNK + offset;
+                        for c in 0..channels {
+                            let k = p * channels + c;
+                            let mut mean = pred.mean[c];
+                            let mut grad = pred.gradient[c];
+                            if !mean.is_finite() {
+                                mean = 0.0;
+                                grad = [0.0; 3];
+                            }
+                            let t = likelihood.separable_terms(mean);
+                            let vals = [t.a, t.b, t.f, t.g, t.da, t.db, t.df, t.dg].map(finite_or_zero);
+                            for (q, v) in vals.into_iter().enumerate() {
+                                blk[q * k_cols + k] = v;
+                            }
+                            for (axis, g) in grad.into_iter().enumerate() {
+                                // flush what would be subnormal in the products to 0
+                                let g = finite_or_zero(g);
+                                grads[3 * k + axis] = if g.abs() < 1e-200 { 0.0 } else { g };
+                            }
                         }
                     }
                 }
