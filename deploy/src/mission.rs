@@ -110,6 +110,10 @@ pub struct RobotConfigs {
     pub estimator: estimator::stage::StageConfig,
     /// Waypoint optimizer.
     pub waypoints: waypoint_optimizer::stage::StageConfig,
+    /// Raster-scanning baseline (`--planner raster`): this robot's strip of the scenario's area.
+    pub raster: baseline_planners::raster::Config,
+    /// Clustering baseline (`--planner clustering`).
+    pub clustering: baseline_planners::clustering::Config,
     /// Trajectory planner.
     pub trajectory: trajectory_planner::Config,
     /// Controller.
@@ -149,6 +153,14 @@ pub fn robot_configs(scenario: &sim::world::Scenario, agent: u32, ports: Ports, 
     let mut waypoints = waypoint_optimizer::stage::StageConfig::default();
     waypoints.optimizer.area_min_m = lo;
     waypoints.optimizer.area_max_m = hi;
+    let raster = baseline_planners::raster::Config {
+        area_min_m: lo,
+        area_max_m: hi,
+        team_size: scenario.agents.len() as u32,
+        robot_index: agent,
+        ..Default::default()
+    };
+    let clustering = baseline_planners::clustering::Config { area_min_m: lo, area_max_m: hi, ..Default::default() };
     let mut controller = controller::stage::StageConfig::default();
     controller.control.area_min_m = [lo[0], lo[1], 0.0];
     controller.control.area_max_m = [hi[0], hi[1], controller.control.area_max_m[2]];
@@ -165,6 +177,8 @@ pub fn robot_configs(scenario: &sim::world::Scenario, agent: u32, ports: Ports, 
         ingest: sensor_ingest::Config::default(),
         estimator,
         waypoints,
+        raster,
+        clustering,
         trajectory: trajectory_planner::Config::default(),
         controller,
         radio,
@@ -199,11 +213,16 @@ fn write_toml<T: Serialize>(path: &Path, value: &T) -> Result<()> {
     std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))
 }
 
-fn binary_for(stage: StageKind) -> &'static str {
+/// The waypoint stage of `--planner` (checked by [`check_planner`]).
+fn binary_for(stage: StageKind, planner: &str) -> &'static str {
     match stage {
         StageKind::SensorIngest => "demait-sensor-ingest",
         StageKind::Estimator => "demait-estimator",
-        StageKind::WaypointOptimizer => "demait-waypoint-optimizer",
+        StageKind::WaypointOptimizer => match planner {
+            "raster" => "demait-raster-planner",
+            "clustering" => "demait-clustering-planner",
+            _ => "demait-waypoint-optimizer",
+        },
         StageKind::TrajectoryPlanner => "demait-trajectory-planner",
         StageKind::Controller => "demait-controller",
         StageKind::RadioGateway => "demait-radio-gateway",
@@ -224,7 +243,11 @@ fn write_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs,
         let files: [(StageKind, Box<dyn Fn(&Path) -> Result<()>>); 6] = [
             (StageKind::SensorIngest, Box::new({ let v = c.ingest.clone(); move |p: &Path| write_toml(p, &v) })),
             (StageKind::Estimator, Box::new({ let v = c.estimator.clone(); move |p: &Path| write_toml(p, &v) })),
-            (StageKind::WaypointOptimizer, Box::new({ let v = c.waypoints.clone(); move |p: &Path| write_toml(p, &v) })),
+            (StageKind::WaypointOptimizer, match args.planner.as_str() {
+                "raster" => Box::new({ let v = c.raster.clone(); move |p: &Path| write_toml(p, &v) }),
+                "clustering" => Box::new({ let v = c.clustering.clone(); move |p: &Path| write_toml(p, &v) }),
+                _ => Box::new({ let v = c.waypoints.clone(); move |p: &Path| write_toml(p, &v) }),
+            }),
             (StageKind::TrajectoryPlanner, Box::new({ let v = c.trajectory.clone(); move |p: &Path| write_toml(p, &v) })),
             (StageKind::Controller, Box::new({ let v = c.controller.clone(); move |p: &Path| write_toml(p, &v) })),
             (StageKind::RadioGateway, Box::new({ let v = c.radio.clone(); move |p: &Path| write_toml(p, &v) })),
@@ -234,7 +257,7 @@ fn write_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs,
             write(&out.join(&file))?;
             processes.push(ProcessSpec {
                 name: format!("a{agent}_{}", stage.name()),
-                binary: binary_for(stage).into(),
+                binary: binary_for(stage, &args.planner).into(),
                 args: vec![
                     "--agent".into(),
                     agent.to_string(),
@@ -394,10 +417,7 @@ fn run_processes(scenario: &sim::world::Scenario, args: &MissionArgs, criterion:
 /// Runs a mission with every stage in this process (no iceoryx2), lockstep on the simulated
 /// clock; `demait campaign` runs its trials through here.
 pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, criterion: SuccessCriterion) -> Result<Outcome> {
-    // campaign guard: until the baselines are wired below, refuse rather than run MI under their name
-    if args.planner != "mi" {
-        bail!("--planner {}: the in-process mission builds only the MI waypoint stage yet", args.planner);
-    }
+    check_planner(&args.planner)?;
     use runtime::link::{memory_pair, DatagramLink};
     let agents = scenario.agents.len() as u32;
     let ports = Ports::for_this_process();
@@ -424,8 +444,12 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
         let s = estimator::stage::EstimatorStage::new(c.estimator, agent, Some(stage_seed(args.seed, agent, StageKind::Estimator)), &mut p)?;
         host.add(Box::new(s), p, 0);
         let mut p = PortDeclarations::new();
-        let s = waypoint_optimizer::stage::WaypointOptimizerStage::new(c.waypoints, agent, &mut p)?;
-        host.add(Box::new(s), p, 0);
+        let s: Box<dyn runtime::Stage> = match args.planner.as_str() {
+            "raster" => Box::new(baseline_planners::stage::RasterStage::new(c.raster, agent, &mut p)?),
+            "clustering" => Box::new(baseline_planners::stage::ClusteringStage::new(c.clustering, agent, &mut p)?),
+            _ => Box::new(waypoint_optimizer::stage::WaypointOptimizerStage::new(c.waypoints, agent, &mut p)?),
+        };
+        host.add(s, p, 0);
         let mut p = PortDeclarations::new();
         let s = trajectory_planner::stage::TrajectoryPlannerStage::new(c.trajectory, agent, &mut p)?;
         host.add(Box::new(s), p, 0);
@@ -474,11 +498,17 @@ fn counter_sum(counters: &BTreeMap<String, u64>, stage: &str, name: &str) -> u64
     counters.iter().filter(|(k, _)| k.split('.').nth(1) == Some(stage) && k.ends_with(&format!(".{name}"))).map(|(_, v)| v).sum()
 }
 
+/// `--planner` must name a waypoint stage: mi, raster or clustering.
+pub fn check_planner(planner: &str) -> Result<()> {
+    match planner {
+        "mi" | "raster" | "clustering" => Ok(()),
+        other => bail!("--planner {other:?}: mi, raster or clustering"),
+    }
+}
+
 /// Runs a mission.
 pub fn run(args: MissionArgs) -> Result<()> {
-    if args.planner != "mi" {
-        bail!("--planner {}: only the MI planner is built yet; the raster and clustering baselines come with issue #10", args.planner);
-    }
+    check_planner(&args.planner)?;
     let scenario = load_scenario(&args)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
     let criterion = SuccessCriterion { confirmation_s: args.confirm_s, ..SuccessCriterion::default() };
