@@ -89,7 +89,8 @@ pub struct RunArgs {
     /// Team size (default: the scenario's; keeps the first N starts; Table 2(c) uses 1–5).
     #[arg(long)]
     pub agents: Option<usize>,
-    /// Draw the source terms per trial over Table 2(e)'s ranges (always on for scenario e).
+    /// Draw the source terms per trial over Table 2(e)'s ranges (always on for scenario e, whose
+    /// TOML name is e_randomized).
     #[arg(long)]
     pub random_source: bool,
     /// Trials run at once (a rayon pool of this many threads; default: the cores).
@@ -385,7 +386,7 @@ fn run_trials(a: &RunArgs) -> Result<()> {
         bail!("--trials 0: nothing to run");
     }
     let base = mission::load_scenario(&mission_args(a, "mi", a.seed)?)?;
-    let random_source = a.random_source || a.scenario == "e";
+    let random_source = a.random_source || a.scenario == "e" || base.name == "e_randomized";
     let criterion = SuccessCriterion { confirmation_s: a.confirm_s, ..SuccessCriterion::default() };
     let info = CampaignInfo {
         scenario: a.scenario.clone(),

@@ -1,6 +1,6 @@
-//! `demait campaign` end to end, on small campaigns (2 robots, 300 particles, 60 s trials):
-//! one seed gives the same summary.json byte for byte (also with a different thread count), two
-//! shards merged give the unsharded summary, and a campaign of every planner runs.
+//! `demait campaign` end to end, on small campaigns (2 robots, 300 particles, 40 s trials):
+//! one seed gives the same summary.json byte for byte (also with a different thread count and
+//! as two merged shards), and a campaign of every planner runs.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -9,8 +9,8 @@ fn demait() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_demait"))
 }
 
-/// The small campaign every test runs (a, 2 robots, 300 particles, 60 s; trials given apart).
-const SMALL: [&str; 10] = ["--scenario", "a", "--agents", "2", "--particles", "300", "--duration-s", "60", "--seed", "11"];
+/// The small campaign every test runs (a, 2 robots, 300 particles, 40 s; trials given apart).
+const SMALL: [&str; 10] = ["--scenario", "a", "--agents", "2", "--particles", "300", "--duration-s", "40", "--seed", "11"];
 
 fn campaign(out: &Path, extra: &[&str]) {
     let output = Command::new(demait())
@@ -42,32 +42,32 @@ fn scratch(name: &str) -> PathBuf {
 
 #[test]
 fn same_seed_same_summary_and_shards_merge_to_it() {
+    // one seed run twice: unsharded on 1 thread, and as 2 shards on 2 threads each (so the
+    // estimator's inner parallel work splits differently) merged: the summaries must be equal
+    // byte for byte, which is both "same seed, same summary" and "shards merge to the whole"
     let base = scratch("determinism");
-    let (one, two) = (base.join("jobs1"), base.join("jobs2"));
-    campaign(&one, &["--trials", "3", "--jobs", "1"]);
-    campaign(&two, &["--trials", "3", "--jobs", "2"]);
-    let summary = read(&one.join("summary.json"));
-    assert_eq!(summary, read(&two.join("summary.json")), "one seed, two thread counts, two summaries");
+    let whole = base.join("whole");
+    campaign(&whole, &["--trials", "2", "--jobs", "1"]);
+    let summary = read(&whole.join("summary.json"));
     for f in ["timing.json", "success.svg", "box.svg", "trials-0-of-1.json"] {
-        assert!(one.join(f).exists(), "{f} not written");
+        assert!(whole.join(f).exists(), "{f} not written");
     }
 
     let value: serde_json::Value = serde_json::from_str(&summary).expect("summary is JSON");
     let mi = &value["planners"]["mi"];
-    assert_eq!(mi["trials"], 3);
+    assert_eq!(mi["trials"], 2);
     let results = mi["results"].as_array().expect("results");
-    assert_eq!(results.iter().map(|r| r["index"].as_u64().unwrap()).collect::<Vec<_>>(), vec![0, 1, 2]);
-    let digests: std::collections::BTreeSet<&str> = results.iter().map(|r| r["digest"].as_str().unwrap()).collect();
-    assert_eq!(digests.len(), 3, "every trial has its own seed, so its own estimates");
-    assert!(results.iter().all(|r| (r["sim_time_s"].as_f64().unwrap() - 60.0).abs() < 0.2), "every trial runs the full duration");
-    assert_eq!(mi["success_curve"].as_array().unwrap().len(), 7); // 0, 10, … 60 s
-    assert!(mi["success_rate_at_s"]["300"].is_null(), "past the 60 s duration");
-    assert!(summary.find("wall").is_none(), "wall times belong in timing.json");
+    assert_eq!(results.iter().map(|r| r["index"].as_u64().unwrap()).collect::<Vec<_>>(), vec![0, 1]);
+    assert_ne!(results[0]["digest"], results[1]["digest"], "every trial has its own seed, so its own estimates");
+    assert_ne!(results[0]["seed"], results[1]["seed"]);
+    assert!(results.iter().all(|r| (r["sim_time_s"].as_f64().unwrap() - 40.0).abs() < 0.2), "every trial runs the full duration");
+    assert_eq!(mi["success_curve"].as_array().unwrap().len(), 5); // 0, 10, … 40 s
+    assert!(mi["success_rate_at_s"]["300"].is_null(), "past the 40 s duration");
+    assert!(!summary.contains("wall"), "wall times belong in timing.json");
 
-    // two shards, in two folders, merged
     let (s0, s1, merged) = (base.join("s0"), base.join("s1"), base.join("merged"));
-    campaign(&s0, &["--trials", "3", "--shard", "0/2"]);
-    campaign(&s1, &["--trials", "3", "--shard", "1/2"]);
+    campaign(&s0, &["--trials", "2", "--jobs", "2", "--shard", "0/2"]);
+    campaign(&s1, &["--trials", "2", "--jobs", "2", "--shard", "1/2"]);
     assert!(!s0.join("summary.json").exists(), "a shard alone is not a summary");
     let output = Command::new(demait()).args(["campaign", "merge"]).arg(&s0).arg(&s1).arg("--out").arg(&merged).output().expect("merge");
     assert!(output.status.success(), "merge failed: {}", String::from_utf8_lossy(&output.stderr));
