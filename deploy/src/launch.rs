@@ -514,6 +514,8 @@ impl Supervisor {
         let routine = what == "started" || what == "control" || (what == "exited" && cause == "exit code 0");
         if routine {
             tracing::debug!(process, what, cause = %cause, "supervisor");
+        } else if process == "supervisor" && (what == "attached" || what == "stopping") {
+            tracing::info!(process, what, cause = %cause, "supervisor");
         } else {
             tracing::warn!(process, what, cause = %cause, "supervisor");
         }
