@@ -61,35 +61,54 @@ pub enum XbeeEncodeError {
     TooLong(usize),
 }
 
-/// Append one escaped API frame carrying `frame_data` (API id first) to `out`.
-pub fn encode_api_frame(frame_data: &[u8], out: &mut Vec<u8>) -> Result<(), XbeeEncodeError> {
-    let len = u16::try_from(frame_data.len()).map_err(|_| XbeeEncodeError::TooLong(frame_data.len()))?;
-    out.reserve(frame_data.len() + frame_data.len() / 8 + 8);
-    out.push(START);
-    for b in len.to_be_bytes() {
-        push_escaped(out, b);
+/// Appends `bytes` escaped: runs of bytes that need no escape are copied in one go.
+fn extend_escaped(out: &mut Vec<u8>, bytes: &[u8]) {
+    let mut rest = bytes;
+    while !rest.is_empty() {
+        let run = rest.iter().position(|&b| needs_escape(b)).unwrap_or(rest.len());
+        out.extend_from_slice(&rest[..run]);
+        if let Some(&b) = rest.get(run) {
+            out.push(ESCAPE);
+            out.push(b ^ 0x20);
+            rest = &rest[run + 1..];
+        } else {
+            rest = &[];
+        }
     }
+}
+
+/// One escaped API frame whose frame data is the concatenation of `parts`.
+fn encode_api_frame_parts(parts: &[&[u8]], out: &mut Vec<u8>) -> Result<(), XbeeEncodeError> {
+    let total: usize = parts.iter().map(|p| p.len()).sum();
+    let len = u16::try_from(total).map_err(|_| XbeeEncodeError::TooLong(total))?;
+    out.reserve(total + total / 8 + 8);
+    out.push(START);
+    extend_escaped(out, &len.to_be_bytes());
     let mut sum: u8 = 0;
-    for &b in frame_data {
-        sum = sum.wrapping_add(b);
-        push_escaped(out, b);
+    for part in parts {
+        sum = part.iter().fold(sum, |s, &b| s.wrapping_add(b));
+        extend_escaped(out, part);
     }
     push_escaped(out, 0xFF - sum);
     Ok(())
 }
 
+/// Append one escaped API frame carrying `frame_data` (API id first) to `out`.
+pub fn encode_api_frame(frame_data: &[u8], out: &mut Vec<u8>) -> Result<(), XbeeEncodeError> {
+    encode_api_frame_parts(&[frame_data], out)
+}
+
 /// Append a broadcast Transmit Request (0x10) with `rf_data` to `out`. `frame_id` 0 asks for no
 /// Transmit Status.
 pub fn encode_transmit_request(frame_id: u8, rf_data: &[u8], out: &mut Vec<u8>) -> Result<(), XbeeEncodeError> {
-    let mut data = Vec::with_capacity(TRANSMIT_REQUEST_HEADER + rf_data.len());
-    data.push(API_TRANSMIT_REQUEST);
-    data.push(frame_id);
-    data.extend_from_slice(&BROADCAST_64.to_be_bytes());
-    data.extend_from_slice(&BROADCAST_16.to_be_bytes());
-    data.push(0); // broadcast radius: maximum hops
-    data.push(0); // transmit options: module default
-    data.extend_from_slice(rf_data);
-    encode_api_frame(&data, out)
+    let mut header = [0u8; TRANSMIT_REQUEST_HEADER];
+    header[0] = API_TRANSMIT_REQUEST;
+    header[1] = frame_id;
+    header[2..10].copy_from_slice(&BROADCAST_64.to_be_bytes());
+    header[10..12].copy_from_slice(&BROADCAST_16.to_be_bytes());
+    header[12] = 0; // broadcast radius: maximum hops
+    header[13] = 0; // transmit options: module default
+    encode_api_frame_parts(&[&header, rf_data], out)
 }
 
 /// A decoded API frame.
@@ -262,7 +281,40 @@ impl XbeeDecoder {
             }
         }
         self.last_byte_ns = Some(now_ns);
-        for &raw in bytes {
+        let mut position = 0;
+        while position < bytes.len() {
+            // Fast paths, byte for byte the same as the state machine below: outside a frame skip
+            // junk up to the next delimiter; inside the frame data copy the run of plain bytes
+            // (no delimiter, no escape) the frame still needs in one go.
+            let rest = &bytes[position..];
+            match self.state {
+                State::Idle => {
+                    let run = rest.iter().position(|&b| b == START).unwrap_or(rest.len());
+                    if run > 0 {
+                        self.counters.junk_bytes += run as u64;
+                        position += run;
+                        continue;
+                    }
+                }
+                State::Data { length } if !self.escaped => {
+                    let need = usize::from(length).saturating_sub(self.data.len());
+                    let window = &rest[..rest.len().min(need)];
+                    let run = window.iter().position(|&b| b == START || b == ESCAPE).unwrap_or(window.len());
+                    if run > 0 {
+                        let plain = &window[..run];
+                        self.data.extend_from_slice(plain);
+                        self.sum = plain.iter().fold(self.sum, |s, &b| s.wrapping_add(b));
+                        if self.data.len() == usize::from(length) {
+                            self.state = State::Checksum;
+                        }
+                        position += run;
+                        continue;
+                    }
+                }
+                _ => {}
+            }
+            let raw = bytes[position];
+            position += 1;
             if raw == START {
                 if self.state != State::Idle {
                     self.counters.resyncs += 1;
@@ -390,5 +442,46 @@ mod tests {
         assert_eq!(out[0], XbeeFrame::TransmitStatus { frame_id: 1, destination_16: 0xFFFE, retry_count: 0, delivery_status: 0, discovery_status: 0 });
         assert_eq!((c.frames_ok, c.resyncs, c.checksum_errors, c.timeouts), (2, 1, 1, 1));
         assert!(c.junk_bytes >= 4);
+    }
+
+    /// The run-copying fast paths are invisible: a hostile stream (frames, junk, stray escapes
+    /// and delimiters, flipped bytes) gives the same frames and counters whether it is pushed at
+    /// once, byte by byte, or in random chunks.
+    #[test]
+    fn chunking_does_not_matter() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        for _ in 0..200 {
+            let mut stream = Vec::new();
+            for _ in 0..rng.gen_range(1..6) {
+                let len = rng.gen_range(0..60);
+                let payload: Vec<u8> = (0..len).map(|_| if rng.gen_bool(0.2) { [START, ESCAPE, XON, XOFF][rng.gen_range(0..4)] } else { rng.gen() }).collect();
+                encode_transmit_request(rng.gen(), &payload, &mut stream).unwrap();
+                for _ in 0..rng.gen_range(0..4) {
+                    stream.push(if rng.gen_bool(0.3) { [START, ESCAPE][rng.gen_range(0..2)] } else { rng.gen() });
+                }
+                if rng.gen_bool(0.2) && !stream.is_empty() {
+                    let i = rng.gen_range(0..stream.len());
+                    stream[i] ^= 1 << rng.gen_range(0..8);
+                }
+            }
+            let run = |chunks: &mut dyn FnMut(usize) -> usize| {
+                let mut d = XbeeDecoder::new(300, u64::MAX);
+                let mut out = Vec::new();
+                let mut i = 0;
+                while i < stream.len() {
+                    let n = chunks(stream.len() - i).max(1).min(stream.len() - i);
+                    d.push(&stream[i..i + n], 0, &mut out);
+                    i += n;
+                }
+                (out, d.counters())
+            };
+            let whole = run(&mut |rest| rest);
+            let bytewise = run(&mut |_| 1);
+            let mut chunk_rng = rand_chacha::ChaCha8Rng::seed_from_u64(stream.len() as u64);
+            let random = run(&mut |_| chunk_rng.gen_range(1..40));
+            assert_eq!(whole, bytewise);
+            assert_eq!(whole, random);
+        }
     }
 }
