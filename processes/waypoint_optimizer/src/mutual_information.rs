@@ -95,6 +95,9 @@ const BLOCK_ROWS: usize = 32;
 /// products.
 const EXPONENT_CUTOFF: f64 = 700.0;
 
+/// −ln 2⁻⁵⁴: a pair term w_j e^(−S) below 2⁻⁵⁴·w_i is under half an ulp of Z_i ≥ w_i.
+const ROUNDING_EXPONENT: f64 = 54.0 * std::f64::consts::LN_2;
+
 /// P_ij below this are set to 0 for the same reason.
 const TINY: f64 = 1e-280;
 
@@ -247,6 +250,8 @@ impl Workspace {
         self.coef_a.resize(n * k_cols, 0.0);
         self.row_terms.resize(n, 0.0);
         let w_ref = &w;
+        let ln_w: Vec<f64> = w.iter().map(|x| x.ln()).collect();
+        let ln_w = &ln_w;
         self.p
             .par_chunks_mut(BLOCK_ROWS * n)
             .zip(self.coef_a.par_chunks_mut(BLOCK_ROWS * k_cols).zip(self.row_terms.par_chunks_mut(BLOCK_ROWS)))
@@ -258,12 +263,16 @@ impl Workspace {
                 for (li, (p_row, row_term)) in p_blk.chunks_exact_mut(n).zip(row_terms.iter_mut()).enumerate() {
                     let i = r0 + li;
                     let mut z = 0.0;
+                    // w_j e^(−S) < 2⁻⁵⁴ w_i vanishes in Z_i ≥ w_i (below half an ulp), i.e. for
+                    // S > ln w_j − ln w_i + 37.4: skip that exp (about half the pairs of the
+                    // bench belief lie between there and the underflow cutoff)
+                    let limit_i = ROUNDING_EXPONENT - ln_w[i];
                     for (j, pij) in p_row.iter_mut().enumerate() {
                         let s = if j == i { 0.0 } else { a_sum[i] + b_sum[j] - *pij };
                         // S < 0 is rounding; S > cutoff (or NaN) gives e = 0 without a subnormal
                         let e = if s <= 0.0 {
                             w_ref[j]
-                        } else if s < EXPONENT_CUTOFF {
+                        } else if s < EXPONENT_CUTOFF && s < limit_i + ln_w[j] {
                             w_ref[j] * (-s).exp()
                         } else {
                             0.0
