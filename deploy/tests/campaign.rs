@@ -81,7 +81,6 @@ fn same_seed_same_summary_and_shards_merge_to_it() {
 }
 
 #[test]
-#[ignore = "needs baselines"]
 fn every_planner_runs() {
     let out = scratch("all");
     campaign(&out, &["--planner", "all", "--trials", "1"]);
@@ -93,5 +92,9 @@ fn every_planner_runs() {
     // the same trial index is the same draw for every planner
     let seed = &value["planners"]["mi"]["results"][0]["seed"];
     assert_eq!(&value["planners"]["raster"]["results"][0]["seed"], seed);
+    // and the planners really differ (no planner silently runs another's stage)
+    let digests: std::collections::BTreeSet<&str> =
+        ["mi", "raster", "clustering"].iter().map(|p| value["planners"][p]["results"][0]["digest"].as_str().unwrap()).collect();
+    assert_eq!(digests.len(), 3, "{digests:?}");
     let _ = std::fs::remove_dir_all(&out);
 }
