@@ -642,7 +642,9 @@ impl Supervisor {
         entry.child = None; // reaped: an unreaped child still looks alive to iceoryx2
         entry.kill_at = None;
         let mut cause = describe(status);
-        if let Some(reason) = entry.kill_reason.take() {
+        // A clean exit stays exactly "exit code 0" (callers compare it); the reason a signalled
+        // process was asked to stop is in its `stopping` event.
+        if let Some(reason) = entry.kill_reason.take().filter(|_| !status.success()) {
             cause = format!("{cause} ({reason})");
         }
         entry.last_cause = cause.clone();
