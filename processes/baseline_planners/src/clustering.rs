@@ -38,6 +38,7 @@
 //!     about the last detection point with growing amplitude (`cast_initial_amplitude_m`,
 //!     × `cast_amplitude_growth` per leg, up to `cast_max_amplitude_m`), the moth's response to
 //!     losing the plume. A new detection surges again; a completed cast returns to Transit.
+//!
 //!   The estimator goes on folding every measurement: the estimate that decides success is the
 //!   same as DeMAIT's.
 //! * **Waypoints.** Every `1 / replanning_rate_hz` the next `horizon_steps` points of the

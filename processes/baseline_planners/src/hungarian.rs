@@ -112,8 +112,8 @@ pub fn assign(cost: &[Vec<f64>]) -> Result<Vec<usize>, AssignmentError> {
         }
     }
     let mut column_of = vec![0usize; n];
-    for j in 1..=m {
-        if let Some(slot) = row_of[j].checked_sub(1).and_then(|r| column_of.get_mut(r)) {
+    for (j, &row) in row_of.iter().enumerate().skip(1) {
+        if let Some(slot) = row.checked_sub(1).and_then(|r| column_of.get_mut(r)) {
             *slot = j - 1;
         }
     }

@@ -75,15 +75,13 @@ impl Route {
         }
         let spacing = if spacing_m.is_finite() && spacing_m > 0.0 { spacing_m } else { f64::INFINITY };
         let mut from = position;
-        let mut index = self.next;
         // a cyclic route is walked at most once round per window
-        for _ in 0..self.vertices.len() {
+        for index in (self.next..).take(self.vertices.len()) {
             if out.len() >= count || (!self.cyclic && index >= self.vertices.len()) {
                 break;
             }
             let Some(&to) = self.vertices.get(index % self.vertices.len()) else { break };
             let length = distance(from, to);
-            index += 1;
             if length <= 1e-9 {
                 // already there: the vertex is not a waypoint to fly to
                 from = to;
