@@ -16,9 +16,12 @@
 //! 1. Validate inputs; drop waypoints closer than [`Config::min_waypoint_spacing_m`] to the
 //!    previous one.
 //! 2. Time allocation: minimise J(T) + k_t·ΣT_i over segment times with NLopt SLSQP using the
-//!    exact gradient ∂J/∂T_i (envelope theorem on the QP's Lagrangian), subject to
-//!    T_i ≥ max(min segment time, straight-line distance / v_max).
-//! 3. Each J(T) is the minimum-snap QP of [`qp`] solved with clarabel.
+//!    exact gradient ∂J/∂T_i (envelope theorem), subject to
+//!    T_i ≥ max(min segment time, κ·straight-line distance / v_max) (κ = 1 from rest).
+//! 3. Each J(T) inside the allocation is the same minimum-snap QP solved in closed form in the
+//!    endpoint-derivative parameterisation (`endpoint`, degree 9: ~10 µs instead of ~0.8 ms);
+//!    other degrees use clarabel there too. The published coefficients are always clarabel's
+//!    solve of the coefficient-form QP (`qp`) at the chosen times, checked again for feasibility.
 //! 4. Feasibility (eq 25–26): speed ≤ v_max and thrust ‖ρ̈ − g‖ ≤ f_max, checked exactly on the
 //!    polynomials (all critical points of ‖·‖² by root isolation); if violated, all segment times
 //!    are stretched and the QP re-solved until feasible. An infeasible trajectory is never
@@ -583,7 +586,7 @@ impl TrajectoryPlanner {
     /// of a moving start are bounded below by [`Config::moving_start_speed_factor`]·d/v_max.
     /// When stretching still fails, a small grid of time scalings (all waypoint segments,
     /// the first one, the transition) is searched for the feasible candidate of least cost.
-    /// The time allocation and that search use the closed-form solve of [`endpoint`] (degree 9);
+    /// The time allocation and that search use the closed-form solve of `endpoint` (degree 9);
     /// the published coefficients are clarabel's, solved at the chosen times and re-checked.
     pub fn plan(&self, start_state: [[f64; 3]; 5], waypoints: &[[f64; 3]], start_ns: u64) -> Result<Planned, PlanError> {
         let config = &self.config;

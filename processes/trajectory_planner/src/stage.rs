@@ -13,8 +13,9 @@
 //! Start state: the previous trajectory's derivatives 0–4 at `t0`, so the new one joins it without
 //! a jump. With no previous trajectory, or one that has ended by `t0`, the vehicle state's
 //! position and velocity with zero higher derivatives (a pending `Waypoints` waits for the first
-//! vehicle state). From a moving start, stretching time cannot always cancel the start jerk and
-//! snap ([`PlanError::Infeasible`] on about a third of replans): the stage then retries with jerk
+//! vehicle state). A moving-start plan can still be [`PlanError::Infeasible`] (about 10 % of
+//! random replans, 1 of 600 in a 120 s scenario-e mission, where it used to be about a third
+//! before the transition segment of [`TrajectoryPlanner::plan`]): the stage then retries with jerk
 //! and snap set to zero, keeping position, velocity and acceleration continuous (the commanded
 //! attitude stays continuous; only its rate steps), and counts it. If that fails too the old
 //! trajectory stays in force and the failure is counted. An infeasible or non-finite trajectory
@@ -263,7 +264,9 @@ impl TrajectoryPlannerStage {
         if !finite || trajectory.segments.is_empty() || trajectory.segments.len() > MAX_SEGMENTS {
             return Err(PlanError::Qp(crate::QpError::NonFinite));
         }
-        let e = trajectory.extrema(config.gravity_m_s2);
+        // the planner's extrema were computed exactly on this trajectory (exact root
+        // isolation, the planner's costliest step): checking them again here would repeat it
+        let e = planned.extrema;
         if !(e.max_speed_m_s <= config.max_speed_m_s && e.max_thrust_m_s2 <= config.max_thrust_m_s2) {
             return Err(PlanError::Infeasible { rounds: planned.stretch_rounds, max_speed_m_s: e.max_speed_m_s, max_thrust_m_s2: e.max_thrust_m_s2 });
         }
