@@ -21,7 +21,7 @@ pub const END_TO_END_HOP: &str = "origin_to_setpoint";
 /// Arguments of `demait latency`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct LatencyArgs {
-    /// Only this robot (default: every robot whose health service exists).
+    /// Only this robot (default: every robot whose health service exists under the prefix).
     #[arg(long)]
     pub agent: Option<u32>,
     /// iceoryx2 resource prefix of the running mission (a mission's is `dmm<pid>_`; else
@@ -319,10 +319,8 @@ fn existing_agents(iox_prefix: Option<&str>) -> Result<Vec<u32>> {
 /// `demait latency`.
 pub fn run(args: &LatencyArgs) -> Result<()> {
     let prefix = args.iox_prefix.as_deref();
-    let agents = match args.agent {
-        Some(a) => vec![a],
-        None => existing_agents(prefix)?,
-    };
+    // Only existing services: opening one would create it under a wrong prefix and wait in vain.
+    let agents: Vec<u32> = existing_agents(prefix)?.into_iter().filter(|&a| args.agent.is_none_or(|only| only == a)).collect();
     if agents.is_empty() {
         anyhow::bail!("no health service found under the prefix {prefix:?}: is a pipeline running (a mission's prefix is dmm<pid>_)?");
     }

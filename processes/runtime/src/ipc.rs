@@ -368,7 +368,7 @@ impl IpcHost {
     fn activate(&mut self, now_ns: u64, due_before_ns: Option<u64>) -> Result<u32, HostError> {
         let mut published = 0;
         let kind = self.stage.kind();
-        let _span = tracing::debug_span!("step", stage = kind.name(), agent = self.options.agent, now_ns).entered();
+        let _span = tracing::debug_span!("step", stage = %kind.name(), agent = self.options.agent, now_ns).entered();
         let started = crate::clock::monotonic_ns();
         let mut ctx = IpcContext {
             now_ns,

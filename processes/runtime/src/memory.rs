@@ -219,7 +219,7 @@ impl InProcess {
         let mut outcome = TickOutcome { next_wakeup_ns: None, published: 0 };
         for hosted in &mut self.stages {
             let mut published = 0;
-            let _span = tracing::debug_span!("step", stage = hosted.stage.kind().name(), agent = hosted.agent, now_ns).entered();
+            let _span = tracing::debug_span!("step", stage = %hosted.stage.kind().name(), agent = hosted.agent, now_ns).entered();
             let started = crate::clock::monotonic_ns();
             let mut ctx = MemContext {
                 now_ns,
