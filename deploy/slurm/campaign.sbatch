@@ -50,7 +50,7 @@ if (( TASK == 0 )); then
         --export=ALL,DEMAIT="$DEMAIT",OUT="$OUT" "$0" --merge
 fi
 
-# one trial per core at a time; each trial's inner parallel work stays in that pool
+# one trial per core at a time (each trial runs its inner parallel work on its own worker thread)
 export RAYON_NUM_THREADS=$JOBS
 # shellcheck disable=SC2086  # EXTRA is a list of options
 "$DEMAIT" campaign --scenario "$SCENARIO" --planner "$PLANNER" --trials "$TRIALS" --seed "$SEED" \

@@ -1,5 +1,6 @@
 //! `demait campaign`: a Monte Carlo study of in-process trials (the paper's Table 2), in parallel
-//! across cores, shardable across machines (`--shard I/N`, then `demait campaign merge`).
+//! across cores (`--jobs` workers, each trial's inner rayon work in its worker's one-thread
+//! pool), shardable across machines (`--shard I/N`, then `demait campaign merge`).
 //!
 //! Every trial is `demait mission --in-process --full` (the same stage code, lockstep on the
 //! simulated clock, no iceoryx2) with its own seed, derived from (campaign seed, trial index)
@@ -20,7 +21,6 @@ use crate::mission::{self, MissionArgs};
 use crate::report::SuccessCriterion;
 use anyhow::{anyhow, bail, Context as _, Result};
 use clap::Parser as _;
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -93,7 +93,8 @@ pub struct RunArgs {
     /// TOML name is e_randomized).
     #[arg(long)]
     pub random_source: bool,
-    /// Trials run at once (a rayon pool of this many threads; default: the cores).
+    /// Trials run at once (this many workers, each with a one-thread rayon pool for the trial's
+    /// inner parallel work; default: the cores).
     #[arg(long)]
     pub jobs: Option<usize>,
     /// Simulated duration of every trial (s).
@@ -161,6 +162,8 @@ pub struct TrialTiming {
     pub index: u64,
     /// Wall time of the trial (s).
     pub wall_s: f64,
+    /// CPU time of the trial (s): its one-core cost, whatever else the machine runs.
+    pub cpu_s: f64,
 }
 
 /// How one shard ran.
@@ -320,9 +323,11 @@ impl Trial<'_> {
             scenario.source = draw_source(seed, scenario.area_min_m, scenario.area_max_m);
         }
         let started = Instant::now();
+        let cpu_started = thread_cpu_s();
         let outcome = mission::run_in_process(&scenario, &margs, self.criterion)
             .with_context(|| format!("trial {index} (planner {planner}, seed {seed})"))?;
         let wall_s = started.elapsed().as_secs_f64();
+        let cpu_s = thread_cpu_s() - cpu_started;
         let truth = [scenario.source.x_m, scenario.source.y_m, scenario.source.z_m];
         let m = trial_metrics(&outcome.recorder, truth, self.criterion, outcome.sim_end_ns);
         let record = TrialRecord {
@@ -339,7 +344,7 @@ impl Trial<'_> {
             sim_time_s: outcome.sim_end_ns as f64 * 1e-9,
             digest: outcome.recorder.digest(),
         };
-        Ok((record, TrialTiming { planner: planner.to_string(), index, wall_s }))
+        Ok((record, TrialTiming { planner: planner.to_string(), index, wall_s, cpu_s }))
     }
 }
 
@@ -420,19 +425,10 @@ fn run_trials(a: &RunArgs) -> Result<()> {
         a.trials,
         a.seed
     );
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().context("thread pool")?;
     let trial = Trial { args: a, base: &base, random_source, criterion };
     let progress = Progress::new(jobs.len() as u64);
     let started = Instant::now();
-    let results: Vec<(TrialRecord, TrialTiming)> = pool.install(|| {
-        jobs.par_iter()
-            .map(|&(planner, index)| {
-                let r = trial.run(planner, index);
-                progress.tick();
-                r
-            })
-            .collect::<Result<Vec<_>>>()
-    })?;
+    let results = run_parallel(&jobs, threads, |planner, index| trial.run(planner, index), || progress.tick())?;
     progress.bar.finish_and_clear();
     let run = ShardRun { shard: [shard, shards], jobs: threads, trials: results.len(), wall_s: started.elapsed().as_secs_f64() };
     let (mut records, mut timing): (Vec<TrialRecord>, Vec<TrialTiming>) = results.into_iter().unzip();
@@ -453,6 +449,70 @@ fn run_trials(a: &RunArgs) -> Result<()> {
     Ok(())
 }
 
+/// Runs `jobs` on `threads` workers, each trial inside its worker's own one-thread rayon pool,
+/// results in job order. Not one shared rayon pool for trials and their inner work: a worker
+/// waiting in a trial's inner `join` would steal a whole other trial and run it nested on its
+/// stack, stalling the first for the second's duration (and blurring per-trial times). The
+/// inner work is single-threaded per trial, so the results cannot depend on `threads`.
+fn run_parallel<T: Send>(
+    jobs: &[(&str, u64)],
+    threads: usize,
+    run: impl Fn(&str, u64) -> Result<T> + Sync,
+    done: impl Fn() + Sync,
+) -> Result<Vec<T>> {
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    let workers = threads.clamp(1, jobs.len().max(1));
+    let pools = (0..workers)
+        .map(|_| rayon::ThreadPoolBuilder::new().num_threads(1).build())
+        .collect::<Result<Vec<_>, _>>()
+        .context("trial thread pool")?;
+    let next = AtomicUsize::new(0);
+    let failed = AtomicBool::new(false);
+    let slots: Vec<std::sync::Mutex<Option<Result<T>>>> = jobs.iter().map(|_| std::sync::Mutex::new(None)).collect();
+    std::thread::scope(|scope| {
+        for pool in &pools {
+            let (next, failed, slots, run, done) = (&next, &failed, &slots, &run, &done);
+            scope.spawn(move || {
+                while !failed.load(Ordering::Relaxed) {
+                    let k = next.fetch_add(1, Ordering::Relaxed);
+                    let (Some(&(planner, index)), Some(slot)) = (jobs.get(k), slots.get(k)) else { break };
+                    let result = pool.install(|| run(planner, index));
+                    failed.fetch_or(result.is_err(), Ordering::Relaxed);
+                    done();
+                    if let Ok(mut s) = slot.lock() {
+                        *s = Some(result);
+                    }
+                }
+            });
+        }
+    });
+    let mut out = Vec::with_capacity(jobs.len());
+    for (slot, (planner, index)) in slots.into_iter().zip(jobs) {
+        match slot.into_inner().map_err(|_| anyhow!("a trial worker panicked"))? {
+            Some(r) => out.push(r?),
+            None if failed.load(Ordering::Relaxed) => continue,
+            None => bail!("trial {index} of planner {planner} did not run"),
+        }
+    }
+    if failed.load(Ordering::Relaxed) {
+        bail!("a trial failed without an error (a worker panicked?)");
+    }
+    Ok(out)
+}
+
+/// CPU time of the calling thread (s): a trial runs wholly on its worker's pool thread, so this
+/// is the trial's one-core cost even on a machine shared with other work.
+fn thread_cpu_s() -> f64 {
+    let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec through a valid pointer.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
+    if rc == 0 {
+        t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
+    } else {
+        f64::NAN
+    }
+}
+
 fn sort_records(planners: &[String], records: &mut [TrialRecord], timing: &mut [TrialTiming]) {
     let rank = |p: &str| planners.iter().position(|q| q == p).unwrap_or(usize::MAX);
     records.sort_by_key(|r| (rank(&r.planner), r.index));
@@ -470,21 +530,23 @@ fn write_outputs(out: &Path, info: &CampaignInfo, records: Vec<TrialRecord>, tim
     let summary = Summary { campaign: info.clone(), planners };
     let path = out.join("summary.json");
     std::fs::write(&path, serde_json::to_string_pretty(&summary)? + "\n").with_context(|| format!("cannot write {}", path.display()))?;
-    let mut mean_wall: BTreeMap<&str, (f64, usize)> = BTreeMap::new();
+    let mut sums: BTreeMap<&str, (f64, f64, usize)> = BTreeMap::new();
     for t in &timing {
-        let e = mean_wall.entry(t.planner.as_str()).or_default();
+        let e = sums.entry(t.planner.as_str()).or_default();
         e.0 += t.wall_s;
-        e.1 += 1;
+        e.1 += t.cpu_s;
+        e.2 += 1;
     }
-    let mean_wall: BTreeMap<&str, f64> = mean_wall.into_iter().map(|(p, (s, n))| (p, s / n.max(1) as f64)).collect();
-    let timing_json = serde_json::json!({ "mean_trial_wall_s": mean_wall, "runs": runs, "trials": timing });
+    let mean_wall: BTreeMap<&str, f64> = sums.iter().map(|(p, (w, _, n))| (*p, w / (*n).max(1) as f64)).collect();
+    let mean_cpu: BTreeMap<&str, f64> = sums.iter().map(|(p, (_, c, n))| (*p, c / (*n).max(1) as f64)).collect();
+    let timing_json = serde_json::json!({ "mean_trial_wall_s": mean_wall, "mean_trial_cpu_s": mean_cpu, "runs": runs, "trials": timing });
     std::fs::write(out.join("timing.json"), serde_json::to_string_pretty(&timing_json)? + "\n")?;
     let title = format!("{} ({}, {} robots)", info.scenario_name, info.plume, info.agents);
     pictures::write_pictures(out, &summary.planners, info.duration_s, &title)?;
     for (name, s) in &summary.planners {
         let at = |m: &BTreeMap<String, Option<f64>>, k: &str| m.get(k).copied().flatten().map_or("—".to_string(), |v| format!("{:.0} %", v * 100.0));
         println!(
-            "{name}: {} trials · found {}/{} · found at 300/600/900 s: {} / {} / {} · holding: {} / {} / {} · median {} · 80 % at {} · {:.1} s wall per trial",
+            "{name}: {} trials · found {}/{} · found at 300/600/900 s: {} / {} / {} · holding: {} / {} / {} · median {} · 80 % at {} · {:.1} s wall, {:.1} s CPU per trial",
             s.trials,
             s.found,
             s.trials,
@@ -497,6 +559,7 @@ fn write_outputs(out: &Path, info: &CampaignInfo, records: Vec<TrialRecord>, tim
             s.median_time_to_success_s.map_or("—".into(), |t| format!("{t:.0} s")),
             s.time_to_80_percent_s.map_or("never".into(), |t| format!("{t:.0} s")),
             mean_wall.get(name.as_str()).copied().unwrap_or(f64::NAN),
+            mean_cpu.get(name.as_str()).copied().unwrap_or(f64::NAN),
         );
     }
     println!("wrote {}, timing.json, success.svg, box.svg", path.display());

@@ -1,6 +1,6 @@
 //! `demait campaign` end to end, on small campaigns (2 robots, 300 particles, 40 s trials):
-//! one seed gives the same summary.json byte for byte (also with a different thread count and
-//! as two merged shards), and a campaign of every planner runs.
+//! one seed gives the same summary.json byte for byte (with 2 trials at once, and as two merged
+//! one-trial shards), and a campaign of every planner runs.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -42,12 +42,12 @@ fn scratch(name: &str) -> PathBuf {
 
 #[test]
 fn same_seed_same_summary_and_shards_merge_to_it() {
-    // one seed run twice: unsharded on 1 thread, and as 2 shards on 2 threads each (so the
-    // estimator's inner parallel work splits differently) merged: the summaries must be equal
-    // byte for byte, which is both "same seed, same summary" and "shards merge to the whole"
+    // one seed run twice: unsharded with 2 trials at once, and as 2 shards of 1 trial merged:
+    // the summaries must be equal byte for byte, which is both "same seed, same summary"
+    // (whatever runs concurrently) and "shards merge to the whole"
     let base = scratch("determinism");
     let whole = base.join("whole");
-    campaign(&whole, &["--trials", "2", "--jobs", "1"]);
+    campaign(&whole, &["--trials", "2", "--jobs", "2"]);
     let summary = read(&whole.join("summary.json"));
     for f in ["timing.json", "success.svg", "box.svg", "trials-0-of-1.json"] {
         assert!(whole.join(f).exists(), "{f} not written");
@@ -66,8 +66,8 @@ fn same_seed_same_summary_and_shards_merge_to_it() {
     assert!(!summary.contains("wall"), "wall times belong in timing.json");
 
     let (s0, s1, merged) = (base.join("s0"), base.join("s1"), base.join("merged"));
-    campaign(&s0, &["--trials", "2", "--jobs", "2", "--shard", "0/2"]);
-    campaign(&s1, &["--trials", "2", "--jobs", "2", "--shard", "1/2"]);
+    campaign(&s0, &["--trials", "2", "--jobs", "1", "--shard", "0/2"]);
+    campaign(&s1, &["--trials", "2", "--jobs", "1", "--shard", "1/2"]);
     assert!(!s0.join("summary.json").exists(), "a shard alone is not a summary");
     let output = Command::new(demait()).args(["campaign", "merge"]).arg(&s0).arg(&s1).arg("--out").arg(&merged).output().expect("merge");
     assert!(output.status.success(), "merge failed: {}", String::from_utf8_lossy(&output.stderr));
