@@ -897,14 +897,21 @@ impl Supervisor {
             return;
         }
         ipc.last_scan = Instant::now();
-        let mut found: Vec<(String, i32, Result<(), String>)> = Vec::new();
+        // Ok(true): we removed the resources; Ok(false): another process (any node's creation,
+        // drop or service open cleans too) already did or is doing it.
+        let mut found: Vec<(String, i32, Result<bool, String>)> = Vec::new();
         let listed = Node::<ipc::Service>::list(ipc.node.config(), |state| {
             if let NodeState::Dead(view) = state {
                 let (name, pid) = view
                     .details()
                     .as_ref()
                     .map_or(("?".to_string(), -1), |d| (d.name().as_str().to_string(), d.process_id().value()));
-                let outcome = view.try_remove_stale_resources().map_err(|e| format!("{e:?}"));
+                use iceoryx2::node::NodeCleanupFailure as F;
+                let outcome = match view.try_remove_stale_resources() {
+                    Ok(()) => Ok(true),
+                    Err(F::ResourcesAlreadyCleanedUp | F::AnotherInstanceIsCleaningUpTheNode) => Ok(false),
+                    Err(e) => Err(format!("{e:?}")),
+                };
                 found.push((name, pid, outcome));
             }
             CallbackProgression::Continue
@@ -919,7 +926,8 @@ impl Supervisor {
                 .find(|r| pid >= 0 && r.last_pid == pid as u32)
                 .map_or_else(|| "supervisor".to_string(), |r| r.spec.name.clone());
             match outcome {
-                Ok(()) => self.log(&process, "cleaned", format!("removed stale iceoryx2 resources of dead node {node_name:?} (pid {pid})")),
+                Ok(true) => self.log(&process, "cleaned", format!("removed stale iceoryx2 resources of dead node {node_name:?} (pid {pid})")),
+                Ok(false) => self.log(&process, "cleaned", format!("dead node {node_name:?} (pid {pid}) cleaned by another process")),
                 Err(e) => self.log(&process, "error", format!("cannot clean dead node {node_name:?} (pid {pid}): {e}")),
             }
         }

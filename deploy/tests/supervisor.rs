@@ -162,6 +162,21 @@ fn wait_until(timeout: Duration, mut done: impl FnMut() -> bool) -> bool {
     done()
 }
 
+/// iceoryx2 nodes under `prefix` whose process died without cleaning up.
+fn dead_nodes(prefix: &str) -> usize {
+    use iceoryx2::prelude::*;
+    let config = runtime::iox::config(Some(prefix)).unwrap();
+    let mut dead = 0;
+    Node::<ipc::Service>::list(&config, |state| {
+        if matches!(state, NodeState::Dead(_)) {
+            dead += 1;
+        }
+        CallbackProgression::Continue
+    })
+    .unwrap();
+    dead
+}
+
 fn gaps_ms(starts: &[(u64, u32)]) -> Vec<f64> {
     starts.windows(2).map(|w| (w[1].0 - w[0].0) as f64 * 1e-6).collect()
 }
@@ -355,8 +370,10 @@ heartbeat_startup_ms = 400
     assert_eq!(hung, ["SIGKILL: hung: no health within 300 ms", "SIGKILL: hung: no health within 300 ms"]);
     let exits = run.events_of("hang", "exited");
     assert_eq!(exits[0], "signal 9 (hung: no health within 300 ms)");
-    // Its iceoryx2 node died with it; the supervisor removed the stale resources.
-    assert!(!run.events_of("hang", "cleaned").is_empty(), "no dead-node cleanup logged: {:?}", run.events());
+    // Its iceoryx2 node died with it; the stale resources are gone (removed by the supervisor,
+    // or by another node that got there first: both are logged as `cleaned`), none failed.
+    assert!(wait_until(Duration::from_secs(1), || dead_nodes(&prefix) == 0), "dead nodes left: {:?}", run.events());
+    assert!(run.events_of("hang", "error").is_empty(), "{:?}", run.events());
     let s = run.status();
     assert_eq!(s["hang"]["restarts"], 1);
     assert_eq!(s["healthy"]["state"], "running");
