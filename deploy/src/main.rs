@@ -5,14 +5,18 @@ use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+mod accounting;
 mod bench_ipc;
-mod control;
 mod campaign;
+mod chaos;
+mod control;
+mod keeper;
 mod latency;
 mod launch;
 mod mission;
 mod pictures;
 mod report;
+mod watch;
 
 /// Exit code of a subcommand that is not built yet (distinct from failures and config errors).
 const NOT_BUILT_EXIT_CODE: u8 = 3;

@@ -56,6 +56,10 @@ pub struct MissionArgs {
     /// stage process writes DIR/trace/<process>.json; they are merged onto one time axis here).
     #[arg(long, value_name = "FILE")]
     pub trace: Option<PathBuf>,
+    /// Chaos: SIGKILL a random stage of a random robot every this many simulated seconds
+    /// (seeded by --seed; multi-process only). `result.json` gains `chaos`.
+    #[arg(long, value_name = "SECONDS")]
+    pub chaos_kill_every: Option<f64>,
     /// Print no progress lines while running (campaign trials run many missions at once).
     #[arg(long)]
     pub quiet: bool,
@@ -202,6 +206,14 @@ pub struct Outcome {
     pub restarts: u64,
     /// Latest latency summaries of every stage (for `latency.json`).
     pub latency: BTreeMap<crate::latency::StageKey, crate::latency::StageLatency>,
+    /// Distinct measurements delivered to each robot's estimator inputs.
+    pub deliveries: crate::accounting::Deliveries,
+    /// The last tick that activated the stages (later sends were in flight at the stop).
+    pub last_active_tick_ns: Option<u64>,
+    /// What the chaos monkey did, when it ran.
+    pub chaos: Option<crate::chaos::ChaosReport>,
+    /// Beliefs the keeper republished.
+    pub beliefs_kept: u64,
 }
 
 fn stage_seed(seed: u64, agent: u32, stage: StageKind) -> u64 {
@@ -272,8 +284,13 @@ fn write_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs,
                 .collect(),
                 config: Some(file),
                 restart: RestartPolicy::OnFailure,
-                backoff_ms: 100,
-                max_restarts: 20,
+                // A simulated stage that dies is restarted at once, in the same supervisor poll
+                // that reaps it (the lockstep clock waits for it, so every millisecond of delay is
+                // wall time lost), and a chaos mission kills the same stage many times: no
+                // back-off, a generous restart budget.
+                backoff_ms: 0,
+                backoff_multiplier: 1.0,
+                max_restarts: 1000,
                 restart_window_s: 60.0,
                 env: env.clone(),
                 ..ProcessSpec::new("", "")
@@ -308,6 +325,8 @@ fn write_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs,
             primary: Some("sim".into()),
             // the supervisor pre-creates the mission's services and cleans dead nodes under its prefix
             iox_prefix: Some(prefix.into()),
+            // every start, exit, restart and cleanup with its cause, for the user and chaos analysis
+            event_log: Some(PathBuf::from("supervisor-events.jsonl")),
             ..SupervisorSection::default()
         }, processes };
     write_toml(&out.join("launch.toml"), &launch)?;
@@ -366,6 +385,7 @@ fn run_processes(scenario: &sim::world::Scenario, args: &MissionArgs, criterion:
     let mut estimates = (0..agents).map(|a| runtime::ipc::TopicSubscriber::<EstimateTopic>::new(&node, a)).collect::<Result<Vec<_>, _>>()?;
     let mut health = (0..agents).map(|a| runtime::ipc::TopicSubscriber::<HealthTopic>::new(&node, a)).collect::<Result<Vec<_>, _>>()?;
     let mut truth = runtime::ipc::TopicSubscriber::<GroundTruthTopic>::new(&node, 0)?;
+    let mut watch = crate::watch::PipelineWatch::new(&node, agents, args)?;
     let mut supervisor = crate::launch::Supervisor::new(launch, args.out.clone());
     let stop = install_stop_flag();
     supervisor.start_all()?;
@@ -379,9 +399,13 @@ fn run_processes(scenario: &sim::world::Scenario, args: &MissionArgs, criterion:
             s.drain(|e| outcome.recorder.push(estimate_point(e)));
         }
         for s in &mut health {
-            s.drain(|h| record_health(&mut outcome, h));
+            s.drain(|h| {
+                record_health(&mut outcome, h);
+                watch.health(h);
+            });
         }
         truth.drain(|t| record_truth(&mut outcome, t));
+        watch.poll(&mut outcome, &mut supervisor);
         if primary_exited {
             break;
         }
@@ -395,7 +419,8 @@ fn run_processes(scenario: &sim::world::Scenario, args: &MissionArgs, criterion:
             asked_to_stop = true;
         }
         progress(&outcome, started, &mut last_progress);
-        truth.wait(Duration::from_millis(20));
+        // 5 ms: the supervisor's reaction time to a dead stage (the lockstep clock waits for it)
+        truth.wait(Duration::from_millis(5));
     }
     supervisor.stop_all();
     for s in &mut estimates {
@@ -405,6 +430,8 @@ fn run_processes(scenario: &sim::world::Scenario, args: &MissionArgs, criterion:
         s.drain(|h| record_health(&mut outcome, h));
     }
     truth.drain(|t| record_truth(&mut outcome, t));
+    watch.poll(&mut outcome, &mut supervisor);
+    watch.finish(&mut outcome);
     outcome.restarts = supervisor.restarts;
     if let Some(exit) = supervisor.events.iter().rev().find(|e| e.process == "sim" && e.what == "exited") {
         if exit.cause != "exit code 0" {
@@ -463,6 +490,8 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
     }
     let mut estimates: Vec<_> = (0..agents).map(|a| host.probe::<EstimateTopic>(a)).collect();
     let mut truth = host.probe::<GroundTruthTopic>(0);
+    let mut own: Vec<_> = (0..agents).map(|a| host.probe::<ipc_types::MeasurementTopic>(a)).collect();
+    let mut team: Vec<_> = (0..agents).map(|a| host.probe::<ipc_types::TeamMeasurementTopic>(a)).collect();
     let mut outcome = Outcome::default();
     let started = Instant::now();
     let mut last_progress = Instant::now();
@@ -472,6 +501,11 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
         for p in &mut estimates {
             p.drain(|e| outcome.recorder.push(estimate_point(e)));
         }
+        for (agent, (o, t)) in (0u32..).zip(own.iter_mut().zip(team.iter_mut())) {
+            o.drain(|m| outcome.deliveries.record(agent, m));
+            t.drain(|m| outcome.deliveries.record(agent, m));
+        }
+        outcome.last_active_tick_ns = Some(now);
         truth.drain(|t| record_truth(&mut outcome, t));
         outcome.sim_end_ns = outcome.sim_end_ns.max(now);
         if !args.quiet {
@@ -509,6 +543,9 @@ pub fn check_planner(planner: &str) -> Result<()> {
 /// Runs a mission.
 pub fn run(args: MissionArgs) -> Result<()> {
     check_planner(&args.planner)?;
+    if args.in_process && args.chaos_kill_every.is_some() {
+        bail!("--chaos-kill-every kills processes: it needs the multi-process mission (drop --in-process)");
+    }
     let scenario = load_scenario(&args)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
     let criterion = SuccessCriterion { confirmation_s: args.confirm_s, ..SuccessCriterion::default() };
@@ -528,8 +565,11 @@ pub fn run(args: MissionArgs) -> Result<()> {
     let time_to_success = outcome.recorder.time_to_success_s(truth_xyz, criterion, end);
     let (final_error, final_std) = outcome.recorder.team_at(end, truth_xyz).unwrap_or((f64::NAN, f64::NAN));
     let c = &outcome.counters;
-    let delivered = counter_sum(c, "sensor_ingest", "published") + counter_sum(c, "radio_gateway", "measurements_received");
-    let seen = counter_sum(c, "estimator", "observations_accepted") + counter_sum(c, "estimator", "observations_rejected") + counter_sum(c, "estimator", "duplicates");
+    let in_flight_from = outcome.last_active_tick_ns.unwrap_or(u64::MAX);
+    let robots = 0..scenario.agents.len() as u32;
+    let lost_per_robot: Vec<u64> = robots.clone().map(|a| crate::accounting::lost(&outcome.deliveries, a, in_flight_from, c)).collect();
+    let lost: u64 = lost_per_robot.iter().sum();
+    let published: u64 = robots.map(|a| outcome.deliveries.own_published(a)).sum();
     let result = serde_json::json!({
         "scenario": scenario.name,
         "seed": args.seed,
@@ -545,14 +585,18 @@ pub fn run(args: MissionArgs) -> Result<()> {
         "wall_s": wall_s,
         "digest": outcome.recorder.digest(),
         "counters": {
-            "measurements_published": counter_sum(c, "sensor_ingest", "published"),
+            // distinct measurements the robots' sensor ingests published (across restarts)
+            "measurements_published": published,
             "measurements_received": counter_sum(c, "estimator", "observations_accepted"),
-            // delivered to an estimator's inputs (own + relayed) but never folded, rejected or
-            // recognised as a duplicate by it (the last tick's in-flight ones count here too)
-            "measurements_lost": delivered.saturating_sub(seen),
+            // distinct measurements delivered to an estimator's inputs (own + relayed) before its
+            // last activation that it never folded or rejected (see deploy/src/accounting.rs)
+            "measurements_lost": lost,
+            "measurements_lost_per_robot": lost_per_robot,
             "frames_rejected": counter_sum(c, "radio_gateway", "frames_rejected"),
             "restarts": outcome.restarts,
+            "beliefs_kept": outcome.beliefs_kept,
         },
+        "chaos": outcome.chaos,
         "stage_counters": c,
         "timeline": outcome.recorder.timeline(truth_xyz, end, 10.0),
     });
@@ -565,22 +609,21 @@ pub fn run(args: MissionArgs) -> Result<()> {
     crate::pictures::write_pictures(&args.out, &scenario, &outcome, truth_xyz)?;
     println!(
         "{} after {:.0} s simulated ({:.1} s wall): error {:.2} m, std {:.2} m, time to success {}, digest {}",
-        if time_to_success.is_some() { "FO/// Runs a launch file until SIGTERM/SIGINT or until its primary process exits.
-pub fn supervise(launch_path: &Path) -> Result<()> {
-    crate::launch::supervise(launch_path, install_stop_flag())
+        if time_to_success.is_some() { "FOUND" } else { "NOT FOUND" },
+        end as f64 * 1e-9,
+        wall_s,
+        final_error,
+        final_std,
+        time_to_success.map_or("—".to_string(), |t| format!("{t:.0} s")),
+        outcome.recorder.digest()
+    );
+    println!("wrote {}, map.svg, error.svg", path.display());
+    Ok(())
 }
 
-launch, base);
-    let stop = install_stop_flag();
-    supervisor.start_all()?;
-    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
-        if supervisor.poll() {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    supervisor.stop_all();
-    Ok(())
+/// Runs a launch file until SIGTERM/SIGINT or until its primary process exits.
+pub fn supervise(launch_path: &Path) -> Result<()> {
+    crate::launch::supervise(launch_path, install_stop_flag())
 }
 
 static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
