@@ -63,6 +63,10 @@ pub trait Topic: 'static {
     const SCOPE: Scope;
     /// Its QoS.
     const QOS: Qos;
+    /// Whether a single stage publishes on the service, so that a sample of a newer `epoch` (a
+    /// hot-swapped replacement) supersedes the older instance's samples. False for the services
+    /// every stage publishes on (health, tick acknowledgements), whose epochs are unrelated.
+    const EPOCH_ORDERED: bool = true;
 }
 
 /// The full service name of a topic for an agent.
@@ -155,7 +159,13 @@ pub fn open_topic<T: Topic, S: iceoryx2::service::Service>(
 }
 
 macro_rules! topic {
+    ($(#[$doc:meta])* $marker:ident, $open:ident, $msg:ty, $name:literal, $scope:expr, $qos:expr, epochs_unrelated) => {
+        topic!($(#[$doc])* $marker, $open, $msg, $name, $scope, $qos, false);
+    };
     ($(#[$doc:meta])* $marker:ident, $open:ident, $msg:ty, $name:literal, $scope:expr, $qos:expr) => {
+        topic!($(#[$doc])* $marker, $open, $msg, $name, $scope, $qos, true);
+    };
+    ($(#[$doc:meta])* $marker:ident, $open:ident, $msg:ty, $name:literal, $scope:expr, $qos:expr, $ordered:literal) => {
         $(#[$doc])*
         #[derive(Debug, Clone, Copy)]
         pub struct $marker;
@@ -164,6 +174,7 @@ macro_rules! topic {
             const NAME: &'static str = $name;
             const SCOPE: Scope = $scope;
             const QOS: Qos = $qos;
+            const EPOCH_ORDERED: bool = $ordered;
         }
         #[doc = concat!("Opens the `", $name, "` service (see [`", stringify!($marker), "`]).")]
         pub fn $open<S: iceoryx2::service::Service>(
@@ -242,7 +253,8 @@ topic!(
 topic!(
     /// Every stage's heartbeat for one robot.
     HealthTopic, open_health, Health, "health", Scope::Agent,
-    Qos { history: 8, buffer: 64, borrowed: 64, max_publishers: 16, max_subscribers: 4, max_nodes: AGENT_MAX_NODES }
+    Qos { history: 8, buffer: 64, borrowed: 64, max_publishers: 16, max_subscribers: 4, max_nodes: AGENT_MAX_NODES },
+    epochs_unrelated
 );
 topic!(
     /// The simulator's lockstep tick.
@@ -252,7 +264,8 @@ topic!(
 topic!(
     /// Stages' acknowledgements of ticks.
     TickAckTopic, open_tick_ack, TickAck, "clock/ack", Scope::Team,
-    Qos { history: 0, buffer: 256, borrowed: 256, max_publishers: 96, max_subscribers: 2, max_nodes: TEAM_MAX_NODES }
+    Qos { history: 0, buffer: 256, borrowed: 256, max_publishers: 96, max_subscribers: 2, max_nodes: TEAM_MAX_NODES },
+    epochs_unrelated
 );
 topic!(
     /// The simulator's ground truth (reports and tests only).

@@ -143,7 +143,7 @@ impl<T: Topic> IpcInput for TypedInput<T> {
         // A newer epoch (hot-swapped publisher) supersedes the old instance's samples.
         let newest_epoch = self.pending.iter().map(|s| Message::header(s.payload()).epoch).max().unwrap_or(0);
         self.highest_epoch = self.highest_epoch.max(newest_epoch);
-        let epoch = self.highest_epoch;
+        let epoch = if T::EPOCH_ORDERED { self.highest_epoch } else { 0 };
         let before = self.pending.len();
         self.pending.retain(|s| Message::header(s.payload()).epoch >= epoch);
         health.count("stale_epoch_dropped", (before - self.pending.len()) as u64);
