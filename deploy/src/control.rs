@@ -18,6 +18,8 @@ pub const CONTROL_SERVICE: &str = "demait/supervisor/control";
 pub const NAME_BYTES: usize = 48;
 /// Bytes of a cause or message text (NUL-padded, cut at a character boundary).
 pub const TEXT_BYTES: usize = 112;
+/// Bytes of a binary path in a swap request (UTF-8, zero-padded).
+pub const BINARY_BYTES: usize = 256;
 /// Processes one status answer can describe; a launch file may not list more (61 are needed: 10
 /// robots × 6 stages and the simulator).
 pub const MAX_PROCESSES: usize = 64;
@@ -32,6 +34,9 @@ pub mod command {
     pub const STOP: u32 = 3;
     /// Start the named process if it is not running (also after the supervisor gave up on it).
     pub const START: u32 = 4;
+    /// Hot-swap the named process, make-before-break, for `binary` (empty: the same binary) with
+    /// the next epoch (`Supervisor::swap`).
+    pub const SWAP: u32 = 5;
 }
 
 /// Result codes of [`ControlResponse::result`].
@@ -98,7 +103,7 @@ pub fn text_of(bytes: &[u8]) -> String {
 /// A control request.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
-#[type_name("demait::ControlRequest::v1")]
+#[type_name("demait::ControlRequest::v2")]
 pub struct ControlRequest {
     /// A [`command`] code.
     pub command: u32,
@@ -106,11 +111,15 @@ pub struct ControlRequest {
     pub reserved: u32,
     /// The process the command is about (unused by `status`).
     pub name: [u8; NAME_BYTES],
+    /// The replacement binary of a `swap` (empty: the same one).
+    pub binary: [u8; BINARY_BYTES],
+    /// The replacement's config file of a `swap` (empty: the replaced stage's).
+    pub config: [u8; BINARY_BYTES],
 }
 
 impl Default for ControlRequest {
     fn default() -> Self {
-        Self { command: command::STATUS, reserved: 0, name: [0; NAME_BYTES] }
+        Self { command: command::STATUS, reserved: 0, name: [0; NAME_BYTES], binary: [0; BINARY_BYTES], config: [0; BINARY_BYTES] }
     }
 }
 
@@ -307,7 +316,7 @@ pub fn call(iox_prefix: Option<&str>, request: ControlRequest, timeout: Duration
 
 /// A request for `command` about process `name`.
 pub fn request(command: u32, name: &str) -> ControlRequest {
-    ControlRequest { command, reserved: 0, name: fixed_text(name) }
+    ControlRequest { command, reserved: 0, name: fixed_text(name), binary: [0; BINARY_BYTES], config: [0; BINARY_BYTES] }
 }
 
 #[cfg(test)]
@@ -316,7 +325,7 @@ mod tests {
 
     #[test]
     fn layouts_have_no_padding() {
-        assert_eq!(core::mem::size_of::<ControlRequest>(), 8 + NAME_BYTES);
+        assert_eq!(core::mem::size_of::<ControlRequest>(), 8 + NAME_BYTES + 2 * BINARY_BYTES);
         assert_eq!(core::mem::size_of::<ProcessStatus>(), NAME_BYTES + TEXT_BYTES + 16 + 8);
         assert_eq!(
             core::mem::size_of::<ControlResponse>(),

@@ -330,6 +330,27 @@ pub struct SupervisorEvent {
 }
 
 /// Why the supervisor could not start.
+/// Why a hot swap could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum SwapError {
+    /// No process of that name.
+    #[error("no process {0:?}")]
+    UnknownProcess(String),
+    /// The process is not running (stopped, backing off, gave up, or being stopped).
+    #[error("{0:?} is not running")]
+    NotRunning(String),
+    /// A swap of this process is still in progress.
+    #[error("a swap of {0:?} is in progress")]
+    InProgress(String),
+    /// Swapping needs the supervisor attached to iceoryx2 (`[supervisor] ipc = true`) to see the
+    /// replacement's health.
+    #[error("hot swap needs [supervisor] ipc = true")]
+    NoIpc,
+    /// The replacement could not be started.
+    #[error(transparent)]
+    Spawn(SupervisorError),
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum SupervisorError {
     /// The launch file is inconsistent.
@@ -367,6 +388,38 @@ enum AfterExit {
     Restart,
     /// Keep it down (commanded stop, or the supervisor is shutting down).
     StayDown,
+    /// Swapped out: the pending replacement takes its place.
+    SwapIn,
+}
+
+/// A make-before-break replacement waiting to take over (see [`Supervisor::swap`]).
+struct PendingSwap {
+    child: Child,
+    spec: ProcessSpec,
+    epoch: u32,
+    ready: bool,
+}
+
+/// The `--epoch E` in a process's arguments (0 when absent).
+fn epoch_of(args: &[String]) -> u32 {
+    args.iter().position(|a| a == "--epoch").and_then(|i| args.get(i + 1)).and_then(|e| e.parse().ok()).unwrap_or(0)
+}
+
+/// `args` with `--epoch` set to `epoch`.
+fn with_epoch(args: &[String], epoch: u32) -> Vec<String> {
+    let mut out = Vec::with_capacity(args.len() + 2);
+    let mut skip = false;
+    for a in args {
+        if skip {
+            skip = false;
+        } else if a == "--epoch" {
+            skip = true;
+        } else {
+            out.push(a.clone());
+        }
+    }
+    out.extend(["--epoch".to_string(), epoch.to_string()]);
+    out
 }
 
 struct Managed {
@@ -389,6 +442,10 @@ struct Managed {
     /// SIGTERM sent; SIGKILL at this instant.
     kill_at: Option<Instant>,
     after_exit: AfterExit,
+    /// A replacement started by [`Supervisor::swap`], not yet in charge.
+    swap: Option<PendingSwap>,
+    /// Swaps completed.
+    swaps: u32,
 }
 
 impl Managed {
@@ -409,6 +466,8 @@ impl Managed {
             kill_reason: None,
             kill_at: None,
             after_exit: AfterExit::Policy,
+            swap: None,
+            swaps: 0,
         }
     }
 
@@ -529,7 +588,10 @@ impl Supervisor {
     }
 
     fn spawn(&self, index: usize) -> Result<Child, SupervisorError> {
-        let spec = &self.running[index].spec;
+        self.spawn_spec(&self.running[index].spec)
+    }
+
+    fn spawn_spec(&self, spec: &ProcessSpec) -> Result<Child, SupervisorError> {
         let binary = resolve_binary(&spec.binary);
         let mut cmd = Command::new(&binary);
         cmd.args(&spec.args);
@@ -624,6 +686,7 @@ impl Supervisor {
         }
         self.escalate_stops();
         self.watch_heartbeats();
+        self.advance_swaps();
         let now = Instant::now();
         for i in 0..self.running.len() {
             if self.running[i].child.is_none() && self.running[i].restart_at.is_some_and(|t| now >= t) {
@@ -666,6 +729,22 @@ impl Supervisor {
                 self.log(&name, "restarting", "now (commanded restart)".into());
                 self.start_or_give_up(i);
                 return false;
+            }
+            AfterExit::SwapIn => {
+                if let Some(pending) = self.running[i].swap.take() {
+                    let pid = pending.child.id();
+                    let entry = &mut self.running[i];
+                    entry.child = Some(pending.child);
+                    entry.spec = pending.spec;
+                    entry.last_pid = pid;
+                    entry.started_at = Instant::now();
+                    entry.last_heartbeat = Some(Instant::now());
+                    entry.swaps += 1;
+                    entry.set_state(control::state::RUNNING);
+                    let binary = entry.spec.binary.clone();
+                    self.log(&name, "swapped", format!("pid {pid} ({binary}, epoch {}) in charge", pending.epoch));
+                    return false;
+                }
             }
             AfterExit::Policy => {}
         }
@@ -757,6 +836,8 @@ impl Supervisor {
                         let pid = sample.payload().process_id;
                         if let Some(entry) = self.running.iter_mut().find(|r| r.child.as_ref().is_some_and(|c| c.id() == pid)) {
                             entry.last_heartbeat = Some(now);
+                        } else if let Some(pending) = self.running.iter_mut().find_map(|r| r.swap.as_mut().filter(|p| p.child.id() == pid)) {
+                            pending.ready = true;
                         }
                     }
                     Ok(None) | Err(_) => break,
@@ -788,6 +869,63 @@ impl Supervisor {
             entry.set_state(control::state::STOPPING);
             let name = entry.spec.name.clone();
             self.log(&name, "hung", format!("SIGKILL: {reason}"));
+        }
+    }
+
+    /// Hot swap, make-before-break: starts a replacement of process `name` (its binary and config
+    /// replaced by `binary` and `config` when given, its `--epoch` one higher), and once the replacement has published
+    /// its first `Health` (it attached every service and handled its first activation), stops
+    /// the old instance; consumers keep only samples of the newest epoch, so from the
+    /// replacement's first output on the old one's are ignored. Returns the new epoch. The swap
+    /// completes in later [`poll`](Self::poll)s; [`swap_completed`](Self::swap_completed) tells.
+    /// A replacement that exits before it is ready is reaped and logged, and the old one stays.
+    pub fn swap(&mut self, name: &str, binary: Option<&str>, config: Option<PathBuf>) -> Result<u32, SwapError> {
+        if self.ipc.is_none() {
+            return Err(SwapError::NoIpc);
+        }
+        let i = self.running.iter().position(|r| r.spec.name == name).ok_or_else(|| SwapError::UnknownProcess(name.to_string()))?;
+        let entry = &self.running[i];
+        if entry.child.is_none() || entry.state != control::state::RUNNING {
+            return Err(SwapError::NotRunning(name.to_string()));
+        }
+        if entry.swap.is_some() {
+            return Err(SwapError::InProgress(name.to_string()));
+        }
+        let epoch = epoch_of(&entry.spec.args).saturating_add(1);
+        let mut spec = entry.spec.clone();
+        if let Some(b) = binary {
+            spec.binary = b.to_string();
+        }
+        if let Some(c) = config {
+            spec.config = Some(c);
+        }
+        spec.args = with_epoch(&spec.args, epoch);
+        let child = self.spawn_spec(&spec).map_err(SwapError::Spawn)?;
+        let pid = child.id();
+        self.log(name, "swapping", format!("replacement pid {pid} ({}, epoch {epoch}) started; old one stops once it is ready", spec.binary));
+        self.running[i].swap = Some(PendingSwap { child, spec, epoch, ready: false });
+        Ok(epoch)
+    }
+
+    /// Whether the last swap of `name` has completed (the replacement is in charge).
+    pub fn swap_completed(&self, name: &str) -> bool {
+        self.running.iter().find(|r| r.spec.name == name).is_some_and(|r| r.swap.is_none() && r.swaps > 0)
+    }
+
+    /// Stops the old instance of every ready replacement; reaps replacements that died early.
+    fn advance_swaps(&mut self) {
+        for i in 0..self.running.len() {
+            let Some(pending) = self.running[i].swap.as_mut() else { continue };
+            if let Ok(Some(status)) = pending.child.try_wait() {
+                let name = self.running[i].spec.name.clone();
+                self.running[i].swap = None;
+                self.log(&name, "swap_failed", format!("the replacement exited before it was ready: {}", describe(status)));
+                continue;
+            }
+            let ready = pending.ready;
+            if ready && self.running[i].after_exit != AfterExit::SwapIn {
+                self.begin_stop(i, AfterExit::SwapIn, "swapped out");
+            }
         }
     }
 
@@ -874,7 +1012,17 @@ impl Supervisor {
             };
             let request = *active.payload();
             let name = control::text_of(&request.name);
-            let (result, message) = self.command(request.command, &name);
+            let (result, message) = if request.command == control::command::SWAP {
+                let binary = control::text_of(&request.binary);
+                let config = control::text_of(&request.config);
+                match self.swap(&name, (!binary.is_empty()).then_some(binary.as_str()), (!config.is_empty()).then(|| PathBuf::from(config))) {
+                    Ok(epoch) => (control::result::OK, format!("swapping (epoch {epoch})")),
+                    Err(SwapError::UnknownProcess(_)) => (control::result::UNKNOWN_PROCESS, format!("no process {name:?}")),
+                    Err(e) => (control::result::REFUSED, e.to_string()),
+                }
+            } else {
+                self.command(request.command, &name)
+            };
             let mut response = Box::<ControlResponse>::default();
             response.result = result;
             response.message = control::fixed_text(&message);
@@ -946,6 +1094,21 @@ impl Supervisor {
     /// clean the dead nodes left behind.
     pub fn stop_all(&mut self) {
         for i in 0..self.running.len() {
+            if let Some(mut pending) = self.running[i].swap.take() {
+                let timeout = self.stop_timeout(i);
+                // SAFETY: kill(2) on our own, not yet reaped child.
+                unsafe { libc::kill(pending.child.id() as i32, libc::SIGTERM) };
+                let until = Instant::now() + timeout;
+                while matches!(pending.child.try_wait(), Ok(None)) && Instant::now() < until {
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+                let _ = pending.child.kill();
+                let _ = pending.child.wait();
+                let name = self.running[i].spec.name.clone();
+                self.log(&name, "swap_failed", "the supervisor stopped before the replacement took over".into());
+            }
+        }
+        for i in 0..self.running.len() {
             self.running[i].restart_at = None;
             if self.running[i].child.is_some() {
                 if self.running[i].state == control::state::STOPPING {
@@ -1014,6 +1177,17 @@ pub fn supervise(launch_path: &Path, stop: &std::sync::atomic::AtomicBool) -> an
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn swap_epoch_is_set_once_and_incremented() {
+        let args: Vec<String> = ["--agent", "1", "--epoch", "4", "--seed", "9"].iter().map(|s| s.to_string()).collect();
+        assert_eq!(epoch_of(&args), 4);
+        let next = with_epoch(&args, 5);
+        assert_eq!(next, ["--agent", "1", "--seed", "9", "--epoch", "5"]);
+        assert_eq!(epoch_of(&next), 5);
+        assert_eq!(epoch_of(&["--agent".to_string(), "1".to_string()]), 0);
+        assert_eq!(with_epoch(&[], 1), ["--epoch", "1"]);
+    }
+
     use super::*;
 
     fn no_ipc() -> SupervisorSection {

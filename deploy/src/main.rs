@@ -16,10 +16,8 @@ mod launch;
 mod mission;
 mod pictures;
 mod report;
+mod swap;
 mod watch;
-
-/// Exit code of a subcommand that is not built yet (distinct from failures and config errors).
-const NOT_BUILT_EXIT_CODE: u8 = 3;
 
 #[derive(Parser)]
 #[command(name = "demait", version, about = "Decentralized multi-agent information-theoretic gas-leak search")]
@@ -44,7 +42,7 @@ enum Command {
     /// Monte Carlo campaign of in-process trials (Table 2 of the paper).
     Campaign(campaign::CampaignArgs),
     /// Replace one running stage with another binary, make-before-break.
-    Swap,
+    Swap(swap::SwapArgs),
     /// Print per-hop latency of a running pipeline (p50 / p99 / max, from its stages' health).
     Latency(latency::LatencyArgs),
     /// Run a benchmark and print its figures.
@@ -175,11 +173,6 @@ fn run_bench(which: &str, quick: bool) -> Result<()> {
     print_json(&value)
 }
 
-fn not_built(what: &str, issue: u32) -> ExitCode {
-    eprintln!("demait {what}: not built yet (issue #{issue}); see README.md for what works today");
-    ExitCode::from(NOT_BUILT_EXIT_CODE)
-}
-
 fn main() -> ExitCode {
     let cli = Cli::parse();
     // An in-process mission's stage spans are in this process: its --trace is written here.
@@ -200,7 +193,7 @@ fn main() -> ExitCode {
         Command::Status(args) => control::status_cli(args),
         Command::Ctl(args) => control::ctl_cli(args),
         Command::Campaign(args) => campaign::run(args),
-        Command::Swap => return not_built("swap", 9),
+        Command::Swap(args) => swap::swap_cli(args),
         Command::Latency(args) => latency::run(&args),
         Command::Bench { which, json: _, quick } => run_bench(&which, quick),
         Command::Tool(tool) => run_tool(tool),

@@ -60,6 +60,10 @@ pub struct MissionArgs {
     /// (seeded by --seed; multi-process only). `result.json` gains `chaos`.
     #[arg(long, value_name = "SECONDS")]
     pub chaos_kill_every: Option<f64>,
+    /// Hot swap: at simulated time T replace robot N's STAGE (robot 0 without `aN.`) by binary
+    /// BIN, make-before-break; repeatable. `result.json` gains `swaps` with the measured gaps.
+    #[arg(long, value_name = "T:[aN.]STAGE=BIN")]
+    pub swap_at: Vec<String>,
     /// Print no progress lines while running (campaign trials run many missions at once).
     #[arg(long)]
     pub quiet: bool,
@@ -214,6 +218,8 @@ pub struct Outcome {
     pub chaos: Option<crate::chaos::ChaosReport>,
     /// Beliefs the keeper republished.
     pub beliefs_kept: u64,
+    /// Hot swaps performed (`--swap-at`).
+    pub swaps: Vec<crate::swap::SwapReport>,
 }
 
 fn stage_seed(seed: u64, agent: u32, stage: StageKind) -> u64 {
@@ -242,6 +248,19 @@ fn binary_for(stage: StageKind, planner: &str) -> &'static str {
     }
 }
 
+/// The config (relative to the mission folder) a swapped-in waypoint planner of robot `agent`
+/// starts with when its binary differs from the launch file's; `None`: keep the stage's own.
+pub fn swap_config(agent: u32, binary: &str) -> Option<PathBuf> {
+    let name = Path::new(binary).file_name()?.to_str()?;
+    let planner = match name {
+        "demait-waypoint-optimizer" => "mi",
+        "demait-raster-planner" => "raster",
+        "demait-clustering-planner" => "clustering",
+        _ => return None,
+    };
+    Some(PathBuf::from("config").join(format!("a{agent}_planner_{planner}.toml")))
+}
+
 /// Writes configs and the launch file of a multi-process mission; returns the launch file.
 fn write_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs, prefix: &str, ports: Ports) -> Result<crate::launch::LaunchFile> {
     use crate::launch::{LaunchFile, ProcessSpec, RestartPolicy, SupervisorSection};
@@ -264,6 +283,10 @@ fn write_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs,
             (StageKind::Controller, Box::new({ let v = c.controller.clone(); move |p: &Path| write_toml(p, &v) })),
             (StageKind::RadioGateway, Box::new({ let v = c.radio.clone(); move |p: &Path| write_toml(p, &v) })),
         ];
+        // Every waypoint planner's config, for a hot swap to another planner (--swap-at).
+        write_toml(&out.join(swap_config(agent, "demait-waypoint-optimizer").unwrap_or_default()), &c.waypoints)?;
+        write_toml(&out.join(swap_config(agent, "demait-raster-planner").unwrap_or_default()), &c.raster)?;
+        write_toml(&out.join(swap_config(agent, "demait-clustering-planner").unwrap_or_default()), &c.clustering)?;
         for (stage, write) in files {
             let file = PathBuf::from("config").join(format!("a{agent}_{}.toml", stage.name()));
             write(&out.join(&file))?;
@@ -405,7 +428,7 @@ fn run_processes(scenario: &sim::world::Scenario, args: &MissionArgs, criterion:
             });
         }
         truth.drain(|t| record_truth(&mut outcome, t));
-        watch.poll(&mut outcome, &mut supervisor);
+        watch.poll(&node, &mut supervisor);
         if primary_exited {
             break;
         }
@@ -430,7 +453,7 @@ fn run_processes(scenario: &sim::world::Scenario, args: &MissionArgs, criterion:
         s.drain(|h| record_health(&mut outcome, h));
     }
     truth.drain(|t| record_truth(&mut outcome, t));
-    watch.poll(&mut outcome, &mut supervisor);
+    watch.poll(&node, &mut supervisor);
     watch.finish(&mut outcome);
     outcome.restarts = supervisor.restarts;
     if let Some(exit) = supervisor.events.iter().rev().find(|e| e.process == "sim" && e.what == "exited") {
@@ -543,8 +566,11 @@ pub fn check_planner(planner: &str) -> Result<()> {
 /// Runs a mission.
 pub fn run(args: MissionArgs) -> Result<()> {
     check_planner(&args.planner)?;
-    if args.in_process && args.chaos_kill_every.is_some() {
-        bail!("--chaos-kill-every kills processes: it needs the multi-process mission (drop --in-process)");
+    if args.in_process && (args.chaos_kill_every.is_some() || !args.swap_at.is_empty()) {
+        bail!("--chaos-kill-every and --swap-at act on processes: they need the multi-process mission (drop --in-process)");
+    }
+    for s in &args.swap_at {
+        crate::swap::parse_swap(s)?;
     }
     let scenario = load_scenario(&args)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
@@ -597,6 +623,7 @@ pub fn run(args: MissionArgs) -> Result<()> {
             "beliefs_kept": outcome.beliefs_kept,
         },
         "chaos": outcome.chaos,
+        "swaps": outcome.swaps,
         "stage_counters": c,
         "timeline": outcome.recorder.timeline(truth_xyz, end, 10.0),
     });

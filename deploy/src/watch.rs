@@ -15,6 +15,7 @@ pub struct PipelineWatch {
     team: Vec<TopicSubscriber<TeamMeasurementTopic>>,
     keeper: BeliefKeeper,
     chaos: Option<ChaosMonkey>,
+    swaps: crate::swap::Swapper,
     /// Simulated time of the newest tick (ns).
     now_ns: u64,
     /// The newest tick that activated the stages (not the start barrier, not the shutdown).
@@ -37,6 +38,8 @@ impl PipelineWatch {
             team: (0..agents).map(|a| TopicSubscriber::new(node, a)).collect::<Result<_, _>>()?,
             keeper: BeliefKeeper::new(node, agents)?,
             chaos: args.chaos_kill_every.map(|s| ChaosMonkey::new(s, agents, args.seed)),
+            // parsed (and refused with a message) by `mission::run` already
+            swaps: crate::swap::Swapper::new(args.swap_at.iter().filter_map(|s| crate::swap::parse_swap(s).ok()).collect()),
             now_ns: 0,
             last_active_tick_ns: None,
             deliveries: Deliveries::default(),
@@ -51,7 +54,7 @@ impl PipelineWatch {
     }
 
     /// Drains the listeners, keeps beliefs, and kills a stage when chaos is due.
-    pub fn poll(&mut self, _outcome: &mut Outcome, supervisor: &mut crate::launch::Supervisor) {
+    pub fn poll(&mut self, node: &iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>, supervisor: &mut crate::launch::Supervisor) {
         let (mut now, mut active) = (self.now_ns, self.last_active_tick_ns);
         self.ticks.drain(|t| {
             now = now.max(t.header.stamp_ns);
@@ -69,6 +72,7 @@ impl PipelineWatch {
             s.drain(|m| d.record(agent, m));
         }
         self.keeper.poll();
+        self.swaps.poll(node, now, supervisor);
         if let Some(chaos) = &mut self.chaos {
             if let Some((agent, stage)) = chaos.due(now) {
                 let name = format!("a{agent}_{}", stage.name());
@@ -86,5 +90,6 @@ impl PipelineWatch {
         outcome.last_active_tick_ns = self.last_active_tick_ns;
         outcome.chaos = self.chaos.as_ref().map(ChaosMonkey::report);
         outcome.beliefs_kept = self.keeper.republished;
+        outcome.swaps = self.swaps.reports();
     }
 }

@@ -1,0 +1,44 @@
+//! Live hot swap during a multi-process mission: the MI waypoint stage of robot 0 is replaced by
+//! the raster planner and robot 1's estimator by a fresh estimator, make-before-break; both swaps
+//! complete, no measurement is lost, and the gap between old and new outputs is measured.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+#[test]
+fn swaps_complete_without_loss_and_report_their_gap() {
+    let out = std::env::temp_dir().join(format!("demait_swap_test_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let output = Command::new(PathBuf::from(env!("CARGO_BIN_EXE_demait")))
+        .args(["mission", "--duration-s", "30", "--full", "--particles", "1500", "--agents", "3", "--seed", "5"])
+        .args(["--swap-at", "10:waypoint_optimizer=demait-raster-planner", "--swap-at", "15:a1.estimator=demait-estimator"])
+        .arg("--out")
+        .arg(&out)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run demait mission");
+    assert!(
+        output.status.success(),
+        "mission failed: {}\n{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let text = std::fs::read_to_string(out.join("result.json")).expect("result.json written");
+    let result: serde_json::Value = serde_json::from_str(&text).expect("result.json is JSON");
+    let swaps = result["swaps"].as_array().expect("swaps");
+    assert_eq!(swaps.len(), 2, "{swaps:?}");
+    for s in swaps {
+        assert_eq!(s["completed"], true, "{s}");
+        assert_eq!(s["epoch"], 1, "{s}");
+        let gap = s["gap_sim_ms"].as_f64().expect("a measured gap");
+        // the raster planner publishes at 1 Hz like the MI one: the gap is at most a period
+        assert!(gap > 0.0 && gap <= 1000.0 + 1e-6, "{s}");
+    }
+    assert_eq!(result["counters"]["measurements_lost"], 0, "{}", result["counters"]);
+    assert_eq!(result["counters"]["restarts"], 0, "{}", result["counters"]);
+    // the raster planner really took over robot 0's waypoints
+    assert!(result["stage_counters"]["a0.waypoint_optimizer.plans_published"].as_u64().unwrap_or(0) >= 10);
+    let events = std::fs::read_to_string(out.join("supervisor-events.jsonl")).expect("event log");
+    assert_eq!(events.lines().filter(|l| l.contains("\"swapped\"")).count(), 2, "{events}");
+    let _ = std::fs::remove_dir_all(&out);
+}
