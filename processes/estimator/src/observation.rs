@@ -10,7 +10,10 @@ pub const SENSOR_KIND_COUNT: usize = 2;
 
 /// Sequence numbers kept per source for duplicate detection: an observation more than this many
 /// sequence numbers behind the newest one of its source can no longer be told from a replay and is
-/// rejected as `TooOld`. 128: at the MOX's 2 Hz that is 64 s of reordering, far beyond any radio delay.
+/// rejected as `TooOld`. 128: the sensor ingest numbers samples by their time in 10 ms units, so
+/// this is 1.28 s of reordering per source (not 128 samples): enough for in-order radio delivery,
+/// short for a teammate's measurement that arrives later than that (it is rejected and counted;
+/// widening the window changes the snapshot layout that travels in the belief).
 pub const DEDUP_WINDOW: u64 = 128;
 
 /// The two gas sensors of the paper.
