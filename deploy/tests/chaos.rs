@@ -2,29 +2,15 @@
 //! (`--chaos-kill-every`) must still localize the leak, lose no measurement and report every
 //! kill's recovery.
 
-use std::path::PathBuf;
-use std::process::Command;
+mod common;
 
 #[test]
 fn chaos_mission_kills_every_stage_kind_localizes_and_loses_nothing() {
     let out = std::env::temp_dir().join(format!("demait_chaos_test_{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&out);
-    let output = Command::new(PathBuf::from(env!("CARGO_BIN_EXE_demait")))
-        .args(["mission", "--duration-s", "150", "--particles", "2000", "--agents", "3", "--seed", "3"])
-        .args(["--chaos-kill-every", "2.5"])
-        .arg("--out")
-        .arg(&out)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("run demait mission");
-    assert!(
-        output.status.success(),
-        "mission failed: {}\n{}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
+    let result = common::run_mission(
+        &out,
+        &["--duration-s", "150", "--particles", "2000", "--agents", "3", "--seed", "3", "--chaos-kill-every", "2.5"],
     );
-    let text = std::fs::read_to_string(out.join("result.json")).expect("result.json written");
-    let result: serde_json::Value = serde_json::from_str(&text).expect("result.json is JSON");
     let chaos = &result["chaos"];
     let kills = chaos["kills"].as_u64().expect("chaos.kills");
     assert!(kills >= 6, "{chaos}");

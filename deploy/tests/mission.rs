@@ -3,32 +3,16 @@
 //! through the simulated channel), and the same mission in-process: the digests of every
 //! robot's estimate series must be equal, run to run and host to host.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::path::Path;
 
-fn demait() -> PathBuf {
-    PathBuf::from(env!("CARGO_BIN_EXE_demait"))
-}
+mod common;
 
 fn run_mission(out: &Path, extra: &[&str]) -> serde_json::Value {
-    let _ = std::fs::remove_dir_all(out);
-    let output = Command::new(demait())
-        .args(["mission", "--duration-s", "40", "--full", "--particles", "1500", "--agents", "3", "--seed", "5"])
-        .arg("--out")
-        .arg(out)
-        .args(extra)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("run demait mission");
-    assert!(
-        output.status.success(),
-        "mission failed: {}\n{}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
-    );
-    let text = std::fs::read_to_string(out.join("result.json")).expect("result.json written");
+    let mut args = vec!["--duration-s", "40", "--full", "--particles", "1500", "--agents", "3", "--seed", "5"];
+    args.extend_from_slice(extra);
+    let result = common::run_mission(out, &args);
     assert!(out.join("map.svg").exists() && out.join("error.svg").exists());
-    serde_json::from_str(&text).expect("result.json is JSON")
+    result
 }
 
 #[test]

@@ -2,29 +2,19 @@
 //! the raster planner and robot 1's estimator by a fresh estimator, make-before-break; both swaps
 //! complete, no measurement is lost, and the gap between old and new outputs is measured.
 
-use std::path::PathBuf;
-use std::process::Command;
+mod common;
 
 #[test]
 fn swaps_complete_without_loss_and_report_their_gap() {
     let out = std::env::temp_dir().join(format!("demait_swap_test_{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&out);
-    let output = Command::new(PathBuf::from(env!("CARGO_BIN_EXE_demait")))
-        .args(["mission", "--duration-s", "30", "--full", "--particles", "1500", "--agents", "3", "--seed", "5"])
-        .args(["--swap-at", "10:waypoint_optimizer=demait-raster-planner", "--swap-at", "15:a1.estimator=demait-estimator"])
-        .arg("--out")
-        .arg(&out)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("run demait mission");
-    assert!(
-        output.status.success(),
-        "mission failed: {}\n{}",
-        String::from_utf8_lossy(&output.stdout),
-        String::from_utf8_lossy(&output.stderr)
+    let result = common::run_mission(
+        &out,
+        &[
+            "--duration-s", "30", "--full", "--particles", "1500", "--agents", "3", "--seed", "5",
+            "--swap-at", "10:waypoint_optimizer=demait-raster-planner",
+            "--swap-at", "15:a1.estimator=demait-estimator",
+        ],
     );
-    let text = std::fs::read_to_string(out.join("result.json")).expect("result.json written");
-    let result: serde_json::Value = serde_json::from_str(&text).expect("result.json is JSON");
     let swaps = result["swaps"].as_array().expect("swaps");
     assert_eq!(swaps.len(), 2, "{swaps:?}");
     for s in swaps {
