@@ -21,8 +21,9 @@ fn swaps_complete_without_loss_and_report_their_gap() {
         assert_eq!(s["completed"], true, "{s}");
         assert_eq!(s["epoch"], 1, "{s}");
         let gap = s["gap_sim_ms"].as_f64().expect("a measured gap");
-        // the raster planner publishes at 1 Hz like the MI one: the gap is at most a period
-        assert!(gap > 0.0 && gap <= 1000.0 + 1e-6, "{s}");
+        // the raster planner publishes at 1 Hz like the MI one: the gap is at most a period; 0
+        // when old and new instance both published in the same tick of the overlap
+        assert!((0.0..=1000.0 + 1e-6).contains(&gap), "{s}");
     }
     assert_eq!(result["counters"]["measurements_lost"], 0, "{}", result["counters"]);
     assert_eq!(result["counters"]["restarts"], 0, "{}", result["counters"]);
