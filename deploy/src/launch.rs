@@ -446,6 +446,8 @@ struct Managed {
     swap: Option<PendingSwap>,
     /// Swaps completed.
     swaps: u32,
+    /// CPU time and peak memory of every reaped incarnation (restarts and swaps included).
+    usage: ResourceUsage,
 }
 
 impl Managed {
@@ -468,6 +470,7 @@ impl Managed {
             after_exit: AfterExit::Policy,
             swap: None,
             swaps: 0,
+            usage: ResourceUsage::default(),
         }
     }
 
@@ -557,6 +560,19 @@ pub struct Supervisor {
     pub events: Vec<SupervisorEvent>,
     /// Total restarts performed.
     pub restarts: u64,
+    /// When the children's peak memory was last sampled.
+    memory_sampled: Option<Instant>,
+}
+
+/// How often [`Supervisor::poll`] reads the children's peak memory (`VmHWM`).
+const MEMORY_SAMPLE_PERIOD: Duration = Duration::from_secs(1);
+
+/// Peak resident memory of a live process (`VmHWM` in `/proc/<pid>/status`, bytes).
+fn peak_rss_bytes(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: u64 = line.trim_start_matches("VmHWM:").trim().trim_end_matches("kB").trim().parse().ok()?;
+    Some(kib.saturating_mul(1024))
 }
 
 impl Supervisor {
@@ -564,7 +580,7 @@ impl Supervisor {
     /// runs until [`Supervisor::start_all`].
     pub fn new(launch: LaunchFile, base_dir: PathBuf) -> Self {
         let running = launch.processes.iter().cloned().map(Managed::new).collect();
-        Self { base_dir, launch, running, started: Instant::now(), ipc: None, event_log: None, events: Vec::new(), restarts: 0 }
+        Self { base_dir, launch, running, started: Instant::now(), ipc: None, event_log: None, events: Vec::new(), restarts: 0, memory_sampled: None }
     }
 
     fn log(&mut self, process: &str, what: &str, cause: String) {
@@ -672,14 +688,18 @@ impl Supervisor {
     /// cleans dead iceoryx2 nodes and answers control requests. Returns true when the primary
     /// exited. Call it every `poll_period_ms`.
     pub fn poll(&mut self) -> bool {
+        if self.memory_sampled.is_none_or(|t| t.elapsed() >= MEMORY_SAMPLE_PERIOD) {
+            self.sample_memory();
+        }
         let mut primary_exited = false;
         let mut reaped = false;
         for i in 0..self.running.len() {
-            let status = match self.running[i].child.as_mut().map(Child::try_wait) {
-                Some(Ok(Some(status))) => status,
-                _ => continue,
+            let (status, usage) = match self.running[i].child.as_mut().and_then(try_reap) {
+                Some(reaped) => reaped,
+                None => continue,
             };
             reaped = true;
+            self.running[i].usage.add(&usage);
             if self.handle_exit(i, status) {
                 primary_exited = true;
             }
@@ -916,7 +936,8 @@ impl Supervisor {
     fn advance_swaps(&mut self) {
         for i in 0..self.running.len() {
             let Some(pending) = self.running[i].swap.as_mut() else { continue };
-            if let Ok(Some(status)) = pending.child.try_wait() {
+            if let Some((status, usage)) = try_reap(&mut pending.child) {
+                self.running[i].usage.add(&usage);
                 let name = self.running[i].spec.name.clone();
                 self.running[i].swap = None;
                 self.log(&name, "swap_failed", format!("the replacement exited before it was ready: {}", describe(status)));
@@ -927,6 +948,27 @@ impl Supervisor {
                 self.begin_stop(i, AfterExit::SwapIn, "swapped out");
             }
         }
+    }
+
+    /// Folds every live child's `VmHWM` into its peak. Sampled rather than taken from `wait4`:
+    /// a child's `ru_maxrss` includes the forked copy of this (larger) process before `exec`.
+    fn sample_memory(&mut self) {
+        self.memory_sampled = Some(Instant::now());
+        for r in &mut self.running {
+            let pids = r.child.iter().chain(r.swap.as_ref().map(|p| &p.child)).map(Child::id);
+            for pid in pids.collect::<Vec<_>>() {
+                if let Some(bytes) = peak_rss_bytes(pid) {
+                    r.usage.peak_rss_bytes = r.usage.peak_rss_bytes.max(bytes);
+                }
+            }
+        }
+    }
+
+    /// CPU time and peak resident memory of every process name, summed over its reaped
+    /// incarnations (a process still running is not counted until it exits, so call this
+    /// after [`stop_all`](Self::stop_all)), in launch order.
+    pub fn resource_usage(&self) -> Vec<(String, ResourceUsage)> {
+        self.running.iter().map(|r| (r.spec.name.clone(), r.usage)).collect()
     }
 
     /// Status of every process.
@@ -1093,6 +1135,7 @@ impl Supervisor {
     /// SIGTERM to all, SIGKILL what is left at each process's stop timeout, reap everything, and
     /// clean the dead nodes left behind.
     pub fn stop_all(&mut self) {
+        self.sample_memory();
         for i in 0..self.running.len() {
             if let Some(mut pending) = self.running[i].swap.take() {
                 let timeout = self.stop_timeout(i);
@@ -1123,8 +1166,9 @@ impl Supervisor {
         let mut reaped = false;
         while self.running.iter().any(|r| r.child.is_some()) {
             for i in 0..self.running.len() {
-                if let Some(Ok(Some(status))) = self.running[i].child.as_mut().map(Child::try_wait) {
+                if let Some((status, usage)) = self.running[i].child.as_mut().and_then(try_reap) {
                     reaped = true;
+                    self.running[i].usage.add(&usage);
                     self.handle_exit(i, status);
                 }
             }
@@ -1143,6 +1187,59 @@ impl Drop for Supervisor {
             self.stop_all();
         }
     }
+}
+
+/// What the kernel accounted to a process (`wait4`'s rusage), summed over incarnations.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct ResourceUsage {
+    /// User-mode CPU time (s).
+    pub user_cpu_s: f64,
+    /// Kernel-mode CPU time (s).
+    pub system_cpu_s: f64,
+    /// Largest peak resident set size (`VmHWM`) of any incarnation, sampled every second and
+    /// before the stop (bytes).
+    pub peak_rss_bytes: u64,
+    /// Incarnations reaped.
+    pub exits: u32,
+}
+
+impl ResourceUsage {
+    fn add(&mut self, other: &Self) {
+        self.user_cpu_s += other.user_cpu_s;
+        self.system_cpu_s += other.system_cpu_s;
+        self.peak_rss_bytes = self.peak_rss_bytes.max(other.peak_rss_bytes);
+        self.exits += other.exits;
+    }
+}
+
+/// Reaps `child` if it has exited, with its resource usage. `wait4` rather than
+/// `Child::try_wait` because only the reaping call returns the child's rusage; the `Child` must
+/// be dropped afterwards (std no longer knows it was reaped).
+fn try_reap(child: &mut Child) -> Option<(std::process::ExitStatus, ResourceUsage)> {
+    use std::os::unix::process::ExitStatusExt;
+    let pid = child.id() as libc::pid_t;
+    let mut status = 0;
+    // SAFETY: an all-zero rusage is a valid value; wait4 only writes through the pointers.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: wait4 on our own child with valid out-pointers.
+    let reaped = unsafe { libc::wait4(pid, &mut status, libc::WNOHANG, &mut usage) };
+    if reaped == pid {
+        let seconds = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+        let usage = ResourceUsage {
+            user_cpu_s: seconds(usage.ru_utime),
+            system_cpu_s: seconds(usage.ru_stime),
+            peak_rss_bytes: 0, // ru_maxrss counts the pre-exec fork: see `sample_memory`
+            exits: 1,
+        };
+        return Some((std::process::ExitStatus::from_raw(status), usage));
+    }
+    if reaped < 0 {
+        // Reaped elsewhere (ECHILD): let std report what it knows, without usage.
+        if let Ok(Some(status)) = child.try_wait() {
+            return Some((status, ResourceUsage { exits: 1, ..ResourceUsage::default() }));
+        }
+    }
+    None
 }
 
 fn describe(status: std::process::ExitStatus) -> String {

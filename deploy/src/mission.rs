@@ -220,6 +220,25 @@ pub struct Outcome {
     pub beliefs_kept: u64,
     /// Hot swaps performed (`--swap-at`).
     pub swaps: Vec<crate::swap::SwapReport>,
+    /// CPU time and peak memory per process name (the mission process itself last).
+    pub processes: Vec<(String, crate::launch::ResourceUsage)>,
+}
+
+/// This process's own CPU time and peak resident memory so far (`getrusage(RUSAGE_SELF)`).
+fn own_usage() -> crate::launch::ResourceUsage {
+    // SAFETY: an all-zero rusage is valid; getrusage only writes through the pointer.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: valid out-pointer.
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut usage) } != 0 {
+        return crate::launch::ResourceUsage::default();
+    }
+    let seconds = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    crate::launch::ResourceUsage {
+        user_cpu_s: seconds(usage.ru_utime),
+        system_cpu_s: seconds(usage.ru_stime),
+        peak_rss_bytes: (usage.ru_maxrss.max(0) as u64).saturating_mul(1024),
+        exits: 0,
+    }
 }
 
 fn stage_seed(seed: u64, agent: u32, stage: StageKind) -> u64 {
@@ -456,6 +475,8 @@ fn run_processes(scenario: &sim::world::Scenario, args: &MissionArgs, criterion:
     watch.poll(&node, &mut supervisor);
     watch.finish(&mut outcome);
     outcome.restarts = supervisor.restarts;
+    outcome.processes = supervisor.resource_usage();
+    outcome.processes.push(("mission (supervisor, keeper, recorders)".to_string(), own_usage()));
     if let Some(exit) = supervisor.events.iter().rev().find(|e| e.process == "sim" && e.what == "exited") {
         if exit.cause != "exit code 0" {
             bail!("the simulator ended with {}; see the log above", exit.cause);
@@ -548,6 +569,7 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
         let agent = if kind == StageKind::Simulator { 0 } else { ((i - 1) / 6) as u32 };
         outcome.latency.insert((agent, kind.code()), crate::latency::StageLatency::from_recorder(agent, kind, recorder));
     }
+    outcome.processes = vec![("demait (in-process: every stage)".to_string(), own_usage())];
     Ok(outcome)
 }
 
@@ -624,6 +646,14 @@ pub fn run(args: MissionArgs) -> Result<()> {
         },
         "chaos": outcome.chaos,
         "swaps": outcome.swaps,
+        // kernel accounting per process name, summed over restarts (in-process: this process)
+        "processes": outcome.processes.iter().map(|(name, u)| serde_json::json!({
+            "name": name,
+            "user_cpu_s": u.user_cpu_s,
+            "system_cpu_s": u.system_cpu_s,
+            "peak_rss_mb": u.peak_rss_bytes as f64 / 1e6,
+        })).collect::<Vec<_>>(),
+        "cpu_s": outcome.processes.iter().map(|(_, u)| u.user_cpu_s + u.system_cpu_s).sum::<f64>(),
         "stage_counters": c,
         "timeline": outcome.recorder.timeline(truth_xyz, end, 10.0),
     });
@@ -644,6 +674,11 @@ pub fn run(args: MissionArgs) -> Result<()> {
         time_to_success.map_or("—".to_string(), |t| format!("{t:.0} s")),
         outcome.recorder.digest()
     );
+    let cpu_s: f64 = outcome.processes.iter().map(|(_, u)| u.user_cpu_s + u.system_cpu_s).sum();
+    let mut heaviest: Vec<_> = outcome.processes.iter().collect();
+    heaviest.sort_by(|a, b| (b.1.user_cpu_s + b.1.system_cpu_s).total_cmp(&(a.1.user_cpu_s + a.1.system_cpu_s)));
+    let top: Vec<String> = heaviest.iter().take(3).map(|(n, u)| format!("{n} {:.1} s", u.user_cpu_s + u.system_cpu_s)).collect();
+    println!("CPU {cpu_s:.1} s (user + system) over {wall_s:.1} s wall; heaviest: {}", top.join(", "));
     println!("wrote {}, map.svg, error.svg", path.display());
     Ok(())
 }

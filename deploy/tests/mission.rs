@@ -31,5 +31,17 @@ fn mission_multi_process_and_in_process_agree() {
     assert_eq!(counters["frames_rejected"], 0, "{counters}");
     assert!(first["timeline"].as_array().unwrap().len() >= 3);
     assert!((first["sim_time_s"].as_f64().unwrap() - 40.0).abs() < 0.5);
+    // kernel accounting: one entry per process (sim + 6 stages × 3 robots + the mission itself),
+    // each with its own peak memory, not the forked parent's (see Supervisor::sample_memory)
+    let processes = first["processes"].as_array().unwrap();
+    assert_eq!(processes.len(), 1 + 6 * 3 + 1, "{processes:?}");
+    for p in processes {
+        let rss_mb = p["peak_rss_mb"].as_f64().unwrap();
+        assert!(rss_mb > 1.0 && rss_mb < 2000.0, "{p}");
+    }
+    let estimator = processes.iter().find(|p| p["name"] == "a0_estimator").unwrap();
+    let ingest = processes.iter().find(|p| p["name"] == "a0_sensor_ingest").unwrap();
+    assert!(estimator["user_cpu_s"].as_f64().unwrap() > ingest["user_cpu_s"].as_f64().unwrap(), "{estimator} {ingest}");
+    assert!(estimator["peak_rss_mb"].as_f64().unwrap() < processes.last().unwrap()["peak_rss_mb"].as_f64().unwrap());
     let _ = std::fs::remove_dir_all(&base);
 }
