@@ -37,6 +37,9 @@ fn kmeans(c: &mut Criterion) {
         c.bench_function(&format!("kmeans_10k_to_100_{threads}thread"), |b| {
             pool.install(|| b.iter(|| filter.clustered_belief()))
         });
+        c.bench_function(&format!("kmeans_reference_10k_to_100_{threads}thread"), |b| {
+            pool.install(|| b.iter(|| filter.clustered_belief_reference(8)))
+        });
     }
 }
 

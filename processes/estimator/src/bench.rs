@@ -3,7 +3,10 @@
 //! Conditions: whatever else runs on the machine (medians are quoted to resist noise). The
 //! update figure is one full `update` (eq 12 over 10 observations, eq 3, estimate, ESS,
 //! resampling when due, eq 7 prediction, LLEs) of a 10,000-particle filter, in a rayon pool of
-//! 1 and of 2 threads.
+//! 1 and of 2 threads. The k-means figures, 10,000 particles → 100 clusters on the belief after
+//! 20 updates: `kmeans_10k_to_100` is what the stage runs (`ParticleFilter::clustered_belief`),
+//! `kmeans_reference_10k_to_100` the double-precision reference with 8 Lloyd passes that it
+//! replaced (`clustered_belief_reference(8)`).
 
 use std::time::Instant;
 
@@ -60,8 +63,9 @@ pub fn time_update(threads: usize, reps: usize) -> f64 {
     })
 }
 
-/// Median time (ms) of k-means 10,000 → 100 on a belief after `updates` updates.
-pub fn time_kmeans(threads: usize, reps: usize, updates: usize) -> f64 {
+/// Median time (ms) of k-means 10,000 → 100 on a belief after `updates` updates: the stage's
+/// clustering, or (`reference`) the double-precision reference with 8 passes.
+pub fn time_kmeans(threads: usize, reps: usize, updates: usize, reference: bool) -> f64 {
     let pool = match rayon::ThreadPoolBuilder::new().num_threads(threads).build() {
         Ok(p) => p,
         Err(_) => return f64::NAN,
@@ -77,7 +81,11 @@ pub fn time_kmeans(threads: usize, reps: usize, updates: usize) -> f64 {
         let mut times = Vec::with_capacity(reps);
         for _ in 0..reps {
             let t = Instant::now();
-            std::hint::black_box(filter.clustered_belief());
+            if reference {
+                std::hint::black_box(filter.clustered_belief_reference(8));
+            } else {
+                std::hint::black_box(filter.clustered_belief());
+            }
             times.push(t.elapsed().as_secs_f64() * 1e3);
         }
         median(times)
@@ -127,8 +135,10 @@ pub fn bench_json(quick: bool) -> serde_json::Value {
     let kmeans_reps = if quick { 3 } else { 50 };
     let one = time_update(1, reps);
     let two = time_update(2, reps);
-    let km1 = time_kmeans(1, kmeans_reps, 20);
-    let km2 = time_kmeans(2, kmeans_reps, 20);
+    let km1 = time_kmeans(1, kmeans_reps, 20, false);
+    let km2 = time_kmeans(2, kmeans_reps, 20, false);
+    let ref1 = time_kmeans(1, kmeans_reps, 20, true);
+    let ref2 = time_kmeans(2, kmeans_reps, 20, true);
     let (filter, _) = update_fixture(10_000, 10, 0);
     let (state, snapshot) = state_bytes(&filter);
     let (belief_write, belief_restore) = time_belief_codec(if quick { 10 } else { 100 });
@@ -137,6 +147,8 @@ pub fn bench_json(quick: bool) -> serde_json::Value {
         "update_10k_x10_2threads.median_ms": two,
         "kmeans_10k_to_100_1thread.median_ms": km1,
         "kmeans_10k_to_100_2threads.median_ms": km2,
+        "kmeans_reference_10k_to_100_1thread.median_ms": ref1,
+        "kmeans_reference_10k_to_100_2threads.median_ms": ref2,
         "belief_write_10k.median_ms": belief_write,
         "belief_restore_10k.median_ms": belief_restore,
         "filter_state_10k.bytes": state,

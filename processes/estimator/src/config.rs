@@ -159,9 +159,16 @@ pub struct Config {
     pub ess_threshold_fraction: f64,
     /// n_cp, clusters for the planner. 100 (the default); at most `MAX_CLUSTERS`.
     pub cluster_count: usize,
-    /// Maximum Lloyd iterations after k-means++ seeding. 8: the within-cluster variance changes by
-    /// under 1 % after about 5 iterations on converged beliefs, and each costs ~0.5 ms at 10k.
+    /// Maximum Lloyd passes after k-means++ seeding (each ≈ 0.7 ms at 10k → 100 on one core of
+    /// the dev machine). 8, a bound only: `kmeans_tolerance` ends them first (about 4 passes on
+    /// ring-of-sensors beliefs).
     pub kmeans_iterations: usize,
+    /// Lloyd passes stop when one lowers the weighted within-cluster sum of squares by less than
+    /// this fraction. 0.01: measured on ring-of-sensors beliefs (10k particles, 5 seeds, after 0
+    /// to 40 updates; `examples/kmeans_quality.rs`) the result stays within 1.7 % (mean 0.8 %)
+    /// of the double-precision reference with 8 passes; 0.02 or a cap of 3 passes saves about a
+    /// pass but loses up to 7.5 %. (Two k-means++ draws differ by about ±5 % anyway.)
+    pub kmeans_tolerance: f64,
     /// Minimum interval between two outgoing MLE shares (s). 1 s: one 64-byte share per second per
     /// robot is negligible next to the measurements the radio already carries.
     pub mle_share_min_interval_s: f64,
@@ -216,6 +223,7 @@ impl Default for Config {
             ess_threshold_fraction: 0.5,
             cluster_count: 100,
             kmeans_iterations: 8,
+            kmeans_tolerance: 0.01,
             mle_share_min_interval_s: 1.0,
             mox: default_mox(),
             mps: default_mps(),
@@ -284,6 +292,7 @@ impl Config {
             ("mps.lag.recovery_time_constant_s", self.mps.lag.recovery_time_constant_s),
             ("position_margin_m", self.position_margin_m),
             ("future_tolerance_s", self.future_tolerance_s),
+            ("kmeans_tolerance", self.kmeans_tolerance),
         ];
         for (name, v) in non_negative {
             if !v.is_finite() || v < 0.0 {

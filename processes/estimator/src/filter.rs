@@ -638,19 +638,41 @@ impl ParticleFilter {
         Some(mle)
     }
 
-    /// Weighted k-means++ compression n_p → n_cp for the planner. Draws from the filter's
-    /// ChaCha8 key on a stream of its own (1 + update count), so clustering is a pure function
-    /// of the filter state and calling it (or not) never changes the belief.
+    /// Weighted k-means++ compression n_p → n_cp for the planner
+    /// ([`kmeans::weighted_kmeans_fast`]: single-precision distances, at most
+    /// `kmeans_iterations` Lloyd passes, stopped early by `kmeans_tolerance`). Draws from the
+    /// filter's ChaCha8 key on a stream of its own (1 + update count), so clustering is a pure
+    /// function of the filter state and calling it (or not) never changes the belief.
     pub fn clustered_belief(&self) -> ClusteredBelief {
-        let mut rng = ChaCha8Rng::from_seed(self.rng.get_seed());
-        rng.set_stream(1 + self.counters.updates);
-        kmeans::weighted_kmeans(
+        kmeans::weighted_kmeans_fast(
             &self.particles,
             &self.weights,
             self.config.cluster_count,
             self.config.kmeans_iterations,
+            self.config.kmeans_tolerance,
             &self.config.prior,
-            &mut rng,
+            &mut self.clustering_rng(),
         )
+    }
+
+    /// The reference clustering ([`kmeans::weighted_kmeans`]: double precision, exact
+    /// k-means++ inversion, `reference_iterations` Lloyd passes unless nothing changes) with the
+    /// same RNG stream as [`clustered_belief`](Self::clustered_belief): the yardstick of its
+    /// quality tests and benchmarks.
+    pub fn clustered_belief_reference(&self, reference_iterations: usize) -> ClusteredBelief {
+        kmeans::weighted_kmeans(
+            &self.particles,
+            &self.weights,
+            self.config.cluster_count,
+            reference_iterations,
+            &self.config.prior,
+            &mut self.clustering_rng(),
+        )
+    }
+
+    fn clustering_rng(&self) -> ChaCha8Rng {
+        let mut rng = ChaCha8Rng::from_seed(self.rng.get_seed());
+        rng.set_stream(1 + self.counters.updates);
+        rng
     }
 }
