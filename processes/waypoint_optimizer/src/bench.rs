@@ -4,7 +4,7 @@
 //! spread like a mid-mission belief) and T·R random sensing positions, chemical sensor (eq 15).
 //! Every figure is the median over many repetitions (the machine is shared: medians, not means).
 
-use crate::likelihood::{Likelihood, PoissonChemical, SensorModel};
+use crate::likelihood::{Columns, Likelihood, PoissonChemical, SensorModel, TERM_BLOCKS};
 use crate::mutual_information::{ClusterBelief, Workspace};
 use crate::optimizer::{AgentId, Config, WaypointOptimizer};
 use rand::{Rng, SeedableRng};
@@ -135,7 +135,19 @@ pub fn bench_json(quick: bool) -> Value {
         out.insert(format!("scaling.n{n}_t5_r5.threads2.median_ms"), json!(mi_grad_ms(&b, &pos, &chem, 2, reps_n)));
     }
 
-    // pass 1 alone: the n·T·R eq 8 evaluations (gas_model) and their separable terms
+    // pass 1 alone, as `Workspace::evaluate` does it: the vectorized chemical kernel filling
+    // the n × T·R cache (eq 8, Poisson separable terms, spatial gradients)
+    let columns_xyz: Vec<Vec<f64>> = (0..3).map(|a| pos.iter().map(|p| p[a]).collect()).collect();
+    let columns = Columns { positions: &pos, x: &columns_xyz[0], y: &columns_xyz[1], z: &columns_xyz[2] };
+    let mut row = vec![0.0; TERM_BLOCKS * pos.len()];
+    let cache_ms = time_ms(reps, || {
+        for alpha in &belief.centroids {
+            chem.column_terms(&columns, alpha, &mut row);
+            std::hint::black_box(&row);
+        }
+    });
+    out.insert("predictions_n100_t5_r5.threads1.median_ms".into(), json!(cache_ms));
+    // the same through gas_model per position (what pass 1 cost before the kernel)
     let pred_ms = time_ms(reps, || {
         let mut acc = 0.0;
         for alpha in &belief.centroids {
@@ -147,7 +159,7 @@ pub fn bench_json(quick: bool) -> Value {
         }
         std::hint::black_box(acc);
     });
-    out.insert("predictions_n100_t5_r5.threads1.median_ms".into(), json!(pred_ms));
+    out.insert("predictions_n100_t5_r5.per_position_gas_model.threads1.median_ms".into(), json!(pred_ms));
     let (hand, na) = cross_term_us(100, t * r, reps);
     out.insert("cross_term_fgt_n100_k25.hand_loop.median_us".into(), json!(hand));
     out.insert("cross_term_fgt_n100_k25.nalgebra.median_us".into(), json!(na));

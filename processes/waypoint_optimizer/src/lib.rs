@@ -12,6 +12,7 @@
 #![warn(missing_docs)]
 
 pub mod bench;
+mod fastmath;
 pub mod likelihood;
 pub mod mutual_information;
 pub mod optimizer;

@@ -78,6 +78,20 @@ pub trait Likelihood: Sync {
     /// The separable terms of the premetric at mean `mean` (see the module table).
     fn separable_terms(&self, mean: f64) -> SeparableTerms;
 
+    /// One cluster's cached row of the MI evaluation (the paper's per-evaluation cache): for
+    /// every column k = position·channels + channel, the separable terms and the mean's
+    /// spatial gradient, in [`TERM_BLOCKS`] blocks of `columns.len()·channels` values each, in
+    /// the order of [`term_block`]. Non-finite values are replaced by 0 (a non-finite mean by
+    /// mean 0 with a zero gradient) and gradient components below 1e−200 in magnitude by 0
+    /// (subnormals in the products are ~100× slower).
+    ///
+    /// The default is [`Self::predict_row`] + [`Self::separable_terms`] per column; the
+    /// chemical model overrides it with a vectorized kernel (equal to the default to a few ulp,
+    /// tested).
+    fn column_terms(&self, columns: &Columns, alpha: &SourceTerms, row: &mut [f64]) {
+        default_column_terms(self, columns, alpha, row);
+    }
+
     /// The premetric of one channel, `D(p(μ_i) ‖ p(μ_j))`, written directly (not through the
     /// separable form); the tests compare the fast path against it.
     fn premetric(&self, mean_i: f64, mean_j: f64) -> f64;
@@ -90,6 +104,94 @@ pub trait Likelihood: Sync {
         gradient_i: [f64; 3],
         gradient_j: [f64; 3],
     ) -> [f64; 3];
+}
+
+/// Number of value blocks per cluster row of [`Likelihood::column_terms`].
+pub const TERM_BLOCKS: usize = 11;
+
+/// Block indices of a [`Likelihood::column_terms`] row.
+pub mod term_block {
+    /// a(μ).
+    pub const A: usize = 0;
+    /// b(μ).
+    pub const B: usize = 1;
+    /// f(μ).
+    pub const F: usize = 2;
+    /// g(μ).
+    pub const G: usize = 3;
+    /// a′(μ).
+    pub const DA: usize = 4;
+    /// b′(μ).
+    pub const DB: usize = 5;
+    /// f′(μ).
+    pub const DF: usize = 6;
+    /// g′(μ).
+    pub const DG: usize = 7;
+    /// ∂μ/∂x (then ∂μ/∂y, ∂μ/∂z in the next two blocks).
+    pub const GRADIENT: usize = 8;
+}
+
+/// The sensing positions of one evaluation, as given (array of structs) and split into
+/// coordinate vectors (structure of arrays, for vectorized kernels). All four have one entry
+/// per position.
+#[derive(Debug, Clone, Copy)]
+pub struct Columns<'a> {
+    /// Positions (x, y, z) in m.
+    pub positions: &'a [[f64; 3]],
+    /// x of each position (m).
+    pub x: &'a [f64],
+    /// y of each position (m).
+    pub y: &'a [f64],
+    /// z of each position (m).
+    pub z: &'a [f64],
+}
+
+#[inline]
+fn finite_or_zero(x: f64) -> f64 {
+    if x.is_finite() {
+        x
+    } else {
+        0.0
+    }
+}
+
+/// Positions per `predict_row` call of the default `column_terms` (a stack buffer).
+const PREDICTION_CHUNK: usize = 32;
+
+/// Writes column `k` of a cluster row from one prediction channel, sanitized as documented at
+/// [`Likelihood::column_terms`].
+#[inline]
+fn write_column<L: Likelihood + ?Sized>(l: &L, mean: f64, grad: [f64; 3], k: usize, k_cols: usize, row: &mut [f64]) {
+    let (mean, grad) = if mean.is_finite() { (mean, grad) } else { (0.0, [0.0; 3]) };
+    let t = l.separable_terms(mean);
+    let vals = [t.a, t.b, t.f, t.g, t.da, t.db, t.df, t.dg].map(finite_or_zero);
+    for (q, v) in vals.into_iter().enumerate() {
+        row[q * k_cols + k] = v;
+    }
+    for (axis, g) in grad.into_iter().enumerate() {
+        let g = finite_or_zero(g);
+        row[(term_block::GRADIENT + axis) * k_cols + k] = if g.abs() < 1e-200 { 0.0 } else { g };
+    }
+}
+
+/// The default [`Likelihood::column_terms`] (also the reference of the chemical kernel).
+/// `row` shorter than [`TERM_BLOCKS`]·K leaves it untouched.
+pub fn default_column_terms<L: Likelihood + ?Sized>(l: &L, columns: &Columns, alpha: &SourceTerms, row: &mut [f64]) {
+    let channels = l.channel_count().clamp(1, MAX_CHANNELS);
+    let k_cols = columns.positions.len() * channels;
+    if row.len() < TERM_BLOCKS * k_cols {
+        return;
+    }
+    let mut buffer = [Prediction::default(); PREDICTION_CHUNK];
+    for (chunk_index, chunk) in columns.positions.chunks(PREDICTION_CHUNK).enumerate() {
+        l.predict_row(chunk, alpha, &mut buffer[..chunk.len()]);
+        for (offset, pred) in buffer[..chunk.len()].iter().enumerate() {
+            let p = chunk_index * PREDICTION_CHUNK + offset;
+            for c in 0..channels {
+                write_column(l, pred.mean[c], pred.gradient[c], p * channels + c, k_cols, row);
+            }
+        }
+    }
 }
 
 /// Eq 15: the chemical sensor as a Poisson count without sensor dynamics.
@@ -224,6 +326,31 @@ impl Likelihood for PoissonChemical {
         }
     }
 
+    fn column_terms(&self, columns: &Columns, alpha: &SourceTerms, row: &mut [f64]) {
+        let k_cols = columns.positions.len();
+        let floor = self.floor();
+        let consistent = columns.x.len() == k_cols && columns.y.len() == k_cols && columns.z.len() == k_cols;
+        // the kernel's ln needs μ ≥ floor to be a normal number
+        if !consistent || row.len() < TERM_BLOCKS * k_cols || floor < f64::MIN_POSITIVE {
+            default_column_terms(self, columns, alpha, row);
+            return;
+        }
+        let prepared = PreparedPlume::new(&self.plume, alpha);
+        let row = &mut row[..TERM_BLOCKS * k_cols];
+        chemical_kernel::run(&prepared, self.period_s(), floor, columns, row);
+        // columns the kernel flagged (inside the sensor radius, non-finite values) go the
+        // default way, through gas_model's clamp
+        let db = term_block::DB * k_cols;
+        for k in 0..k_cols {
+            let check = row[db + k];
+            row[db + k] = 1.0;
+            if !(check >= 0.0 && check < f64::INFINITY) {
+                let pred = self.predict(columns.positions[k], alpha);
+                write_column(self, pred.mean[0], pred.gradient[0], k, k_cols, row);
+            }
+        }
+    }
+
     fn separable_terms(&self, mean: f64) -> SeparableTerms {
         let mu = mean.max(self.floor());
         let ln = mu.ln();
@@ -239,6 +366,84 @@ impl Likelihood for PoissonChemical {
         let (mi, mj) = (mean_i.max(self.floor()), mean_j.max(self.floor()));
         let (cj, ci) = (1.0 - mi / mj, (mi / mj).ln());
         [gj[0] * cj + gi[0] * ci, gj[1] * cj + gi[1] * ci, gj[2] * cj + gi[2] * ci]
+    }
+}
+
+/// The chemical model's [`Likelihood::column_terms`] kernel: eq 8 with the prepared
+/// per-cluster constants, the Poisson separable terms and the flush, in one branch-free loop
+/// over the columns (auto-vectorized; an AVX2 copy is chosen at run time, which gives the same
+/// bits as the SSE2 one because no operation is contracted or reordered).
+mod chemical_kernel {
+    use super::{term_block, Columns, PreparedPlume};
+    use crate::fastmath;
+
+    #[inline(always)]
+    fn body(p: &PreparedPlume, period: f64, floor: f64, columns: &Columns, row: &mut [f64]) {
+        let k_cols = columns.x.len();
+        let (xs, ys, zs) = (&columns.x[..k_cols], &columns.y[..k_cols], &columns.z[..k_cols]);
+        let (a, rest) = row.split_at_mut(k_cols);
+        let (b, rest) = rest.split_at_mut(k_cols);
+        let (f, rest) = rest.split_at_mut(k_cols);
+        let (g, rest) = rest.split_at_mut(k_cols);
+        let (da, rest) = rest.split_at_mut(k_cols);
+        let (db, rest) = rest.split_at_mut(k_cols);
+        let (df, rest) = rest.split_at_mut(k_cols);
+        let (dg, rest) = rest.split_at_mut(k_cols);
+        let (gx, rest) = rest.split_at_mut(k_cols);
+        let (gy, gz) = rest.split_at_mut(k_cols);
+        let gz = &mut gz[..k_cols];
+        debug_assert_eq!(term_block::GRADIENT, 8);
+        let (radius, q, inv_lambda, s, c, kk) = (p.sensor_radius_m, p.rate, 1.0 / p.lambda, p.sin, p.cos, p.k);
+        let aq = radius * q;
+        let flush = |v: f64| if v.abs() < 1e-200 { 0.0 } else { v };
+        for k in 0..k_cols {
+            let dx = xs[k] - p.source[0];
+            let dy = ys[k] - p.source[1];
+            let dz = zs[k] - p.source[2];
+            let r = (dx * dx + dy * dy + dz * dz).sqrt();
+            let inv_r = 1.0 / r;
+            let downwind = dx * c + dy * s;
+            // eq 8: ẑ = a Q / r · exp(−r/λ + (v/2D)·downwind)
+            let rate = aq * inv_r * fastmath::exp(downwind * kk - r * inv_lambda);
+            let mu = rate * period + floor;
+            let ln_mu = fastmath::ln(mu);
+            let radial = -(inv_r + inv_lambda) * inv_r;
+            let rp = rate * period;
+            let (vx, vy, vz) = (rp * (radial * dx + kk * c), rp * (radial * dy + kk * s), rp * (radial * dz));
+            let va = mu * ln_mu - mu;
+            let vdg = 1.0 / mu;
+            a[k] = va;
+            b[k] = mu;
+            f[k] = mu;
+            g[k] = ln_mu;
+            da[k] = ln_mu;
+            // ≥ 0 and finite iff r ≥ a and every value is finite: the caller's check
+            db[k] = (va + vdg + vx + vy + vz) * 0.0 + (r - radius);
+            df[k] = 1.0;
+            dg[k] = vdg;
+            gx[k] = flush(vx);
+            gy[k] = flush(vy);
+            gz[k] = flush(vz);
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn body_avx2(p: &PreparedPlume, period: f64, floor: f64, columns: &Columns, row: &mut [f64]) {
+        body(p, period, floor, columns, row);
+    }
+
+    /// Fills `row` (exactly TERM_BLOCKS·K long); the DB block holds the check value.
+    pub(super) fn run(p: &PreparedPlume, period: f64, floor: f64, columns: &Columns, row: &mut [f64]) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports AVX2 (checked just above)
+                unsafe { body_avx2(p, period, floor, columns, row) };
+                return;
+            }
+        }
+        body(p, period, floor, columns, row);
     }
 }
 
@@ -417,6 +622,9 @@ impl Likelihood for SensorModel {
     fn predict_row(&self, positions: &[[f64; 3]], alpha: &SourceTerms, out: &mut [Prediction]) {
         dispatch!(self, m => m.predict_row(positions, alpha, out))
     }
+    fn column_terms(&self, columns: &Columns, alpha: &SourceTerms, row: &mut [f64]) {
+        dispatch!(self, m => m.column_terms(columns, alpha, row))
+    }
     fn separable_terms(&self, mean: f64) -> SeparableTerms {
         dispatch!(self, m => m.separable_terms(mean))
     }
@@ -487,6 +695,84 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The vectorized chemical `column_terms` kernel against the default per-position path
+    /// (gas_model's eq 8, libm exp/ln): every cached value to 1e−12 relative, including the
+    /// clamped cases (on the source, inside the sensor radius, far away, degenerate D, τ, Q,
+    /// huge Q, non-finite positions) that the kernel hands back to the default path.
+    #[test]
+    fn chemical_column_terms_equal_the_default_path() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let models = [PoissonChemical::default(), PoissonChemical { sample_rate_hz: 2.5, mean_floor: 1e-6, ..Default::default() }];
+        let mut worst = 0.0f64;
+        for case in 0..400 {
+            let mut alpha: SourceTerms = [
+                rng.gen_range(0.0..50.0),
+                rng.gen_range(0.0..50.0),
+                rng.gen_range(1.0..4.0),
+                rng.gen_range(0.0..1000.0),
+                rng.gen_range(0.0..4.0),
+                rng.gen_range(-7.0..7.0),
+                rng.gen_range(0.0..2.0),
+                rng.gen_range(0.0..5.0),
+            ];
+            match case % 10 {
+                0 => {
+                    alpha[6] = 0.0;
+                    alpha[7] = -1.0;
+                    alpha[3] = -5.0;
+                }
+                1 => alpha[3] = 1e300,
+                _ => {}
+            }
+            let mut positions: Vec<[f64; 3]> = (0..37).map(|_| [rng.gen_range(-20.0..70.0), rng.gen_range(-20.0..70.0), rng.gen_range(0.0..5.0)]).collect();
+            positions.push([alpha[0], alpha[1], alpha[2]]);
+            positions.push([alpha[0] + 0.03, alpha[1] - 0.02, alpha[2] + 0.01]);
+            positions.push([alpha[0] + 1e4, alpha[1], alpha[2]]);
+            if case % 7 == 0 {
+                positions.push([f64::MAX, 0.0, 1.0]);
+                positions.push([f64::NAN, 0.0, 1.0]);
+            }
+            let k = positions.len();
+            let coordinate = |axis: usize| positions.iter().map(|p| p[axis]).collect::<Vec<f64>>();
+            let (x, y, z) = (coordinate(0), coordinate(1), coordinate(2));
+            let columns = Columns { positions: &positions, x: &x, y: &y, z: &z };
+            for model in &models {
+                let mut fast = vec![f64::NAN; TERM_BLOCKS * k];
+                let mut reference = vec![f64::NAN; TERM_BLOCKS * k];
+                model.column_terms(&columns, &alpha, &mut fast);
+                default_column_terms(model, &columns, &alpha, &mut reference);
+                for q in 0..TERM_BLOCKS {
+                    for c in 0..k {
+                        let (got, want) = (fast[q * k + c], reference[q * k + c]);
+                        assert!(got.is_finite(), "{q} {c} {got}");
+                        if alpha[3] > 1e100 {
+                            // Q = 1e300 checks robustness only: the kernel's exp is 0 below e^−708
+                            // where libm's is subnormal, which 1e300 lifts to ~1e−19 counts
+                            continue;
+                        }
+                        // a = μ ln μ − μ cancels near μ = e: compare it on the scale of its parts
+                        // and ∂μ = (μ − floor)(−(1/r + 1/λ) δ/r + (v/2D) ŵ) cancels downwind: on the
+                        // scale of its second term
+                        let mean = reference[term_block::B * k + c];
+                        let scale = match q {
+                            term_block::A => mean * (1.0 + reference[term_block::G * k + c].abs()),
+                            // ln μ near μ = 1 is ~0: its error is that of μ (relative ≤ |exponent|·ε
+                            // from eq 8's exp), so compare it absolutely
+                            term_block::G | term_block::DA => want.abs() + 1.0,
+                            q if q >= term_block::GRADIENT => (0..3).map(|a| reference[(term_block::GRADIENT + a) * k + c].abs()).sum::<f64>() + (mean - model.mean_floor) * alpha[4] / (2.0 * alpha[6].max(gas_model::MIN_POSITIVE_TERM)),
+                            _ => want.abs(),
+                        };
+                        let err = (got - want).abs() / scale.max(1e-300);
+                        worst = worst.max(err);
+                        assert!(err <= 1e-12 || (got - want).abs() < 1e-199, "block {q} column {c} {:?}: {got} vs {want}", positions[c]);
+                    }
+                }
+            }
+        }
+        assert!(worst > 0.0, "the kernel is expected to differ from libm in the last bits");
     }
 
     #[test]

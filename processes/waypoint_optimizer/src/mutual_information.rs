@@ -12,9 +12,11 @@
 //!   `∂MI/∂x_p = Σ_i Σ_{k ∈ p} ∂MI/∂μ_ik · ∂μ_ik/∂x_p`.
 //!
 //! Each evaluation computes the per-(cluster, position) predictions and their separable terms
-//! once (the paper's caching), then three n×n×K products (F Gᵀ, P G, Pᵀ F) as nalgebra matmuls
-//! (matrixmultiply; 41 µs against 99 µs for a four-accumulator hand loop for F Gᵀ at n = 100,
-//! K = 25, see [`crate::bench`]); the only transcendental left per pair is one `exp`.
+//! once (the paper's caching; [`Likelihood::column_terms`], a vectorized kernel for the chemical
+//! model), then three n×n×K products (F Gᵀ, P G, Pᵀ F) with matrixmultiply's dgemm (on this
+//! 2 GHz Zen 1 machine ~6 Gflop-pairs/s, 75 % of its peak: at n = 100, K = 25 they are ~40 % of
+//! an evaluation); the only transcendental left per pair is one `exp`, a branch-free
+//! polynomial ([`crate::fastmath`]) so that the pair loop vectorizes.
 //!
 //! Threads: the outer loops run over fixed blocks of rows on the current rayon pool (eq 22);
 //! every block is computed by the same sequential code whatever the pool size, and the per-row
@@ -26,8 +28,8 @@
 //! and `0 ≤ MI ≤ H(w)`. Non-finite intermediate values (which the likelihoods should not
 //! produce) are replaced by 0, and a non-finite total gives MI = 0 with a zero gradient.
 
-use crate::likelihood::{Likelihood, Prediction, SourceTerms, MAX_CHANNELS};
-use nalgebra::{DMatrixView, DMatrixViewMut};
+use crate::fastmath;
+use crate::likelihood::{default_column_terms, term_block as tb, Columns, Likelihood, SourceTerms, MAX_CHANNELS, TERM_BLOCKS};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -55,18 +57,25 @@ impl ClusterBelief {
     /// The usable clusters: finite source terms and finite positive weight, weights normalized.
     /// Returns (centroid indices, normalized weights).
     pub fn usable(&self) -> (Vec<usize>, Vec<f64>) {
-        let idx: Vec<usize> = (0..self.len())
-            .filter(|&i| {
-                let w = self.weights[i];
-                w.is_finite() && w > 0.0 && self.centroids[i].iter().all(|a| a.is_finite())
-            })
-            .collect();
+        let (mut idx, mut w) = (Vec::new(), Vec::new());
+        self.usable_into(&mut idx, &mut w);
+        (idx, w)
+    }
+
+    /// [`Self::usable`] into reused vectors (cleared first).
+    pub fn usable_into(&self, idx: &mut Vec<usize>, w: &mut Vec<f64>) {
+        idx.clear();
+        w.clear();
+        idx.extend((0..self.len()).filter(|&i| {
+            let w = self.weights[i];
+            w.is_finite() && w > 0.0 && self.centroids[i].iter().all(|a| a.is_finite())
+        }));
         let total: f64 = idx.iter().map(|&i| self.weights[i]).sum();
         if !(total.is_finite() && total > 0.0) {
-            return (Vec::new(), Vec::new());
+            idx.clear();
+            return;
         }
-        let w = idx.iter().map(|&i| self.weights[i] / total).collect();
-        (idx, w)
+        w.extend(idx.iter().map(|&i| self.weights[i] / total));
     }
 
     /// Entropy H(w) (nats) of the normalized usable weights: the upper bound of eq 17.
@@ -76,19 +85,20 @@ impl ClusterBelief {
     }
 }
 
-/// Number of per-(cluster, column) values cached: a, b, f, g, a′, b′, f′, g′, ∂μ (3).
-const TERMS: usize = 11;
-
-/// Positions per `predict_row` call in pass 1 (a stack buffer; T·R ≤ 100 in flight).
-const PREDICTION_CHUNK: usize = 32;
-
 /// Rows per rayon task in pass 1 (task overhead ~1 µs exceeds the work of fewer rows).
 const ROWS_PER_TASK: usize = 4;
 
-/// Rows per block matmul in passes 2–3. Fixed (not derived from the thread count), so every
-/// element is computed by the same kernel call shape whatever the pool size; 32 gives 4 blocks
-/// at n_cp = 100 (both cores busy) while keeping each matmul large enough for matrixmultiply.
-const BLOCK_ROWS: usize = 32;
+/// Largest number of rows per block matmul in passes 2–3.
+const BLOCK_ROWS: usize = 64;
+
+/// Rows per block in passes 2–3 for n clusters: an even number of equal blocks of at most
+/// [`BLOCK_ROWS`] rows (n = 100: two blocks of 50, so both cores are busy, and matrixmultiply
+/// packs the shared operand twice instead of four times with 32-row blocks: −10 µs). It depends
+/// on n only, never on the thread count, so each element is computed the same way on any pool.
+fn block_rows(n: usize) -> usize {
+    let blocks = 2 * n.div_ceil(2 * BLOCK_ROWS).max(1);
+    n.div_ceil(blocks).max(1)
+}
 
 /// `exp(−S)` for S beyond this is below 1e-304 and is set to 0: a contribution that small to
 /// Z_i ≥ w_i is far below rounding, and it keeps subnormal numbers (100× slower) out of the
@@ -101,10 +111,11 @@ const ROUNDING_EXPONENT: f64 = 54.0 * std::f64::consts::LN_2;
 /// P_ij below this are set to 0 for the same reason.
 const TINY: f64 = 1e-280;
 
-/// Reusable buffers for repeated evaluations (one per optimizer solve; not shared).
+/// Reusable buffers for repeated evaluations (one per optimizer solve; not shared). After the
+/// first evaluation of a problem size an evaluation allocates nothing.
 #[derive(Debug, Default, Clone)]
 pub struct Workspace {
-    /// n × (TERMS·K): per row a | b | f | g | a′ | b′ | f′ | g′ | ∂μ(3 per column).
+    /// n × (TERM_BLOCKS·K): per row the blocks of [`crate::likelihood::term_block`].
     terms: Vec<f64>,
     a_sum: Vec<f64>,
     b_sum: Vec<f64>,
@@ -115,35 +126,72 @@ pub struct Workspace {
     /// n × K: the j-side part.
     coef_b: Vec<f64>,
     row_terms: Vec<f64>,
+    /// Positions as coordinate vectors (x | y | z, K/channels each).
+    coordinates: Vec<f64>,
+    /// Usable cluster indices, their normalized weights and the logarithms of those.
+    index: Vec<usize>,
+    weights: Vec<f64>,
+    ln_weights: Vec<f64>,
+    /// 3 × K: Σ_i (coef_a + coef_b)_ik ∂μ_ik/∂x per column, then folded per position.
+    column_gradient: Vec<f64>,
+    /// Test switch: the same algebra with libm's exp/ln and the default per-position
+    /// predictions instead of the vectorized kernels (the "plain" evaluation they are tested
+    /// against).
+    plain: bool,
 }
 
 /// A strided matrix operand: (data, rows, cols, row stride, column stride).
 type Strided<'a> = (&'a [f64], usize, usize, usize, usize);
 
-/// `C = A·B` (overwrite) for strided row-major/column-major operands. Uses nalgebra's gemm
-/// (matrixmultiply) when every dimension exceeds nalgebra's small-matrix threshold (5); below
-/// it nalgebra's fallback mishandles strided views, so a plain loop is used instead. The choice
-/// depends only on the shapes, which are fixed per problem, never on the thread count.
+/// `C = A·B` (overwrite; C row-major with row stride `c_row_stride`) with matrixmultiply's
+/// dgemm, which takes any strides and sizes (its result for an element does not depend on the
+/// block it lies in). Operands too short for their shape (an internal error) leave C as it is
+/// rather than read out of bounds; k = 0 gives zeros.
 fn gemm_strided(a: Strided, b: Strided, c: &mut [f64], c_row_stride: usize) {
     let (ad, m, k, ars, acs) = a;
     let (bd, kb, n, brs, bcs) = b;
-    debug_assert_eq!(k, kb);
-    if m > 5 && k > 5 && n > 5 {
-        let av = DMatrixView::from_slice_with_strides(ad, m, k, ars, acs);
-        let bv = DMatrixView::from_slice_with_strides(bd, k, n, brs, bcs);
-        let mut cv = DMatrixViewMut::from_slice_with_strides_mut(c, m, n, c_row_stride, 1);
-        cv.gemm(1.0, &av, &bv, 0.0);
-    } else {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let span = |rows: usize, cols: usize, rs: usize, cs: usize| (rows - 1) * rs + (cols - 1) * cs + 1;
+    if c.len() < span(m, n, c_row_stride, 1) {
+        debug_assert!(false, "gemm output too short");
+        return;
+    }
+    if k == 0 {
         for i in 0..m {
-            for j in 0..n {
-                let mut acc = 0.0;
-                for q in 0..k {
-                    acc += ad[i * ars + q * acs] * bd[q * brs + j * bcs];
-                }
-                c[i * c_row_stride + j] = acc;
-            }
+            c[i * c_row_stride..i * c_row_stride + n].fill(0.0);
+        }
+        return;
+    }
+    let to_isize = |x: usize| isize::try_from(x).ok();
+    let strides = (to_isize(ars), to_isize(acs), to_isize(brs), to_isize(bcs), to_isize(c_row_stride));
+    let (Some(ars), Some(acs), Some(brs), Some(bcs), Some(crs)) = strides else { return };
+    if k != kb || ad.len() < span(m, k, ars as usize, acs as usize) || bd.len() < span(k, n, brs as usize, bcs as usize) {
+        debug_assert!(false, "gemm operand shapes");
+        return;
+    }
+    // SAFETY: every element dgemm reads (A: (i, q) at i·ars + q·acs, i < m, q < k; B likewise)
+    // or writes (C: (i, j) at i·crs + j, i < m, j < n) lies inside its slice (checked above),
+    // and C does not alias A or B (it is a distinct &mut).
+    unsafe {
+        matrixmultiply::dgemm(m, k, n, 1.0, ad.as_ptr(), ars, acs, bd.as_ptr(), brs, bcs, 0.0, c.as_mut_ptr(), crs, 1);
+    }
+}
+
+/// Σ x in a fixed order with four interleaved partial sums (vectorizable, and independent of
+/// the thread count because the slice is always a whole row).
+#[inline]
+fn sum4(x: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 4];
+    let chunks = x.chunks_exact(4);
+    let tail: f64 = chunks.remainder().iter().sum();
+    for c in chunks {
+        for q in 0..4 {
+            acc[q] += c[q];
         }
     }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
 }
 
 #[inline]
@@ -152,6 +200,52 @@ fn finite_or_zero(x: f64) -> f64 {
         x
     } else {
         0.0
+    }
+}
+
+/// Pass 2's pair loop for row i: e_ij = w_j exp(−S_ij) with S_ij = A_i + B_j − C_ij (C on
+/// entry in `row`, e on exit), branch-free so that it vectorizes: S < 0 (rounding) counts as
+/// 0, and pairs with S ≥ 700 (underflow) or w_j e^(−S) < 2⁻⁵⁴ w_i (below half an ulp of
+/// Z_i ≥ w_i, i.e. S ≥ ln w_j − ln w_i + 37.4) or a NaN S give 0.
+#[inline(always)]
+fn pair_row_body(row: &mut [f64], a_i: f64, limit_i: f64, b: &[f64], w: &[f64], ln_w: &[f64]) {
+    let n = row.len();
+    let (b, w, ln_w) = (&b[..n], &w[..n], &ln_w[..n]);
+    for j in 0..n {
+        let s = a_i + b[j] - row[j];
+        let clamped = if s > 0.0 { s } else { 0.0 };
+        let e = w[j] * fastmath::exp(-clamped);
+        let keep = (s < EXPONENT_CUTOFF) & (s < limit_i + ln_w[j]);
+        row[j] = if keep { e } else { 0.0 };
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn pair_row_avx2(row: &mut [f64], a_i: f64, limit_i: f64, b: &[f64], w: &[f64], ln_w: &[f64]) {
+    pair_row_body(row, a_i, limit_i, b, w, ln_w);
+}
+
+/// [`pair_row_body`] with the widest vectors the CPU has (same bits either way: no
+/// contraction, no reordering).
+fn pair_row(row: &mut [f64], a_i: f64, limit_i: f64, b: &[f64], w: &[f64], ln_w: &[f64]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 is available (checked just above)
+            unsafe { pair_row_avx2(row, a_i, limit_i, b, w, ln_w) };
+            return;
+        }
+    }
+    pair_row_body(row, a_i, limit_i, b, w, ln_w);
+}
+
+/// [`pair_row_body`] with libm's exp (the plain evaluation of the tests).
+fn pair_row_plain(row: &mut [f64], a_i: f64, limit_i: f64, b: &[f64], w: &[f64], ln_w: &[f64]) {
+    for (j, x) in row.iter_mut().enumerate() {
+        let s = a_i + b[j] - *x;
+        let keep = s < EXPONENT_CUTOFF && s < limit_i + ln_w[j];
+        *x = if keep { w[j] * (-s.max(0.0)).exp() } else { 0.0 };
     }
 }
 
@@ -175,58 +269,45 @@ impl Workspace {
         if let Some(g) = gradient.as_deref_mut() {
             g.iter_mut().for_each(|x| *x = [0.0; 3]);
         }
-        let (idx, w) = belief.usable();
-        let n = idx.len();
+        belief.usable_into(&mut self.index, &mut self.weights);
+        let n = self.index.len();
         let channels = likelihood.channel_count().clamp(1, MAX_CHANNELS);
-        let k_cols = positions.len() * channels;
+        let m = positions.len();
+        let k_cols = m * channels;
         if n < 2 || k_cols == 0 {
             return 0.0;
         }
         let want_gradient = gradient.is_some();
-        let stride = TERMS * k_cols;
+        let stride = TERM_BLOCKS * k_cols;
         self.terms.resize(n * stride, 0.0);
         self.a_sum.resize(n, 0.0);
         self.b_sum.resize(n, 0.0);
+        self.coordinates.clear();
+        for axis in 0..3 {
+            self.coordinates.extend(positions.iter().map(|p| p[axis]));
+        }
+        self.ln_weights.clear();
+        self.ln_weights.extend(self.weights.iter().map(|x| x.ln()));
 
         // Pass 1: predictions and separable terms per (cluster, column), cached.
+        let (xs, rest) = self.coordinates.split_at(m);
+        let (ys, zs) = rest.split_at(m);
+        let columns = Columns { positions, x: xs, y: ys, z: zs };
+        let index = &self.index;
+        let plain = self.plain;
         self.terms
             .par_chunks_mut(stride)
             .zip(self.a_sum.par_iter_mut().zip(self.b_sum.par_iter_mut()))
             .enumerate()
             .with_min_len(ROWS_PER_TASK)
             .for_each(|(i, (row, (a_sum, b_sum)))| {
-                let alpha = &belief.centroids[idx[i]];
-                let (blk, grads) = row.split_at_mut(8 * k_cols);
-                // predictions in stack-buffered chunks: no allocation, per-cluster constants
-                // computed once per chunk by the likelihood
-                let mut buffer = [Prediction::default(); PREDICTION_CHUNK];
-                for (chunk_index, chunk) in positions.chunks(PREDICTION_CHUNK).enumerate() {
-                    likelihood.predict_row(chunk, alpha, &mut buffer[..chunk.len()]);
-                    for (offset, pred) in buffer[..chunk.len()].iter().enumerate() {
-                        let p = chunk_index * PREDICTION_CHUNK + offset;
-                        for c in 0..channels {
-                            let k = p * channels + c;
-                            let mut mean = pred.mean[c];
-                            let mut grad = pred.gradient[c];
-                            if !mean.is_finite() {
-                                mean = 0.0;
-                                grad = [0.0; 3];
-                            }
-                            let t = likelihood.separable_terms(mean);
-                            let vals = [t.a, t.b, t.f, t.g, t.da, t.db, t.df, t.dg].map(finite_or_zero);
-                            for (q, v) in vals.into_iter().enumerate() {
-                                blk[q * k_cols + k] = v;
-                            }
-                            for (axis, g) in grad.into_iter().enumerate() {
-                                // flush what would be subnormal in the products to 0
-                                let g = finite_or_zero(g);
-                                grads[3 * k + axis] = if g.abs() < 1e-200 { 0.0 } else { g };
-                            }
-                        }
-                    }
+                if plain {
+                    default_column_terms(likelihood, &columns, &belief.centroids[index[i]], row);
+                } else {
+                    likelihood.column_terms(&columns, &belief.centroids[index[i]], row);
                 }
-                *a_sum = blk[..k_cols].iter().sum();
-                *b_sum = blk[k_cols..2 * k_cols].iter().sum();
+                *a_sum = row[tb::A * k_cols..(tb::A + 1) * k_cols].iter().sum();
+                *b_sum = row[tb::B * k_cols..(tb::B + 1) * k_cols].iter().sum();
             });
 
         let terms = &self.terms;
@@ -240,50 +321,40 @@ impl Workspace {
             (&terms[off..off + (len.max(1) - 1) * stride + k_cols], len, k_cols, stride, 1)
         };
         // Gᵀ (K × n): element (k, j) at j·stride + k
-        let g_t: Strided = (&terms[3 * k_cols..3 * k_cols + (n - 1) * stride + k_cols], k_cols, n, 1, stride);
-        let g_all = view(3, 0..n);
-        let f_all = view(2, 0..n);
+        let g_off = tb::G * k_cols;
+        let g_t: Strided = (&terms[g_off..g_off + (n - 1) * stride + k_cols], k_cols, n, 1, stride);
+        let g_all = view(tb::G, 0..n);
+        let f_all = view(tb::F, 0..n);
 
         // Pass 2, per block of rows i: C = F Gᵀ (a matmul), then S, e, Z_i, P and the
         // i-side gradient coefficients w_i a′ − f′ ∘ (P G).
         self.p.resize(n * n, 0.0);
         self.coef_a.resize(n * k_cols, 0.0);
         self.row_terms.resize(n, 0.0);
-        let w_ref = &w;
-        let ln_w: Vec<f64> = w.iter().map(|x| x.ln()).collect();
-        let ln_w = &ln_w;
+        let rows = block_rows(n);
+        let w = &self.weights;
+        let ln_w = &self.ln_weights;
         self.p
-            .par_chunks_mut(BLOCK_ROWS * n)
-            .zip(self.coef_a.par_chunks_mut(BLOCK_ROWS * k_cols).zip(self.row_terms.par_chunks_mut(BLOCK_ROWS)))
+            .par_chunks_mut(rows * n)
+            .zip(self.coef_a.par_chunks_mut(rows * k_cols).zip(self.row_terms.par_chunks_mut(rows)))
             .enumerate()
             .for_each(|(blk, (p_blk, (coef_blk, row_terms)))| {
-                let r0 = blk * BLOCK_ROWS;
+                let r0 = blk * rows;
                 let len = row_terms.len();
-                gemm_strided(view(2, r0..r0 + len), g_t, p_blk, n);
+                gemm_strided(view(tb::F, r0..r0 + len), g_t, p_blk, n);
                 for (li, (p_row, row_term)) in p_blk.chunks_exact_mut(n).zip(row_terms.iter_mut()).enumerate() {
                     let i = r0 + li;
-                    let mut z = 0.0;
-                    // w_j e^(−S) < 2⁻⁵⁴ w_i vanishes in Z_i ≥ w_i (below half an ulp), i.e. for
-                    // S > ln w_j − ln w_i + 37.4: skip that exp (about half the pairs of the
-                    // bench belief lie between there and the underflow cutoff)
-                    let limit_i = ROUNDING_EXPONENT - ln_w[i];
-                    for (j, pij) in p_row.iter_mut().enumerate() {
-                        let s = if j == i { 0.0 } else { a_sum[i] + b_sum[j] - *pij };
-                        // S < 0 is rounding; S > cutoff (or NaN) gives e = 0 without a subnormal
-                        let e = if s <= 0.0 {
-                            w_ref[j]
-                        } else if s < EXPONENT_CUTOFF && s < limit_i + ln_w[j] {
-                            w_ref[j] * (-s).exp()
-                        } else {
-                            0.0
-                        };
-                        *pij = e;
-                        z += e;
+                    if plain {
+                        pair_row_plain(p_row, a_sum[i], ROUNDING_EXPONENT - ln_w[i], b_sum, w, ln_w);
+                    } else {
+                        pair_row(p_row, a_sum[i], ROUNDING_EXPONENT - ln_w[i], b_sum, w, ln_w);
                     }
-                    // z ≥ w_i > 0 because e_ii = 1
-                    *row_term = w_ref[i] * z.ln();
+                    // e_ii = 1 exactly, so z ≥ w_i > 0
+                    p_row[i] = w[i];
+                    let z = sum4(p_row);
+                    *row_term = w[i] * z.ln();
                     if want_gradient {
-                        let scale = w_ref[i] / z;
+                        let scale = w[i] / z;
                         for x in p_row.iter_mut() {
                             let v = *x * scale;
                             *x = if v < TINY { 0.0 } else { v };
@@ -296,9 +367,9 @@ impl Workspace {
                 gemm_strided((&*p_blk, len, n, n, 1), g_all, coef_blk, k_cols);
                 for (li, coef) in coef_blk.chunks_exact_mut(k_cols).enumerate() {
                     let i = r0 + li;
-                    let (da, df) = (q_row(i, 4), q_row(i, 6));
+                    let (da, df) = (q_row(i, tb::DA), q_row(i, tb::DF));
                     for k in 0..k_cols {
-                        coef[k] = w_ref[i] * da[k] - df[k] * coef[k];
+                        coef[k] = w[i] * da[k] - df[k] * coef[k];
                     }
                 }
             });
@@ -317,40 +388,51 @@ impl Workspace {
         self.coef_b.resize(n * k_cols, 0.0);
         let p = &self.p;
         self.coef_b
-            .par_chunks_mut(BLOCK_ROWS * k_cols)
+            .par_chunks_mut(rows * k_cols)
             .enumerate()
             .for_each(|(blk, coef_blk)| {
-                let j0 = blk * BLOCK_ROWS;
+                let j0 = blk * rows;
                 let len = coef_blk.len() / k_cols;
                 // (Pᵀ)[j0.., :] (len × n): element (jj, i) = P[i, j0 + jj] at i·n + j0 + jj
                 gemm_strided((&p[j0..j0 + (n - 1) * n + len], len, n, 1, n), f_all, coef_blk, k_cols);
+                // column sums c_j, i ascending (rows of P are contiguous: vectorizable)
+                let mut c = [0.0f64; BLOCK_ROWS];
+                let c = &mut c[..len];
+                for i in 0..n {
+                    for (cj, pij) in c.iter_mut().zip(&p[i * n + j0..i * n + j0 + len]) {
+                        *cj += pij;
+                    }
+                }
                 for (lj, coef) in coef_blk.chunks_exact_mut(k_cols).enumerate() {
                     let j = j0 + lj;
-                    let c: f64 = (0..n).map(|i| p[i * n + j]).sum();
-                    let (db, dg) = (q_row(j, 5), q_row(j, 7));
+                    let (db, dg) = (q_row(j, tb::DB), q_row(j, tb::DG));
                     for k in 0..k_cols {
-                        coef[k] = c * db[k] - dg[k] * coef[k];
+                        coef[k] = c[lj] * db[k] - dg[k] * coef[k];
                     }
                 }
             });
 
-        // Chain rule to positions, rows summed in index order.
+        // Chain rule to positions: per column Σ_i, rows in index order, then the channels of
+        // each position.
+        self.column_gradient.clear();
+        self.column_gradient.resize(3 * k_cols, 0.0);
         for i in 0..n {
-            let grads = &terms[i * stride + 8 * k_cols..(i + 1) * stride];
             let (ca, cb) = (&self.coef_a[i * k_cols..(i + 1) * k_cols], &self.coef_b[i * k_cols..(i + 1) * k_cols]);
-            for (p_idx, out) in gradient.iter_mut().enumerate().take(positions.len()) {
-                for c in 0..channels {
-                    let k = p_idx * channels + c;
-                    let coef = ca[k] + cb[k];
-                    for axis in 0..3 {
-                        out[axis] += coef * grads[3 * k + axis];
-                    }
+            for axis in 0..3 {
+                let grads = q_row(i, tb::GRADIENT + axis);
+                let acc = &mut self.column_gradient[axis * k_cols..(axis + 1) * k_cols];
+                for k in 0..k_cols {
+                    acc[k] += (ca[k] + cb[k]) * grads[k];
                 }
             }
         }
-        for g in gradient.iter_mut() {
-            for x in g.iter_mut() {
-                *x = finite_or_zero(*x);
+        for (p_idx, out) in gradient.iter_mut().enumerate().take(m) {
+            for (axis, o) in out.iter_mut().enumerate() {
+                let mut sum = 0.0;
+                for c in 0..channels {
+                    sum += self.column_gradient[axis * k_cols + p_idx * channels + c];
+                }
+                *o = finite_or_zero(sum);
             }
         }
         mi.max(0.0)
@@ -527,6 +609,31 @@ mod tests {
         }
     }
 
+    /// The vectorized kernels (chemical eq 8 cache, branch-free exp in the pair loop) against
+    /// the same evaluation with libm and the per-position default path: MI to 1e−12 relative,
+    /// the gradient to 1e−12 of its largest component, for every model and several sizes
+    /// (including n > one block and K not a multiple of the vector width).
+    #[test]
+    fn vectorized_kernels_equal_the_plain_evaluation() {
+        let mut rng = ChaCha8Rng::seed_from_u64(31);
+        for (n, m) in [(2usize, 1usize), (7, 3), (40, 13), (100, 25), (130, 10)] {
+            let belief = random_belief(&mut rng, n);
+            let pos = random_positions(&mut rng, m);
+            for l in models() {
+                let mut fast = Workspace::new();
+                let mut plain = Workspace { plain: true, ..Workspace::new() };
+                let (mut g_fast, mut g_plain) = (vec![[0.0; 3]; m], vec![[0.0; 3]; m]);
+                let mi_fast = fast.evaluate(&belief, &pos, &l, Some(&mut g_fast));
+                let mi_plain = plain.evaluate(&belief, &pos, &l, Some(&mut g_plain));
+                assert!((mi_fast - mi_plain).abs() <= 1e-12 * mi_plain.abs().max(1e-3), "{l:?} n {n}: {mi_fast} vs {mi_plain}");
+                let scale = g_plain.iter().flatten().fold(1e-12f64, |s, x| s.max(x.abs()));
+                for (a, b) in g_fast.iter().flatten().zip(g_plain.iter().flatten()) {
+                    assert!((a - b).abs() <= 1e-12 * scale, "{l:?} n {n}: {a} vs {b} (scale {scale})");
+                }
+            }
+        }
+    }
+
     #[test]
     fn zero_when_all_clusters_predict_the_same() {
         let mut rng = ChaCha8Rng::seed_from_u64(7);
@@ -597,7 +704,7 @@ mod tests {
 
     #[test]
     fn large_blocked_matmul_path_equals_reference() {
-        // n = 70 > BLOCK_ROWS (two full blocks and a short one), K = 25 or 50: nalgebra's gemm
+        // n = 70: two 35-row blocks, K = 25 or 50: matrixmultiply's gemm
         let mut rng = ChaCha8Rng::seed_from_u64(21);
         let belief = random_belief(&mut rng, 70);
         let pos = random_positions(&mut rng, 25);
