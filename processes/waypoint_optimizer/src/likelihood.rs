@@ -396,6 +396,8 @@ mod chemical_kernel {
         let (radius, q, inv_lambda, s, c, kk) = (p.sensor_radius_m, p.rate, 1.0 / p.lambda, p.sin, p.cos, p.k);
         let aq = radius * q;
         let flush = |v: f64| if v.abs() < 1e-200 { 0.0 } else { v };
+        // two loops (eq 8 and its gradient, then the logarithmic terms): each has half the
+        // dependency chain of one fused loop, so more iterations overlap (−20 % measured)
         for k in 0..k_cols {
             let dx = xs[k] - p.source[0];
             let dy = ys[k] - p.source[1];
@@ -406,24 +408,29 @@ mod chemical_kernel {
             // eq 8: ẑ = a Q / r · exp(−r/λ + (v/2D)·downwind)
             let rate = aq * inv_r * fastmath::exp(downwind * kk - r * inv_lambda);
             let mu = rate * period + floor;
-            let ln_mu = fastmath::ln(mu);
             let radial = -(inv_r + inv_lambda) * inv_r;
             let rp = rate * period;
             let (vx, vy, vz) = (rp * (radial * dx + kk * c), rp * (radial * dy + kk * s), rp * (radial * dz));
-            let va = mu * ln_mu - mu;
-            let vdg = 1.0 / mu;
-            a[k] = va;
             b[k] = mu;
             f[k] = mu;
-            g[k] = ln_mu;
-            da[k] = ln_mu;
-            // ≥ 0 and finite iff r ≥ a and every value is finite: the caller's check
-            db[k] = (va + vdg + vx + vy + vz) * 0.0 + (r - radius);
+            // ≥ 0 and finite iff r ≥ a and every value is finite (completed below): the
+            // caller's check
+            db[k] = (vx + vy + vz) * 0.0 + (r - radius);
             df[k] = 1.0;
-            dg[k] = vdg;
             gx[k] = flush(vx);
             gy[k] = flush(vy);
             gz[k] = flush(vz);
+        }
+        for k in 0..k_cols {
+            let mu = b[k];
+            let ln_mu = fastmath::ln(mu);
+            let va = mu * ln_mu - mu;
+            let vdg = 1.0 / mu;
+            a[k] = va;
+            g[k] = ln_mu;
+            da[k] = ln_mu;
+            dg[k] = vdg;
+            db[k] += (va + vdg) * 0.0;
         }
     }
 
