@@ -198,7 +198,9 @@ pub struct Config {
     pub serial_poll_interval_s: f64,
     /// The MOX sensor.
     pub mox: SensorConfig,
-    /// The MPS sensor.
+    /// The MPS sensor. Keys missing from a `[mps]` table take the MPS preset
+    /// ([`SensorConfig::mps`]), not the MOX one that `SensorConfig::default()` is.
+    #[serde(deserialize_with = "mps_over_preset")]
     pub mps: SensorConfig,
     /// Serial driver timing (both sensors).
     pub driver: DriverConfig,
@@ -214,6 +216,17 @@ pub struct Config {
     /// A sample whose mapped stamp is older than its receipt by more than this (s) resets the
     /// clock mapping. 1 s: serial latency is ~10 ms, a larger lag means the mapping is wrong.
     pub max_sensor_latency_s: f64,
+}
+
+/// Deserializes `[mps]` over the MPS preset: each key given replaces the preset's value whole
+/// (a nested table such as `calibration` is taken as written, with its own defaults), the others
+/// keep the preset's.
+fn mps_over_preset<'de, D: serde::Deserializer<'de>>(deserializer: D) -> Result<SensorConfig, D::Error> {
+    use serde::de::Error as _;
+    let given = toml::Table::deserialize(deserializer)?;
+    let mut merged = toml::Table::try_from(SensorConfig::mps()).map_err(D::Error::custom)?;
+    merged.extend(given);
+    merged.try_into().map_err(D::Error::custom)
 }
 
 impl Default for Config {
@@ -253,4 +266,24 @@ pub enum ConfigError {
         /// What is wrong.
         reason: &'static str,
     },
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_partial_mps_table_keeps_the_mps_preset_for_what_it_omits() {
+        let config: Config = toml::from_str("[mps]\nserial_port = \"/dev/ttyUSB1\"\n").unwrap();
+        let expected = SensorConfig { serial_port: "/dev/ttyUSB1".into(), ..SensorConfig::mps() };
+        assert_eq!(config.mps, expected);
+        assert_ne!(config.mps.sample_rate_hz, SensorConfig::mox().sample_rate_hz);
+        assert_eq!(config.mox, SensorConfig::mox());
+        // unknown keys are still refused, naming the key
+        let error = toml::from_str::<Config>("[mps]\nsample_rate = 1.0\n").unwrap_err().to_string();
+        assert!(error.contains("sample_rate"), "{error}");
+        // a whole table round-trips
+        let text = toml::to_string(&Config::default()).unwrap();
+        assert_eq!(toml::from_str::<Config>(&text).unwrap(), Config::default());
+    }
 }
