@@ -5,6 +5,32 @@
 //! Accuracy: within a few units in the last place of `f64::exp` / `f64::ln` (tested), far below
 //! what the particle weights can resolve.
 
+/// Defines `$name`, which runs `$generic` compiled for AVX2 + FMA when the CPU has them
+/// (chosen at run time) and as it is otherwise. Without it, a `mul_add` outside such a function
+/// is a call to the C library's `fma` (the crate is built for baseline x86-64); both paths are
+/// correctly rounded, so they give the same bits.
+macro_rules! fma_dispatch {
+    ($(#[$meta:meta])* $vis:vis fn $name:ident via $fast:ident = $generic:ident ($($arg:ident : $ty:ty),* $(,)?) $(-> $ret:ty)?) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn $fast($($arg: $ty),*) $(-> $ret)? {
+            $generic($($arg),*)
+        }
+        $(#[$meta])*
+        $vis fn $name($($arg: $ty),*) $(-> $ret)? {
+            #[cfg(target_arch = "x86_64")]
+            {
+                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                    // SAFETY: the CPU supports the features the function was compiled for.
+                    return unsafe { $fast($($arg),*) };
+                }
+            }
+            $generic($($arg),*)
+        }
+    };
+}
+pub(crate) use fma_dispatch;
+
 const LOG2_E: f64 = std::f64::consts::LOG2_E;
 /// ln 2 split for the reduction: the nearest double and the remainder.
 const LN_2: f64 = std::f64::consts::LN_2;
@@ -73,6 +99,51 @@ pub fn ln(x: f64) -> f64 {
     e.mul_add(LN_2, e.mul_add(LN_2_LOW, ln_m))
 }
 
+/// 2/π, and π/2 as a sum of three doubles for the reduction of [`sin_cos`] (with fused
+/// multiply-adds, x − k·π/2 is then accurate to well under an ulp of the result for |k| < 2^17).
+const FRAC_2_PI: f64 = std::f64::consts::FRAC_2_PI;
+const PI_2_HIGH: f64 = 1.570_796_326_794_896_6;
+const PI_2_MID: f64 = 6.123_233_995_736_766e-17;
+const PI_2_LOW: f64 = -1.497_384_904_859_169_8e-33;
+
+/// (sin x, cos x) for |x| ≤ 1e5 (the filter's angles are within a few turns of 0); larger
+/// arguments fall back to `f64::sin_cos`. Branch-free for the usual range: x = kπ/2 + r with
+/// |r| ≤ π/4, then the minimax polynomials of fdlibm's kernel sin/cos (degree 13 / 14) on r and
+/// the quadrant's swap and signs. Accuracy: within a few units in the last place (tested).
+#[inline(always)]
+pub fn sin_cos(x: f64) -> (f64, f64) {
+    if !(x.abs() <= 1e5) {
+        return x.sin_cos();
+    }
+    let shifted = x.mul_add(FRAC_2_PI, ROUND_SHIFT);
+    let k = shifted - ROUND_SHIFT;
+    let quadrant = shifted.to_bits() & 3;
+    let r = (-k).mul_add(PI_2_HIGH, x);
+    let r = (-k).mul_add(PI_2_MID, r);
+    let r = (-k).mul_add(PI_2_LOW, r);
+    let z = r * r;
+    let mut ps: f64 = 1.589_690_995_211_550_1e-10;
+    ps = ps.mul_add(z, -2.505_076_025_340_686_3e-8);
+    ps = ps.mul_add(z, 2.755_731_370_707_006_8e-6);
+    ps = ps.mul_add(z, -1.984_126_982_985_795e-4);
+    ps = ps.mul_add(z, 8.333_333_333_322_49e-3);
+    ps = ps.mul_add(z, -1.666_666_666_666_663_2e-1);
+    let sin = (r * z).mul_add(ps, r);
+    let mut pc: f64 = -1.135_964_755_778_819_5e-11;
+    pc = pc.mul_add(z, 2.087_572_321_298_175e-9);
+    pc = pc.mul_add(z, -2.755_731_435_139_066_3e-7);
+    pc = pc.mul_add(z, 2.480_158_728_947_673e-5);
+    pc = pc.mul_add(z, -1.388_888_888_887_411e-3);
+    pc = pc.mul_add(z, 4.166_666_666_666_66e-2);
+    let cos = (z * z).mul_add(pc, (-0.5f64).mul_add(z, 1.0));
+    match quadrant {
+        0 => (sin, cos),
+        1 => (cos, -sin),
+        2 => (-sin, -cos),
+        _ => (-cos, sin),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -122,5 +193,29 @@ mod tests {
         assert_eq!(ln(1.0), 0.0);
         assert!((ln(std::f64::consts::E) - 1.0).abs() < 1e-15);
         assert!((ln(2.0) - LN_2).abs() < 1e-16);
+    }
+
+    #[test]
+    fn sin_cos_matches_std() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut worst: f64 = 0.0;
+        for i in 0..200_000 {
+            let x: f64 = match i % 3 {
+                0 => rng.gen_range(0.0..std::f64::consts::TAU),
+                1 => rng.gen_range(-20.0..20.0),
+                _ => rng.gen_range(-1e5..1e5),
+            };
+            let (s, c) = sin_cos(x);
+            let (s0, c0) = x.sin_cos();
+            worst = worst.max((s - s0).abs()).max((c - c0).abs());
+        }
+        assert!(worst < 1e-15, "worst absolute error {worst:e}");
+        for x in [0.0, std::f64::consts::FRAC_PI_4, std::f64::consts::FRAC_PI_2, std::f64::consts::PI, 1e6, -3e7] {
+            let (s, c) = sin_cos(x);
+            let (s0, c0) = x.sin_cos();
+            assert!((s - s0).abs() < 1e-15 && (c - c0).abs() < 1e-15, "{x}");
+        }
+        assert_eq!(sin_cos(0.0), (0.0, 1.0));
+        assert!(sin_cos(f64::NAN).0.is_nan());
     }
 }

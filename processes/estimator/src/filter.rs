@@ -8,6 +8,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{Config, ConfigError, LocationTermMode, PriorRanges};
+use crate::fastmath;
 use crate::kmeans::{self, ClusteredBelief};
 use crate::likelihood::{self, LagTerm, PreparedObservation};
 use crate::observation::{self, Observation, RejectReason, SeqWindow, REJECT_REASON_COUNT};
@@ -135,18 +136,85 @@ pub struct ParticleFilter {
     pub(crate) last_share_sent_ns: Option<u64>,
     pub(crate) last_mle: Option<[f64; SOURCE_TERM_COUNT]>,
     pub(crate) lle_indices: Vec<usize>,
+    /// (sin θ, cos θ) of every particle as it is now (derived state, not in snapshots): computed
+    /// where θ changes (prediction, reset, share, restore) and used by the next update.
+    pub(crate) trig: Vec<[f64; 2]>,
+}
+
+/// Particles per prediction RNG stream (fixed, so independent of the rayon split).
+const PREDICT_CHUNK: usize = 512;
+
+/// The ChaCha8 stream of prediction chunk `chunk` in update `update`: the top bit set, so it
+/// never meets the filter's own stream (0) or the clustering streams (1 + update count).
+fn prediction_stream(update: u64, chunk: usize) -> u64 {
+    (1 << 63) | (update << 16) | chunk as u64
 }
 
 /// (sin θ, cos θ) of every particle.
 fn sin_cos_theta(particles: &[[f64; SOURCE_TERM_COUNT]]) -> Vec<[f64; 2]> {
-    particles
-        .iter()
-        .map(|a| {
-            let (s, c) = a[5].sin_cos();
-            [s, c]
-        })
-        .collect()
+    let mut out = vec![[0.0; 2]; particles.len()];
+    sin_cos_into(particles, &mut out);
+    out
 }
+
+#[inline(always)]
+fn sin_cos_into_generic(particles: &[[f64; SOURCE_TERM_COUNT]], out: &mut [[f64; 2]]) {
+    for (a, o) in particles.iter().zip(out.iter_mut()) {
+        let (s, c) = fastmath::sin_cos(a[5]);
+        *o = [s, c];
+    }
+}
+
+fastmath::fma_dispatch!(fn sin_cos_into via sin_cos_into_fma = sin_cos_into_generic(particles: &[[f64; SOURCE_TERM_COUNT]], out: &mut [[f64; 2]]));
+
+/// Eq 7 for one chunk of particles (see `ParticleFilter::predict`).
+#[inline(always)]
+fn predict_chunk_generic(
+    particles: &mut [[f64; SOURCE_TERM_COUNT]],
+    trig: &mut [[f64; 2]],
+    rng: &mut ChaCha8Rng,
+    rw: &crate::config::RandomWalk,
+    prior: &PriorRanges,
+) {
+    let circular = prior.wind_direction_is_circular();
+    let sigma = [rw.height_m, rw.rate, rw.wind_speed_m_s, rw.wind_direction_rad, rw.diffusivity_m2_s, rw.lifetime_s];
+    for (a, sc) in particles.iter_mut().zip(trig.iter_mut()) {
+        let [s, c] = *sc;
+        let n_along: f64 = rng.sample(StandardNormal);
+        let n_cross: f64 = rng.sample(StandardNormal);
+        let (da, dc) = (rw.along_wind_m * n_along, rw.cross_wind_m * n_cross);
+        a[0] = reflect(a[0] + c * da - s * dc, prior.lower[0], prior.upper[0]);
+        a[1] = reflect(a[1] + s * da + c * dc, prior.lower[1], prior.upper[1]);
+        for (k, sd) in sigma.iter().enumerate() {
+            let j = k + 2;
+            let z: f64 = rng.sample(StandardNormal);
+            let v = a[j] + sd * z;
+            a[j] = if j == 5 && circular { wrap_angle(v, prior.lower[5]) } else { reflect(v, prior.lower[j], prior.upper[j]) };
+        }
+        let (s, c) = fastmath::sin_cos(a[5]);
+        *sc = [s, c];
+    }
+}
+
+fastmath::fma_dispatch!(fn predict_chunk via predict_chunk_fma = predict_chunk_generic(
+    particles: &mut [[f64; SOURCE_TERM_COUNT]],
+    trig: &mut [[f64; 2]],
+    rng: &mut ChaCha8Rng,
+    rw: &crate::config::RandomWalk,
+    prior: &PriorRanges,
+));
+
+/// Eq 3's products for one chunk: w · e^{ll − shift}, exactly 0 below e^−708 (as `f64::exp`
+/// would give; fastmath's exp clamps there).
+#[inline(always)]
+fn reweight_chunk_generic(new: &mut [f64], weights: &[f64], log_likelihood: &[f64], shift: f64) {
+    for ((n, w), ll) in new.iter_mut().zip(weights).zip(log_likelihood) {
+        let x = ll - shift;
+        *n = if x < -708.0 { 0.0 } else { w * fastmath::exp(x) };
+    }
+}
+
+fastmath::fma_dispatch!(fn reweight_chunk via reweight_chunk_fma = reweight_chunk_generic(new: &mut [f64], weights: &[f64], log_likelihood: &[f64], shift: f64));
 
 /// Draws one particle from the uniform prior.
 fn sample_prior(prior: &PriorRanges, rng: &mut ChaCha8Rng) -> [f64; SOURCE_TERM_COUNT] {
@@ -201,7 +269,9 @@ impl ParticleFilter {
             last_share_sent_ns: None,
             last_mle: None,
             lle_indices: Vec::new(),
+            trig: Vec::new(),
         };
+        filter.trig = sin_cos_theta(&filter.particles);
         filter.select_lles();
         Ok(filter)
     }
@@ -314,7 +384,10 @@ impl ParticleFilter {
         };
         // sin/cos θ of every particle, once per update: the likelihood, the estimate and the
         // prediction all use the θ the particles hold now (resampling permutes them along).
-        let mut trig = sin_cos_theta(&self.particles);
+        let mut trig = std::mem::take(&mut self.trig);
+        if trig.len() != self.particles.len() {
+            trig = sin_cos_theta(&self.particles);
+        }
         let log_likelihood = self.log_likelihoods(&prepared, chi_now, chi_previous, &trig);
         let best = log_likelihood.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         let collapsed = !best.is_finite()
@@ -334,7 +407,8 @@ impl ParticleFilter {
         if resampled {
             self.resample(&mut trig);
         }
-        self.predict(&trig);
+        self.predict(&mut trig);
+        self.trig = trig;
         self.select_lles();
         self.last_update_stamp_ns = Some(now_ns);
         Some(UpdateOutput { estimate, resampled, reset, rejected })
@@ -425,11 +499,7 @@ impl ParticleFilter {
         let mut new = vec![0.0; self.weights.len()];
         new.par_chunks_mut(PARALLEL_CHUNK)
             .zip(self.weights.par_chunks(PARALLEL_CHUNK).zip(log_likelihood.par_chunks(PARALLEL_CHUNK)))
-            .for_each(|(n, (w, ll))| {
-                for i in 0..n.len() {
-                    n[i] = w[i] * (ll[i] - shift).exp();
-                }
-            });
+            .for_each(|(n, (w, ll))| reweight_chunk(n, w, ll, shift));
         let mut total: f64 = new.iter().sum();
         if !(total.is_finite() && total > 0.0 && total >= f64::MIN_POSITIVE) {
             // The weights and the likelihood disagree so much that the product underflows:
@@ -545,25 +615,24 @@ impl ParticleFilter {
     /// Eq 7 prediction: a Gaussian random walk whose x/y covariance is rotated by each particle's
     /// own θ (along-wind σ_xs, cross-wind σ_ys), then folded back into the prior support
     /// (reflection; θ wraps when the prior is the full circle).
-    /// `trig`: sin/cos of each particle's θ before the step.
-    fn predict(&mut self, trig: &[[f64; 2]]) {
+    /// `trig`: sin/cos of each particle's θ before the step, replaced by those after it.
+    ///
+    /// Runs in parallel over fixed chunks of `PREDICT_CHUNK` particles, each drawing from its own
+    /// ChaCha8 stream of the filter's key ([`prediction_stream`]: the update count and the chunk
+    /// index), so the draws do not depend on the number of threads, and a restored filter (same
+    /// key, same update count) draws the same numbers.
+    fn predict(&mut self, trig: &mut [[f64; 2]]) {
         let rw = self.config.random_walk;
         let prior = self.config.prior;
-        let circular = prior.wind_direction_is_circular();
-        let sigma = [rw.height_m, rw.rate, rw.wind_speed_m_s, rw.wind_direction_rad, rw.diffusivity_m2_s, rw.lifetime_s];
-        for (a, &[s, c]) in self.particles.iter_mut().zip(trig) {
-            let n_along: f64 = self.rng.sample(StandardNormal);
-            let n_cross: f64 = self.rng.sample(StandardNormal);
-            let (da, dc) = (rw.along_wind_m * n_along, rw.cross_wind_m * n_cross);
-            a[0] = reflect(a[0] + c * da - s * dc, prior.lower[0], prior.upper[0]);
-            a[1] = reflect(a[1] + s * da + c * dc, prior.lower[1], prior.upper[1]);
-            for (k, sd) in sigma.iter().enumerate() {
-                let j = k + 2;
-                let z: f64 = self.rng.sample(StandardNormal);
-                let v = a[j] + sd * z;
-                a[j] = if j == 5 && circular { wrap_angle(v, prior.lower[5]) } else { reflect(v, prior.lower[j], prior.upper[j]) };
-            }
-        }
+        let key = self.rng.get_seed();
+        let update = self.counters.updates;
+        self.particles.par_chunks_mut(PREDICT_CHUNK).zip(trig.par_chunks_mut(PREDICT_CHUNK)).enumerate().for_each(
+            |(chunk, (particles, trig))| {
+                let mut rng = ChaCha8Rng::from_seed(key);
+                rng.set_stream(prediction_stream(update, chunk));
+                predict_chunk(particles, trig, &mut rng, &rw, &prior);
+            },
+        );
     }
 
     /// Eq 6: the MAX_AGENTS lowest-weight particles, ties (e.g. after resampling) broken by the
@@ -615,6 +684,10 @@ impl ParticleFilter {
             p[5] = wrap_angle(p[5], self.config.prior.lower[5]);
         }
         self.particles[slot] = p;
+        if let Some(sc) = self.trig.get_mut(slot) {
+            let (s, c) = fastmath::sin_cos(p[5]);
+            *sc = [s, c];
+        }
         self.weights[slot] = 1.0 / self.particles.len() as f64;
         let total: f64 = self.weights.iter().sum();
         for w in &mut self.weights {

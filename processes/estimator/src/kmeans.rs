@@ -92,7 +92,7 @@ fn feature_of(
         f[k] = (a[i] - prior.lower[i]) * scale[i];
         k += 1;
     }
-    let (s, c) = a[5].sin_cos();
+    let (s, c) = crate::fastmath::sin_cos(a[5]);
     if circular {
         f[7] = c / std::f64::consts::TAU;
         f[8] = s / std::f64::consts::TAU;
@@ -420,7 +420,10 @@ struct Columns {
     cos_theta: Vec<f64>,
 }
 
-fn build_columns(particles: &[[f64; SOURCE_TERM_COUNT]], prior: &PriorRanges) -> Columns {
+crate::fastmath::fma_dispatch!(fn build_columns via build_columns_fma = build_columns_generic(particles: &[[f64; SOURCE_TERM_COUNT]], prior: &PriorRanges) -> Columns);
+
+#[inline(always)]
+fn build_columns_generic(particles: &[[f64; SOURCE_TERM_COUNT]], prior: &PriorRanges) -> Columns {
     let n = particles.len();
     let circular = prior.wind_direction_is_circular();
     let scale = feature_scale(prior);
@@ -1067,7 +1070,7 @@ pub fn weighted_kmeans_reference<R: Rng>(
         for j in 0..SOURCE_TERM_COUNT {
             sums[c][j] += w * particles[i][j];
         }
-        let (s, co) = particles[i][5].sin_cos();
+        let (s, co) = crate::fastmath::sin_cos(particles[i][5]);
         trig[c][0] += w * s;
         trig[c][1] += w * co;
     }

@@ -181,24 +181,45 @@ impl ParticleColumns {
     /// The constants of `particles`, with their (sin θ, cos θ) already computed.
     pub fn new(particles: &[[f64; SOURCE_TERM_COUNT]], sin_cos_theta: &[[f64; 2]]) -> Self {
         let mut c = Self::default();
-        for (alpha, sc) in particles.iter().zip(sin_cos_theta) {
-            let q = alpha[term::RATE].max(0.0);
-            let v = alpha[term::WIND_SPEED];
-            let diff = alpha[term::DIFFUSIVITY].max(MIN_POSITIVE_TERM);
-            let lambda = plume_length_m(v, diff, alpha[term::LIFETIME]);
-            let k = v / (2.0 * diff);
-            c.x.push(alpha[term::X]);
-            c.y.push(alpha[term::Y]);
-            c.z.push(alpha[term::Z]);
-            c.q.push(q);
-            c.ln_q.push(q.ln());
-            c.inverse_lambda.push(1.0 / lambda);
-            c.k_cos.push(k * sc[1]);
-            c.k_sin.push(k * sc[0]);
-        }
+        fill_columns(&mut c, particles, sin_cos_theta);
         c
     }
 }
+
+#[inline(always)]
+fn fill_columns_generic(c: &mut ParticleColumns, particles: &[[f64; SOURCE_TERM_COUNT]], sin_cos_theta: &[[f64; 2]]) {
+    let n = particles.len().min(sin_cos_theta.len());
+    for column in [&mut c.x, &mut c.y, &mut c.z, &mut c.q, &mut c.ln_q, &mut c.inverse_lambda, &mut c.k_cos, &mut c.k_sin] {
+        column.clear();
+        column.resize(n, 0.0);
+    }
+    let (particles, sin_cos_theta) = (&particles[..n], &sin_cos_theta[..n]);
+    // index loops over equal-length slices: branch-free, so they vectorize (divisions included)
+    for i in 0..n {
+        let alpha = &particles[i];
+        let q = alpha[term::RATE].max(0.0);
+        let v = alpha[term::WIND_SPEED];
+        let diff = alpha[term::DIFFUSIVITY].max(MIN_POSITIVE_TERM);
+        let lambda = plume_length_m(v, diff, alpha[term::LIFETIME]);
+        let k = v / (2.0 * diff);
+        c.x[i] = alpha[term::X];
+        c.y[i] = alpha[term::Y];
+        c.z[i] = alpha[term::Z];
+        c.q[i] = q;
+        // fastmath's ln needs a positive normal argument; below it (Q = 0 or subnormal) −∞,
+        // which every use floors at ln min_expected_count exactly as ln Q itself would be
+        c.ln_q[i] = if q >= f64::MIN_POSITIVE { crate::fastmath::ln(q) } else { f64::NEG_INFINITY };
+        c.inverse_lambda[i] = 1.0 / lambda;
+        c.k_cos[i] = k * sin_cos_theta[i][1];
+        c.k_sin[i] = k * sin_cos_theta[i][0];
+    }
+}
+
+crate::fastmath::fma_dispatch!(fn fill_columns via fill_columns_fma = fill_columns_generic(
+    c: &mut ParticleColumns,
+    particles: &[[f64; SOURCE_TERM_COUNT]],
+    sin_cos_theta: &[[f64; 2]],
+));
 
 /// r², r, whether r ≥ a, and the eq 8 exponent (see [`poisson_log_likelihood`]) for one
 /// (observation, particle) pair.

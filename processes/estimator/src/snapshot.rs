@@ -303,6 +303,7 @@ impl ParticleFilter {
             last_share_sent_ns: (snapshot.last_share_valid != 0).then_some(snapshot.last_share_sent_ns),
             last_mle: (snapshot.last_mle_valid != 0).then_some(snapshot.last_mle),
             lle_indices,
+            trig: Vec::new(), // recomputed by the next update
         })
     }
 }
