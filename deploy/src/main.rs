@@ -175,6 +175,12 @@ fn run_bench(which: &str, quick: bool) -> Result<()> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // A campaign runs hundreds of trials in this process: every stage's routine info lines and
+    // start-up warnings would be thousands of lines around the progress. Errors only, unless
+    // RUST_LOG says otherwise. (Set before any thread exists.)
+    if matches!(cli.command, Command::Campaign(_)) && std::env::var_os("RUST_LOG").is_none() {
+        std::env::set_var("RUST_LOG", "error");
+    }
     // An in-process mission's stage spans are in this process: its --trace is written here.
     let own_trace = match &cli.command {
         Command::Mission(args) if args.in_process => args.trace.clone(),
