@@ -260,9 +260,22 @@ fn render_err<E: std::fmt::Debug>(e: E) -> ToolError {
     ToolError::Render(format!("{e:?}"))
 }
 
-/// `demait tool infomap`: the single-robot MI field over the area as an SVG (colour: blue = 0
-/// to red = the field's maximum), with the eq 18 gradient as arrows (length ∝ |∇I|, the longest
-/// one cell-spacing) and the clusters' source positions as white dots, as in Fig 4.
+/// The title line of an info map: the sensor model, its noise parameter and the altitude.
+fn infomap_title(model: &SensorModel, altitude_m: f64) -> String {
+    let sensor = match model {
+        SensorModel::Chemical(c) => format!("Chemical sensor (Poisson, eq 15, f_s = {} Hz)", c.sample_rate_hz),
+        SensorModel::Range(r) => format!("Range sensor (Gaussian, eq 21, σ = {} m)", r.sigma_m),
+        SensorModel::Bearing(b) => format!("Bearing sensor (Gaussian, eq 21, σ = {} rad)", b.sigma_rad),
+    };
+    format!("{sensor}: MI at z = {altitude_m:.1} m")
+}
+
+/// `demait tool infomap`: the single-robot MI field over the area as an SVG, as in the paper's
+/// Fig 4 (a)–(c): a title naming the sensor model, x/y axes with ticks in metres, the field in
+/// colour (blue = 0 to red = the field's maximum) with a colour bar in nats, the eq 18 gradient
+/// as black arrows (length ∝ |∇I|, the longest one arrow spacing; its value in the footer) and
+/// the clusters' source positions as white dots (area ∝ weight). The plot area keeps the
+/// map's aspect ratio (metres are square).
 pub fn infomap_svg(belief_json: &str, sensor: SensorKind, options: &InfomapOptions) -> Result<String, ToolError> {
     let belief = parse_belief(belief_json)?;
     let model = sensor.model();
@@ -286,13 +299,39 @@ pub fn infomap_svg(belief_json: &str, sensor: SensorKind, options: &InfomapOptio
         }
     }
 
-    let size = options.size_px.clamp(100, 4000);
+    // layout (px): title, plot (aspect of the area), x labels, footer; y labels left, colour
+    // bar right
+    let side = f64::from(options.size_px.clamp(200, 4000));
+    let (title_px, footer_px, x_label_px, y_label_px, bar_px, margin_px) = (34.0, 26.0, 44.0, 56.0, 120.0, 12.0);
+    let plot = (side - x_label_px - title_px - footer_px - 2.0 * margin_px).max(50.0);
+    let aspect = ((hi[0] - lo[0]) / (hi[1] - lo[1])).clamp(0.5, 2.0);
+    let (plot_w, plot_h) = (plot * aspect, plot);
+    let width = (y_label_px + plot_w + bar_px + 2.0 * margin_px).round() as u32;
+    let height = (title_px + plot_h + x_label_px + footer_px + 2.0 * margin_px).round() as u32;
+    let main_w = (y_label_px + plot_w + 2.0 * margin_px).round() as u32;
+    let top = if max_value > 0.0 { max_value } else { 1.0 };
+    let title = infomap_title(&model, field.altitude_m);
+    let footer = if max_grad > 0.0 {
+        format!("arrows: gradient of MI (eq 18), longest = {max_grad:.3} nats/m; dots: clusters (area ~ weight)")
+    } else {
+        "gradient of MI is zero everywhere; dots: clusters (area ~ weight)".to_string()
+    };
+    let (_, w) = belief.usable();
+    let w_max = w.iter().fold(0.0f64, |m, &x| m.max(x));
+
     let mut svg = String::new();
     {
-        let root = SVGBackend::with_string(&mut svg, (size, size)).into_drawing_area();
+        let root = SVGBackend::with_string(&mut svg, (width, height)).into_drawing_area();
         root.fill(&WHITE).map_err(render_err)?;
-        let mut chart = ChartBuilder::on(&root)
-            .margin(10)
+        let root = root.titled(&title, ("sans-serif", 20)).map_err(render_err)?;
+        let (body, foot) = root.split_vertically(height.saturating_sub(title_px as u32 + footer_px as u32));
+        foot.draw(&Text::new(footer, (margin_px as i32, 4), ("sans-serif", 15))).map_err(render_err)?;
+        let (main, bar) = body.split_horizontally(main_w);
+
+        let mut chart = ChartBuilder::on(&main)
+            .margin(margin_px as u32)
+            .x_label_area_size(x_label_px as u32)
+            .y_label_area_size(y_label_px as u32)
             .build_cartesian_2d(lo[0]..hi[0], lo[1]..hi[1])
             .map_err(render_err)?;
         let (dx, dy) = ((hi[0] - lo[0]) / cells as f64, (hi[1] - lo[1]) / cells as f64);
@@ -304,6 +343,20 @@ pub fn infomap_svg(belief_json: &str, sensor: SensorKind, options: &InfomapOptio
                 let t = if max_value > 0.0 { field.values[k] / max_value } else { 0.0 };
                 Rectangle::new([(x0, y0), (x0 + dx, y0 + dy)], colour(t).filled())
             }))
+            .map_err(render_err)?;
+        // axes after the field so that the ticks are on top
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .x_labels(6)
+            .y_labels(6)
+            .x_desc("x (m, east)")
+            .y_desc("y (m, north)")
+            .x_label_formatter(&|v| format!("{v:.0}"))
+            .y_label_formatter(&|v| format!("{v:.0}"))
+            .label_style(("sans-serif", 15))
+            .axis_desc_style(("sans-serif", 17))
+            .draw()
             .map_err(render_err)?;
         if arrows > 0 && max_grad > 0.0 {
             let spacing = ((hi[0] - lo[0]) / arrows as f64).min((hi[1] - lo[1]) / arrows as f64);
@@ -328,11 +381,46 @@ pub fn infomap_svg(belief_json: &str, sensor: SensorKind, options: &InfomapOptio
             }
         }
         let (idx, _) = belief.usable();
+        let radius = |wi: f64| if w_max > 0.0 { (2.0 + 5.0 * (wi / w_max).sqrt()).round() as i32 } else { 3 };
         chart
-            .draw_series(idx.iter().map(|&i| {
+            .draw_series(idx.iter().zip(&w).map(|(&i, &wi)| {
                 let a = &belief.centroids[i];
-                Circle::new((a[0], a[1]), 4, WHITE.filled())
+                Circle::new((a[0], a[1]), radius(wi), WHITE.filled())
             }))
+            .map_err(render_err)?;
+        chart
+            .draw_series(idx.iter().zip(&w).map(|(&i, &wi)| {
+                let a = &belief.centroids[i];
+                Circle::new((a[0], a[1]), radius(wi), BLACK.stroke_width(1))
+            }))
+            .map_err(render_err)?;
+
+        // colour bar: the same map from 0 to the maximum, ticks in nats
+        let mut bar_chart = ChartBuilder::on(&bar)
+            .margin_top(margin_px as u32)
+            .margin_bottom((margin_px + x_label_px) as u32)
+            .margin_left(8)
+            .margin_right(4)
+            .set_label_area_size(LabelAreaPosition::Right, 64)
+            .build_cartesian_2d(0.0..1.0, 0.0..top)
+            .map_err(render_err)?;
+        let steps = 128;
+        bar_chart
+            .draw_series((0..steps).map(|s| {
+                let (a, b) = (s as f64 / steps as f64, (s + 1) as f64 / steps as f64);
+                Rectangle::new([(0.0, a * top), (1.0, b * top)], colour(0.5 * (a + b)).filled())
+            }))
+            .map_err(render_err)?;
+        bar_chart
+            .configure_mesh()
+            .disable_mesh()
+            .disable_x_axis()
+            .y_labels(6)
+            .y_desc("MI (nats)")
+            .y_label_formatter(&|v| format!("{v:.2}"))
+            .label_style(("sans-serif", 15))
+            .axis_desc_style(("sans-serif", 17))
+            .draw()
             .map_err(render_err)?;
         root.present().map_err(render_err)?;
     }
@@ -384,6 +472,10 @@ mod tests {
             let kind: SensorKind = s.parse().unwrap();
             let svg = infomap_svg(TWO, kind, &InfomapOptions { cells: 10, arrows: 5, size_px: 200, ..Default::default() }).unwrap();
             assert!(svg.starts_with("<svg") && svg.contains("<rect"), "{s}");
+            // a title naming the sensor, axis titles in metres, the colour bar's unit
+            assert!(svg.contains(&format!("{}{} sensor", s[..1].to_uppercase(), &s[1..])), "{s}: no title");
+            assert!(svg.contains("x (m, east)") && svg.contains("y (m, north)") && svg.contains("MI (nats)"), "{s}");
+            assert!(svg.contains("<circle"), "{s}: no clusters");
         }
         assert!("sonar".parse::<SensorKind>().is_err());
     }
