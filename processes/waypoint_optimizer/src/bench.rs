@@ -68,8 +68,9 @@ fn mi_grad_ms<L: Likelihood>(belief: &ClusterBelief, pos: &[[f64; 3]], l: &L, th
     })
 }
 
-/// The cross-term product C = F·Gᵀ (n × K by K × n) alone: the hand loop used by
-/// [`Workspace::evaluate`] vs nalgebra's matmul, single thread (µs).
+/// The cross-term product C = F·Gᵀ (n × K by K × n) alone: a four-accumulator hand loop vs
+/// nalgebra's matmul (matrixmultiply, which [`Workspace::evaluate`] calls directly), single
+/// thread (µs).
 fn cross_term_us(n: usize, k: usize, reps: usize) -> (f64, f64) {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let f: Vec<f64> = (0..n * k).map(|_| rng.gen_range(0.0..10.0)).collect();
