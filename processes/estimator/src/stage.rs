@@ -41,10 +41,10 @@ pub struct StageConfig {
     pub filter: Config,
     /// Minimum interval between two `ClusteredBelief` publications (s). 1 s: the waypoint
     /// optimizer replans at f_p = 1 Hz (ARCHITECTURE.md, paper 4.3) and reads only the newest
-    /// clustered belief, while k-means is the costly part of the stage: measured 124 ms for
-    /// 10k → 100 against 12 ms per 10k × 10 update (`bench_json(true)`, release, machine under
-    /// heavy build load; the ratio ≈ 10 is what matters). Clustering at every update (2.5 Hz per
-    /// robot, more with team data) would be wasted work.
+    /// clustered belief, while k-means is the costly part of the stage: 10k → 100 measured about
+    /// 2.5–3× one 10k × 10 update (`demait bench estimator`, `kmeans_10k_to_100` against
+    /// `update_10k_x10`, same sitting). Clustering at every update (≈ 4 Hz per robot with team
+    /// data) would be wasted work.
     pub clustered_belief_min_interval_s: f64,
     /// Minimum interval between two `Belief` publications (s). 0 = after every update: the
     /// belief is what a restarted estimator resumes from, and a belief older than the

@@ -371,7 +371,7 @@ fn all_likelihoods_underflow_resets_the_belief_without_nan() {
 /// The stage's clustering (single precision, tolerance-stopped Lloyd) against the
 /// double-precision reference with 8 Lloyd passes and the same k-means++ stream, on 10k-particle
 /// ring-of-sensors beliefs after 0, 5 and 20 updates, three seeds: the weighted within-cluster
-/// sum of squares within 3 % of the reference's (measured worst 1.7 % over 5 seeds × 6 points).
+/// sum of squares within 3 % of the reference's (measured worst 2.7 % over 5 seeds × 6 points).
 #[test]
 fn stage_kmeans_is_within_three_percent_of_the_reference() {
     let wcss = |f: &ParticleFilter, c: &ClusteredBelief| {
