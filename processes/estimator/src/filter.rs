@@ -354,8 +354,13 @@ impl ParticleFilter {
     }
 
     /// Folds every queued observation as one batch (eq 12, 3, 13, 7). `None` when nothing was
-    /// queued (or everything was rejected at the update).
+    /// queued (or everything was rejected at the update). Runs inside the rayon pool
+    /// (`rayon::scope`), so its parallel steps are not each handed over from the caller's thread.
     pub fn update(&mut self, now_ns: u64) -> Option<UpdateOutput> {
+        rayon::scope(|_| self.update_in_pool(now_ns))
+    }
+
+    fn update_in_pool(&mut self, now_ns: u64) -> Option<UpdateOutput> {
         let mut batch = std::mem::take(&mut self.queue);
         self.queue = Vec::with_capacity(MAX_QUEUED_OBSERVATIONS);
         // Arrival order must not matter: fold in (agent, sensor, seq) order.
@@ -716,16 +721,22 @@ impl ParticleFilter {
     /// `kmeans_iterations` Lloyd passes, stopped early by `kmeans_tolerance`). Draws from the
     /// filter's ChaCha8 key on a stream of its own (1 + update count), so clustering is a pure
     /// function of the filter state and calling it (or not) never changes the belief.
+    ///
+    /// Runs inside the rayon pool (`rayon::scope`): called from a thread outside it (the
+    /// stage's), each of the clustering's ~110 parallel steps would otherwise be handed to the
+    /// pool and waited for separately.
     pub fn clustered_belief(&self) -> ClusteredBelief {
-        kmeans::weighted_kmeans_fast(
-            &self.particles,
-            &self.weights,
-            self.config.cluster_count,
-            self.config.kmeans_iterations,
-            self.config.kmeans_tolerance,
-            &self.config.prior,
-            &mut self.clustering_rng(),
-        )
+        rayon::scope(|_| {
+            kmeans::weighted_kmeans_fast(
+                &self.particles,
+                &self.weights,
+                self.config.cluster_count,
+                self.config.kmeans_iterations,
+                self.config.kmeans_tolerance,
+                &self.config.prior,
+                &mut self.clustering_rng(),
+            )
+        })
     }
 
     /// The reference clustering ([`kmeans::weighted_kmeans`]: double precision, exact
