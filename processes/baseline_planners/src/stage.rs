@@ -187,7 +187,7 @@ pub struct ClusteringStage {
     belief_stamp: Option<(u64, u64)>,
     estimate_stamp_ns: Option<u64>,
     own: Option<(u64, [f64; 3])>,
-    teammates: Vec<Teammate>,
+    teammates: runtime::team::TeammateTable,
     seq: u64,
     counters: ClusteringCounters,
 }
@@ -213,7 +213,7 @@ impl ClusteringStage {
             belief_stamp: None,
             estimate_stamp_ns: None,
             own: None,
-            teammates: Vec::new(),
+            teammates: runtime::team::TeammateTable::new(agent, TEAMMATE_TABLE_CAPACITY),
             seq: 0,
             counters: ClusteringCounters::default(),
         })
@@ -269,21 +269,12 @@ impl ClusteringStage {
                 *own = Some((m.header.stamp_ns, m.position_m));
             }
         });
-        let (agent, teammates) = (self.agent, &mut self.teammates);
+        let teammates = &mut self.teammates;
         ctx.take(self.neighbors_in, |m| {
-            if m.header.agent == agent || !finite3(m.position_m) {
+            if teammates.hear(m).is_err() {
                 counters.inputs_rejected += 1;
-                return;
-            }
-            let heard = Teammate { agent: m.header.agent, position_m: m.position_m, heard_ns: m.header.stamp_ns };
-            match teammates.iter_mut().find(|t| t.agent == heard.agent) {
-                Some(known) if heard.heard_ns >= known.heard_ns => *known = heard,
-                Some(_) => {}
-                None => teammates.push(heard),
             }
         });
-        self.teammates.sort_by(|a, b| b.heard_ns.cmp(&a.heard_ns).then(a.agent.cmp(&b.agent)));
-        self.teammates.truncate(TEAMMATE_TABLE_CAPACITY);
     }
 }
 
@@ -301,7 +292,8 @@ impl Stage for ClusteringStage {
         if !self.planner.poll_replan(now) {
             return Ok(());
         }
-        let mut mates = self.teammates.clone();
+        let mut mates: Vec<Teammate> =
+            self.teammates.heard().iter().map(|t| Teammate { agent: t.agent, position_m: t.position_m, heard_ns: t.heard_ns }).collect();
         // the team for the assignment: at most MAX_AGENTS, the most recently heard first
         mates.truncate(MAX_AGENTS.saturating_sub(1));
         let plan = self.planner.plan(now, (self.agent, position), &mates);

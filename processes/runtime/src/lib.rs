@@ -34,6 +34,7 @@ pub mod logging;
 pub mod memory;
 pub mod process;
 pub mod stage;
+pub mod team;
 
 pub use clock::{monotonic_ns, Clock, LockstepClock, WallClock};
 pub use config::{load_config, ConfigError, CONFIG_EXIT_CODE};

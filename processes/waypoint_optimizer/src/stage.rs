@@ -116,7 +116,7 @@ pub struct WaypointOptimizerStage {
     belief: Option<KeptBelief>,
     /// Own position and its stamp.
     own: Option<(u64, [f64; 3])>,
-    teammates: Vec<Teammate>,
+    teammates: runtime::team::TeammateTable,
     seq: u64,
     counters: StageCounters,
     last_plan: Option<Plan>,
@@ -168,7 +168,7 @@ impl WaypointOptimizerStage {
             waypoints_out: ports.output::<WaypointsTopic>(agent),
             belief: None,
             own: None,
-            teammates: Vec::new(),
+            teammates: runtime::team::TeammateTable::new(agent, TEAMMATE_TABLE_CAPACITY),
             seq: 0,
             counters: StageCounters::default(),
             last_plan: None,
@@ -212,22 +212,12 @@ impl WaypointOptimizerStage {
                 *own = Some((m.header.stamp_ns, m.position_m));
             }
         });
-        let (agent, teammates) = (self.agent, &mut self.teammates);
+        let teammates = &mut self.teammates;
         ctx.take(self.neighbors_in, |m| {
-            if m.header.agent == agent || !finite3(m.position_m) {
+            if teammates.hear(m).is_err() {
                 counters.neighbor_states_rejected += 1;
-                return;
-            }
-            let heard = Teammate { agent: m.header.agent, position: m.position_m, heard_ns: m.header.stamp_ns };
-            match teammates.iter_mut().find(|t| t.agent == heard.agent) {
-                Some(known) if heard.heard_ns >= known.heard_ns => *known = heard,
-                Some(_) => {}
-                None => teammates.push(heard),
             }
         });
-        // most recently heard first (ties: lowest id), so the team keeps the freshest robots
-        self.teammates.sort_by(|a, b| b.heard_ns.cmp(&a.heard_ns).then(a.agent.cmp(&b.agent)));
-        self.teammates.truncate(TEAMMATE_TABLE_CAPACITY);
     }
 
     fn compute_time_ns(&self, measured_ns: u64) -> u64 {
@@ -252,7 +242,9 @@ impl Stage for WaypointOptimizerStage {
         if !self.optimizer.poll_replan(now) {
             return Ok(());
         }
-        let mut team = self.optimizer.select_team((self.agent, own_position), &self.teammates, now);
+        let heard: Vec<Teammate> =
+            self.teammates.heard().iter().map(|t| Teammate { agent: t.agent, position: t.position_m, heard_ns: t.heard_ns }).collect();
+        let mut team = self.optimizer.select_team((self.agent, own_position), &heard, now);
         team.truncate(MAX_AGENTS);
         let started = Instant::now();
         let result = self.optimizer.plan(&kept.belief, &team, self.agent);
