@@ -596,6 +596,12 @@ pub fn run(args: MissionArgs) -> Result<()> {
     }
     let scenario = load_scenario(&args)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    // A reused DIR may hold an earlier run's per-process traces (e.g. of robots this run does
+    // not have): only this run's files may be merged.
+    let trace_dir = args.out.join("trace");
+    if trace_dir.exists() {
+        std::fs::remove_dir_all(&trace_dir).with_context(|| format!("cannot clear {}", trace_dir.display()))?;
+    }
     let criterion = SuccessCriterion { confirmation_s: args.confirm_s, ..SuccessCriterion::default() };
     eprintln!(
         "demait mission: scenario {} · {} robots · planner {} · seed {} · {}",
