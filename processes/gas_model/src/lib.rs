@@ -61,6 +61,7 @@ impl Default for PlumeModel {
 }
 
 /// Eq 9 with σ = D: the plume's characteristic length λ (m).
+#[inline]
 pub fn plume_length_m(wind_speed_m_s: f64, diffusivity_m2_s: f64, lifetime_s: f64) -> f64 {
     let d = diffusivity_m2_s.max(MIN_POSITIVE_TERM);
     let tau = lifetime_s.max(MIN_POSITIVE_TERM);
@@ -72,6 +73,7 @@ impl PlumeModel {
     ///
     /// Total: any finite input gives a finite, non-negative result (an underflow gives 0; a
     /// non-finite input gives NaN, which callers reject before it reaches here).
+    #[inline]
     pub fn encounter_rate(&self, position: [f64; 3], alpha: &[f64; SOURCE_TERM_COUNT]) -> f64 {
         self.encounter_rate_and_gradient(position, alpha).0
     }
@@ -147,12 +149,14 @@ pub struct SensorLag {
 
 impl SensorLag {
     /// The sensor output after `dt_s` seconds of input `input`, starting from `previous_output`.
+    #[inline]
     pub fn step(&self, previous_output: f64, input: f64, dt_s: f64) -> f64 {
         let decay = self.decay(previous_output, input, dt_s);
         decay * previous_output + (1.0 - decay) * input
     }
 
     /// `e^{−Δ/ε}` with ε chosen by eq 11's switch (rise when `input > previous_output`).
+    #[inline]
     pub fn decay(&self, previous_output: f64, input: f64, dt_s: f64) -> f64 {
         let eps = if input > previous_output {
             self.rise_time_constant_s
@@ -172,12 +176,14 @@ impl SensorLag {
 /// μ is floored at `min_mean` so that an observation where the model predicts nothing has a
 /// finite (very small) likelihood instead of −∞; this is what keeps eq 12 from producing NaN
 /// weights when every particle misses.
+#[inline]
 pub fn poisson_ln_pmf(k: u64, mean: f64, min_mean: f64) -> f64 {
     let mu = mean.max(min_mean);
     k as f64 * mu.ln() - mu - ln_factorial(k)
 }
 
 /// `ln k!`, exact by summation for small k and Stirling's series above.
+#[inline]
 pub fn ln_factorial(k: u64) -> f64 {
     if k < 32 {
         let mut s = 0.0;
@@ -193,6 +199,7 @@ pub fn ln_factorial(k: u64) -> f64 {
 }
 
 /// Kullback–Leibler divergence between two Poisson distributions, `D(P(μ_i) ‖ P(μ_j))`.
+#[inline]
 pub fn poisson_kl(mean_i: f64, mean_j: f64) -> f64 {
     if mean_i <= 0.0 {
         return mean_j;
