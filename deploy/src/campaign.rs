@@ -56,6 +56,10 @@ pub enum CampaignCommand {
         /// Output folder (summary.json, timing.json, success.svg, box.svg).
         #[arg(long, default_value = "campaign-out")]
         out: PathBuf,
+        /// Summarize the trials that are there even when shards are missing (an interim look at
+        /// a campaign still running); each planner's `trials` then says how many were counted.
+        #[arg(long)]
+        partial: bool,
     },
 }
 
@@ -199,7 +203,7 @@ pub struct ShardFile {
 /// Runs `demait campaign`.
 pub fn run(args: CampaignArgs) -> Result<()> {
     match args.command {
-        Some(CampaignCommand::Merge { dirs, out }) => merge(&dirs, &out),
+        Some(CampaignCommand::Merge { dirs, out, partial }) => merge(&dirs, &out, partial),
         None => run_trials(&args.run),
     }
 }
@@ -572,8 +576,8 @@ fn is_shard_file(name: &str) -> bool {
     })
 }
 
-/// `demait campaign merge DIR... --out DIR`.
-fn merge(dirs: &[PathBuf], out: &Path) -> Result<()> {
+/// `demait campaign merge DIR... --out DIR [--partial]`.
+fn merge(dirs: &[PathBuf], out: &Path, partial: bool) -> Result<()> {
     let mut files = Vec::new();
     for dir in dirs {
         for entry in std::fs::read_dir(dir).with_context(|| format!("cannot read {}", dir.display()))? {
@@ -620,7 +624,10 @@ fn merge(dirs: &[PathBuf], out: &Path) -> Result<()> {
     }
     if !missing.is_empty() {
         let shown: Vec<&String> = missing.iter().take(10).collect();
-        bail!("{} trials missing (first: {shown:?}): are all shards there?", missing.len());
+        if !partial {
+            bail!("{} trials missing (first: {shown:?}): are all shards there? (--partial summarizes what is there)", missing.len());
+        }
+        eprintln!("demait campaign merge: partial: {} of {} trials missing", missing.len(), info.planners.len() as u64 * info.trials);
     }
     eprintln!("demait campaign merge: {} shard files, {} trials", files.len(), records.len());
     sort_records(&info.planners, &mut records, &mut timing);
