@@ -213,10 +213,10 @@ fn seconds_to_ns(seconds: f64) -> u64 {
     (seconds * 1e9).clamp(0.0, u64::MAX as f64) as u64
 }
 
-/// What to send to the autopilot this step.
+/// A set-point for the autopilot, already in ENU/FLU (the MAVLink link converts it to NED/FRD).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Command {
-    /// Body rates (FLU) + normalized thrust (default mode).
+pub enum Setpoint {
+    /// Body rates (FLU) + normalized thrust (default mode), and the desired attitude.
     RateThrust {
         /// rad/s, FLU.
         body_rates_rad_s: [f64; 3],
@@ -233,27 +233,14 @@ pub enum Command {
         velocity: [f64; 3],
         /// m/s².
         acceleration: [f64; 3],
-        /// rad, ENU.
+        /// rad, ENU (CCW from east).
         yaw_rad: f64,
     },
-    /// Send nothing (telemetry lost): PX4's offboard-loss failsafe takes over.
-    None,
 }
 
-impl Command {
-    /// The link's set-point for this command (`None` stops streaming).
-    pub fn to_setpoint(&self) -> Option<mavlink_link::Setpoint> {
-        match *self {
-            Command::RateThrust { body_rates_rad_s, thrust_normalized, attitude } => {
-                Some(mavlink_link::Setpoint::RateThrust { body_rates_rad_s, thrust_normalized, attitude })
-            }
-            Command::Position { position, velocity, acceleration, yaw_rad } => {
-                Some(mavlink_link::Setpoint::Position { position, velocity, acceleration, yaw_rad })
-            }
-            Command::None => None,
-        }
-    }
-}
+/// What to send to the autopilot this step: a set-point, or `None` — send nothing (telemetry
+/// lost), so PX4's offboard-loss failsafe takes over.
+pub type Command = Option<Setpoint>;
 
 /// Monotonic controller counters (for the health message).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -340,12 +327,12 @@ impl Controller {
         let decision = watchdog::evaluate(&limits, &mut self.watchdog, now_ns, desired.map(|d| d.stamp_ns), state_ok.map(|s| s.stamp_ns), position);
         let Some(state) = state_ok else {
             self.last_guidance = None;
-            return Command::None;
+            return None;
         };
         let target = match decision {
             Decision::StopCommanding => {
                 self.last_guidance = None;
-                return Command::None;
+                return None;
             }
             Decision::Hold { position } => DesiredState { position, velocity: [0.0; 3], acceleration: [0.0; 3], stamp_ns: now_ns },
             Decision::Track => match desired {
@@ -353,7 +340,7 @@ impl Controller {
                     let position = watchdog::clamp_to_area(&limits, d.position, &mut self.watchdog.counters);
                     DesiredState { position, ..*d }
                 }
-                None => return Command::None,
+                None => return None,
             },
         };
 
@@ -383,14 +370,14 @@ impl Controller {
         match self.config.mode {
             SetpointMode::AttitudeRates => {
                 let c = flight::cascade(&self.config.flight_gains(), state.position_m, state.velocity_m_s, state.attitude, guidance.safe_position, guidance.safe_velocity, target.acceleration);
-                Command::RateThrust { body_rates_rad_s: c.body_rates_rad_s, thrust_normalized: c.thrust_normalized, attitude: c.attitude }
+                Some(Setpoint::RateThrust { body_rates_rad_s: c.body_rates_rad_s, thrust_normalized: c.thrust_normalized, attitude: c.attitude })
             }
-            SetpointMode::PositionTarget => Command::Position {
+            SetpointMode::PositionTarget => Some(Setpoint::Position {
                 position: guidance.safe_position,
                 velocity: guidance.safe_velocity,
                 acceleration: target.acceleration,
                 yaw_rad: self.config.yaw_rad,
-            },
+            }),
         }
     }
 }
@@ -421,18 +408,18 @@ mod tests {
         let now = 10_000 * MS;
         // No trajectory: hold where we are, hover thrust.
         let c = controller.step(now, Some(&state([1.0, 2.0, 5.0], now)), None, &[]);
-        let Command::RateThrust { thrust_normalized, .. } = c else { panic!("{c:?}") };
+        let Some(Setpoint::RateThrust { thrust_normalized, .. }) = c else { panic!("{c:?}") };
         assert!((thrust_normalized - 0.5).abs() < 1e-9);
         assert_eq!(controller.mode(), SafetyMode::HoldPosition);
         // A trajectory 1 m east: tracking, tilt towards east (positive pitch rate in FLU).
         let desired = DesiredState { position: [2.0, 2.0, 5.0], velocity: [0.0; 3], acceleration: [0.0; 3], stamp_ns: now };
         let c = controller.step(now + 20 * MS, Some(&state([1.0, 2.0, 5.0], now + 20 * MS)), Some(&desired), &[]);
-        let Command::RateThrust { body_rates_rad_s, .. } = c else { panic!("{c:?}") };
+        let Some(Setpoint::RateThrust { body_rates_rad_s, .. }) = c else { panic!("{c:?}") };
         assert!(body_rates_rad_s[1] > 0.0, "{body_rates_rad_s:?}");
         assert_eq!(controller.mode(), SafetyMode::Tracking);
         // Telemetry stale: nothing is commanded.
         let c = controller.step(now + 1000 * MS, Some(&state([1.0, 2.0, 5.0], now)), Some(&desired), &[]);
-        assert_eq!(c, Command::None);
+        assert_eq!(c, None);
         assert_eq!(controller.counters().degraded.telemetry_lost_entries, 1);
     }
 
@@ -446,7 +433,7 @@ mod tests {
         own.velocity_m_s = [2.0, 0.0, 0.0];
         let neighbour = NeighbourObservation { agent_id: 3, position: [8.0, 0.0, 10.0], velocity: [-2.0, 0.0, 0.0], stamp_ns: now };
         let c = controller.step(now, Some(&own), Some(&desired), &[neighbour]);
-        let Command::Position { velocity, .. } = c else { panic!("{c:?}") };
+        let Some(Setpoint::Position { velocity, .. }) = c else { panic!("{c:?}") };
         assert!(velocity[1].abs() + velocity[2].abs() > 0.1, "{velocity:?}");
         assert_eq!(controller.counters().orca_adjusted_steps, 1);
         assert_eq!(controller.counters().neighbours_used, 1);

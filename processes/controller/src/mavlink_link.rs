@@ -124,30 +124,7 @@ pub enum LinkSetupError {
     BadSigningKey,
 }
 
-/// A set-point to stream, already in ENU/FLU.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Setpoint {
-    /// Body rates (FLU) + normalized thrust, and the desired attitude (ENU world_from_body FLU).
-    RateThrust {
-        /// rad/s, FLU.
-        body_rates_rad_s: [f64; 3],
-        /// [0, 1].
-        thrust_normalized: f64,
-        /// (w, x, y, z).
-        attitude: [f64; 4],
-    },
-    /// Local position target, ENU.
-    Position {
-        /// m.
-        position: [f64; 3],
-        /// m/s.
-        velocity: [f64; 3],
-        /// m/s².
-        acceleration: [f64; 3],
-        /// ENU yaw, rad (CCW from east).
-        yaw_rad: f64,
-    },
-}
+pub use crate::Setpoint;
 
 /// Where the offboard sequence is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -19,7 +19,7 @@ use crate::neighbours::NeighbourObservation;
 use crate::trajectory::PolynomialTrajectory;
 use crate::transport::{LinkError, SerialLink, StreamAsDatagrams};
 use crate::watchdog::SafetyMode;
-use crate::{Command, Controller, ControllerCounters};
+use crate::{Controller, ControllerCounters};
 use ipc_types::{NeighborStateTopic, StageKind, TrajectoryTopic, VehicleStateTopic};
 use runtime::link::{DatagramLink, UdpLink};
 use runtime::{Context, Input, Output, PortDeclarations, Stage, StageError};
@@ -371,7 +371,7 @@ impl ControllerStage {
         // Forget teammates long gone (the controller ignores them anyway).
         self.neighbours.retain(|n| now_ns.saturating_sub(n.stamp_ns) <= neighbour_max_age_ns.saturating_mul(4));
         let command = self.controller.step(now_ns, own.as_ref(), desired.as_ref(), &self.neighbours);
-        if command == Command::None {
+        if command.is_none() {
             self.counters.setpoints_withheld += 1;
         } else {
             self.counters.setpoints_sent += 1;
@@ -381,7 +381,7 @@ impl ControllerStage {
                 }
             }
         }
-        self.mavlink.set_setpoint(command.to_setpoint());
+        self.mavlink.set_setpoint(command);
         let bytes = self.mavlink.poll_outgoing(now_ns);
         self.send(&bytes);
     }

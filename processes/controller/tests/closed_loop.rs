@@ -1,7 +1,7 @@
 //! Closed loop: the controller cascade (eq 29–33) flying the simulator's rigid-body quadrotor
 //! (`sim::quadrotor`, first-order rate loop standing in for PX4) along a figure-eight.
 
-use controller::{Command, Config, Controller, DesiredState, VehicleState};
+use controller::{Config, Controller, DesiredState, Setpoint, VehicleState};
 use sim::quadrotor::{Quadrotor, QuadrotorParams, RateThrustCommand};
 
 const PERIOD_S: f64 = 30.0;
@@ -38,7 +38,7 @@ fn fly(config: Config, duration_s: f64) -> (f64, f64) {
         let own = VehicleState { position_m: s.position_m, velocity_m_s: s.velocity_m_s, attitude: s.attitude, body_rates_rad_s: s.body_rates_rad_s, stamp_ns: now_ns, armed: true, offboard: true };
         let desired = figure_eight(t, now_ns);
         let command = controller.step(now_ns, Some(&own), Some(&desired), &[]);
-        let Command::RateThrust { body_rates_rad_s, thrust_normalized, .. } = command else { panic!("expected rates, got {command:?}") };
+        let Some(Setpoint::RateThrust { body_rates_rad_s, thrust_normalized, .. }) = command else { panic!("expected rates, got {command:?}") };
         quadrotor.step(&RateThrustCommand { body_rates_rad_s, thrust_normalized }, dt);
         if step >= settle_steps {
             let p = quadrotor.state().position_m;
