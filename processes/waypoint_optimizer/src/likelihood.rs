@@ -667,22 +667,27 @@ mod tests {
     /// The prepared per-cluster plume gives bit-identical predictions to gas_model's
     /// per-position eq 8 (including the clamped case inside the sensor radius, the source
     /// itself, underflow far away and degenerate D, τ, Q).
+    /// Source terms drawn over (a little beyond) the prior ranges of a 50 × 50 m search.
+    fn random_source_terms(rng: &mut impl rand::Rng) -> SourceTerms {
+        [
+            rng.gen_range(0.0..50.0),
+            rng.gen_range(0.0..50.0),
+            rng.gen_range(1.0..4.0),
+            rng.gen_range(0.0..1000.0),
+            rng.gen_range(0.0..4.0),
+            rng.gen_range(-7.0..7.0),
+            rng.gen_range(0.0..2.0),
+            rng.gen_range(0.0..5.0),
+        ]
+    }
+
     #[test]
     fn predict_row_is_bit_identical_to_predict() {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
         let models = [SensorModel::Chemical(PoissonChemical::default()), SensorModel::Range(GaussianRange::default()), SensorModel::Bearing(GaussianBearing::default())];
         for case in 0..300 {
-            let mut alpha: SourceTerms = [
-                rng.gen_range(0.0..50.0),
-                rng.gen_range(0.0..50.0),
-                rng.gen_range(1.0..4.0),
-                rng.gen_range(0.0..1000.0),
-                rng.gen_range(0.0..4.0),
-                rng.gen_range(-7.0..7.0),
-                rng.gen_range(0.0..2.0),
-                rng.gen_range(0.0..5.0),
-            ];
+            let mut alpha = random_source_terms(&mut rng);
             if case % 10 == 0 {
                 alpha[6] = 0.0; // D at the floor
                 alpha[7] = -1.0; // τ below the floor
@@ -715,16 +720,7 @@ mod tests {
         let models = [PoissonChemical::default(), PoissonChemical { sample_rate_hz: 2.5, mean_floor: 1e-6, ..Default::default() }];
         let mut worst = 0.0f64;
         for case in 0..400 {
-            let mut alpha: SourceTerms = [
-                rng.gen_range(0.0..50.0),
-                rng.gen_range(0.0..50.0),
-                rng.gen_range(1.0..4.0),
-                rng.gen_range(0.0..1000.0),
-                rng.gen_range(0.0..4.0),
-                rng.gen_range(-7.0..7.0),
-                rng.gen_range(0.0..2.0),
-                rng.gen_range(0.0..5.0),
-            ];
+            let mut alpha = random_source_terms(&mut rng);
             match case % 10 {
                 0 => {
                     alpha[6] = 0.0;
