@@ -82,6 +82,41 @@ struct MemOutput {
     topic_name: &'static str,
     history: usize,
     new_message: fn() -> Box<dyn AnyMessage>,
+    /// Every message of this port still alive somewhere (queues, history, a stage's hands). One
+    /// that only this list holds is refilled instead of allocating: a belief is 1.4 MB, and
+    /// zeroing, filling and copying it into a fresh `Rc` at every update cost 20 % of a trial.
+    recycled: Vec<Shared>,
+}
+
+/// Spare messages a port keeps for reuse beyond those in flight; more are freed.
+const SPARE_MESSAGES_PER_PORT: usize = 2;
+
+impl MemOutput {
+    /// A message to fill: a spare one if no one else holds it, zeroed when small (as the process
+    /// host's loan, see `ipc::ZEROED_PUBLISH_LIMIT_BYTES`), else a fresh zeroed one.
+    fn loan(&mut self) -> Shared {
+        if let Some(position) = self.recycled.iter().position(|m| Rc::strong_count(m) == 1) {
+            let mut message = self.recycled.swap_remove(position);
+            if let Some(m) = Rc::get_mut(&mut message) {
+                if m.size_bytes() <= crate::ipc::ZEROED_PUBLISH_LIMIT_BYTES {
+                    m.set_zero();
+                }
+                return message;
+            }
+        }
+        Rc::from((self.new_message)())
+    }
+
+    /// Keeps `message` for reuse once every reader has dropped it.
+    fn keep(&mut self, message: Shared) {
+        self.recycled.push(message);
+        let mut spare = 0;
+        self.recycled.retain(|m| {
+            let free = Rc::strong_count(m) == 1;
+            spare += usize::from(free);
+            !free || spare <= SPARE_MESSAGES_PER_PORT
+        });
+    }
 }
 
 struct Hosted {
@@ -104,7 +139,7 @@ struct MemContext<'a> {
     epoch: u32,
     bus: &'a RefCell<Bus>,
     inputs: &'a mut [MemInput],
-    outputs: &'a [MemOutput],
+    outputs: &'a mut [MemOutput],
     recorder: &'a mut HealthRecorder,
     published: &'a mut u32,
 }
@@ -144,10 +179,14 @@ impl Context for MemContext<'_> {
         }
     }
     fn publish_erased(&mut self, index: usize, fill: &mut dyn FnMut(&mut dyn Any)) -> Result<(), PublishError> {
-        let output = self.outputs.get(index).ok_or(PublishError::UnknownPort(index))?;
-        let mut message = (output.new_message)();
-        fill(message.as_any_mut());
-        let header = message.header_mut();
+        let output = self.outputs.get_mut(index).ok_or(PublishError::UnknownPort(index))?;
+        let mut message = output.loan();
+        let Some(slot) = Rc::get_mut(&mut message) else {
+            // loan() hands out only messages no one else holds.
+            return Err(PublishError::Loan { service: output.service_name.clone(), reason: "message still shared".into() });
+        };
+        fill(slot.as_any_mut());
+        let header = slot.header_mut();
         header.sent_ns = self.now_ns;
         header.epoch = self.epoch;
         // origin 0 means "not set" (no sensor sample at exactly the mission epoch).
@@ -155,12 +194,18 @@ impl Context for MemContext<'_> {
         if origin_ns != 0 && origin_ns <= self.now_ns {
             self.recorder.record_output_age(output.topic_name, self.now_ns - origin_ns);
         }
-        self.bus.borrow_mut().publish(&output.service_name, output.history, Rc::from(message));
+        self.bus.borrow_mut().publish(&output.service_name, output.history, message.clone());
+        output.keep(message);
         *self.published += 1;
         Ok(())
     }
     fn record_latency(&mut self, hop: &'static str, latency_ns: u64) {
         self.recorder.record(hop, latency_ns);
+    }
+    fn has_readers(&self, index: usize) -> bool {
+        // Every stage is added before the first tick and nothing restarts in-process, so the
+        // subscriber list (stages and probes) is final.
+        self.outputs.get(index).is_some_and(|o| self.bus.borrow().services.get(&o.service_name).is_some_and(|s| !s.subscribers.is_empty()))
     }
 }
 
@@ -205,6 +250,7 @@ impl InProcess {
                 topic_name: p.topic_name,
                 history: p.qos.history,
                 new_message: p.new_message,
+                recycled: Vec::new(),
             })
             .collect();
         // Every stage here runs on the caller's (simulated) clock.
@@ -226,7 +272,7 @@ impl InProcess {
                 epoch: hosted.epoch,
                 bus: &self.bus,
                 inputs: &mut hosted.inputs,
-                outputs: &hosted.outputs,
+                outputs: &mut hosted.outputs,
                 recorder: &mut hosted.recorder,
                 published: &mut published,
             };
@@ -305,5 +351,121 @@ impl<T: Topic> Probe<T> {
                 f(message)
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stage::{Input, Output};
+    use ipc_types::{Belief, BeliefTopic, Estimate, EstimateTopic, StageKind};
+
+    type Log<T> = Rc<RefCell<Vec<T>>>;
+
+    /// Publishes an estimate and a belief at every tick; writes the estimate's ESS only on odd
+    /// ticks, so a reused message that was not zeroed would show the previous tick's value.
+    struct Writer {
+        estimate_out: Output<EstimateTopic>,
+        belief_out: Output<BeliefTopic>,
+        ticks: u64,
+        wanted: Log<(bool, bool)>,
+    }
+
+    impl Stage for Writer {
+        fn kind(&self) -> StageKind {
+            StageKind::Estimator
+        }
+        fn step(&mut self, ctx: &mut dyn Context) -> Result<(), StageError> {
+            self.ticks += 1;
+            let t = self.ticks;
+            self.wanted.borrow_mut().push((ctx.wanted(self.estimate_out), ctx.wanted(self.belief_out)));
+            ctx.publish(self.estimate_out, |m: &mut Estimate| {
+                m.header.seq = t;
+                if t % 2 == 1 {
+                    m.effective_sample_size = t as f64;
+                }
+            })?;
+            ctx.publish(self.belief_out, |m: &mut Belief| {
+                m.header.seq = t;
+                m.particle_count = t as u32;
+            })?;
+            Ok(())
+        }
+    }
+
+    /// Reads the estimates every third tick, so several wait in (and are held by) its queue.
+    struct Reader {
+        estimate_in: Input<EstimateTopic>,
+        ticks: u64,
+        seen: Log<(u64, f64)>,
+    }
+
+    impl Stage for Reader {
+        fn kind(&self) -> StageKind {
+            StageKind::WaypointOptimizer
+        }
+        fn step(&mut self, ctx: &mut dyn Context) -> Result<(), StageError> {
+            self.ticks += 1;
+            if self.ticks % 3 == 0 {
+                let seen = self.seen.clone();
+                ctx.take(self.estimate_in, |m| seen.borrow_mut().push((m.header.seq, m.effective_sample_size)));
+            }
+            Ok(())
+        }
+    }
+
+    fn writer_host(with_reader: bool) -> (InProcess, Log<(bool, bool)>, Log<(u64, f64)>) {
+        let mut host = InProcess::new();
+        let (wanted, seen) = (Log::default(), Log::default());
+        let mut ports = PortDeclarations::new();
+        let writer = Writer { estimate_out: ports.output(0), belief_out: ports.output(0), ticks: 0, wanted: wanted.clone() };
+        host.add(Box::new(writer), ports, 0);
+        if with_reader {
+            let mut ports = PortDeclarations::new();
+            let reader = Reader { estimate_in: ports.input(0), ticks: 0, seen: seen.clone() };
+            host.add(Box::new(reader), ports, 0);
+        }
+        (host, wanted, seen)
+    }
+
+    #[test]
+    fn reused_messages_are_never_aliased_and_small_ones_start_zeroed() {
+        let (mut host, _, seen) = writer_host(true);
+        let mut beliefs = host.probe::<BeliefTopic>(0);
+        let mut belief_seqs = Vec::new();
+        for tick in 1..=30u64 {
+            host.tick(tick * 1_000_000).expect("tick");
+            if tick % 4 == 0 {
+                // the probe holds beliefs across ticks too
+                beliefs.drain(|m| belief_seqs.push((m.header.seq, m.particle_count)));
+            }
+        }
+        beliefs.drain(|m| belief_seqs.push((m.header.seq, m.particle_count)));
+        let want_beliefs: Vec<(u64, u32)> = (1..=30u64).map(|t| (t, t as u32)).collect();
+        assert_eq!(belief_seqs, want_beliefs);
+        // each estimate arrives with its own content: no later fill overwrote a queued one, and
+        // an even tick's ESS is zero, not the previous odd tick's
+        let seen = seen.borrow();
+        assert!(seen.len() >= 20, "{seen:?}");
+        assert!(seen.windows(2).all(|w| w[0].0 < w[1].0), "{seen:?}");
+        for &(seq, ess) in seen.iter() {
+            assert_eq!(ess, if seq % 2 == 1 { seq as f64 } else { 0.0 }, "seq {seq}");
+        }
+        // a few live copies per port, not one per tick
+        let live: Vec<usize> = host.stages[0].outputs.iter().map(|o| o.recycled.len()).collect();
+        assert!(live.iter().all(|&n| n <= 8), "{live:?}");
+    }
+
+    #[test]
+    fn readers_are_known_in_process() {
+        let (mut host, wanted, _) = writer_host(true);
+        host.tick(1).expect("tick");
+        // the estimate has a reader, the belief none
+        assert_eq!(*wanted.borrow(), vec![(true, false)]);
+        let (mut host, wanted, _) = writer_host(false);
+        let _report = host.probe::<BeliefTopic>(0);
+        host.tick(1).expect("tick");
+        // a probe (the mission's report) counts as a reader
+        assert_eq!(*wanted.borrow(), vec![(false, true)]);
     }
 }

@@ -48,6 +48,10 @@ pub trait AnyMessage: Any {
     fn as_any(&self) -> &dyn Any;
     /// As `Any`, to downcast, mutable.
     fn as_any_mut(&mut self) -> &mut dyn Any;
+    /// The message's size in bytes.
+    fn size_bytes(&self) -> usize;
+    /// Sets every byte to zero (a valid value of every message).
+    fn set_zero(&mut self);
 }
 
 impl<T: Message> AnyMessage for T {
@@ -62,6 +66,14 @@ impl<T: Message> AnyMessage for T {
     }
     fn as_any_mut(&mut self) -> &mut dyn Any {
         self
+    }
+    fn size_bytes(&self) -> usize {
+        core::mem::size_of::<T>()
+    }
+    fn set_zero(&mut self) {
+        // SAFETY: every `Message` is PlainOldDataWithoutPadding + Zeroable: all-zero bytes are a
+        // valid value, and writing them in place avoids a (possibly 1.4 MB) value on the stack.
+        unsafe { core::ptr::write_bytes(self as *mut T, 0, 1) }
     }
 }
 
@@ -175,6 +187,13 @@ pub trait Context {
     fn publish_erased(&mut self, index: usize, fill: &mut dyn FnMut(&mut dyn Any)) -> Result<(), PublishError>;
     /// Records a latency sample (ns) under a hop name in the stage's health histograms.
     fn record_latency(&mut self, hop: &'static str, latency_ns: u64);
+    /// Whether anything can read output `index`, so a stage may skip computing a costly message
+    /// no one wants. True unless the host knows better: the process host answers true, because a
+    /// swapped-in reader may subscribe at any time and reads the service history.
+    fn has_readers(&self, index: usize) -> bool {
+        let _ = index;
+        true
+    }
 }
 
 impl<'a> dyn Context + 'a {
@@ -203,6 +222,11 @@ impl<'a> dyn Context + 'a {
             }
         });
         latest
+    }
+
+    /// Whether anything can read `output` (see [`Context::has_readers`]).
+    pub fn wanted<T: Topic>(&self, output: Output<T>) -> bool {
+        self.has_readers(output.index)
     }
 
     /// Publishes on `output` a message written by `fill`.
