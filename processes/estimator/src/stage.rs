@@ -99,6 +99,8 @@ pub struct StageCounters {
     pub queue_full_updates: u64,
     /// Belief publications skipped (state did not fit).
     pub belief_skipped: u64,
+    /// Clustered beliefs not computed because nothing reads them (in-process host only).
+    pub clustered_skipped: u64,
 }
 
 /// Converts a `Measurement` into the filter's `Observation` (`None`: unknown sensor code).
@@ -301,6 +303,11 @@ impl EstimatorStage {
     fn publish_clustered(&mut self, ctx: &mut dyn Context, now: u64) -> Result<(), StageError> {
         self.clustered_pending = false;
         self.last_clustered_ns = Some(now);
+        if !ctx.wanted(self.clustered_out) {
+            // e.g. under the raster planner in-process: k-means is a quarter of such a trial
+            self.counters.clustered_skipped += 1;
+            return Ok(());
+        }
         let clusters = self.filter.clustered_belief();
         let stamp = self.filter.last_update_stamp_ns().unwrap_or(now);
         let header = self.header(self.filter.counters().updates, stamp);
