@@ -5,8 +5,8 @@
 //! resampling when due, eq 7 prediction, LLEs) of a 10,000-particle filter, in a rayon pool of
 //! 1 and of 2 threads. The k-means figures, 10,000 particles → 100 clusters on the belief after
 //! 20 updates: `kmeans_10k_to_100` is what the stage runs (`ParticleFilter::clustered_belief`),
-//! `kmeans_reference_10k_to_100` the double-precision reference with 8 Lloyd passes that it
-//! replaced (`clustered_belief_reference(8)`).
+//! `kmeans_reference_10k_to_100` the plain double-precision reference with 8 Lloyd passes
+//! (`clustered_belief_reference(8)`, i.e. `kmeans::weighted_kmeans_reference`).
 
 use std::time::Instant;
 

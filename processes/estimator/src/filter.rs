@@ -739,12 +739,12 @@ impl ParticleFilter {
         })
     }
 
-    /// The reference clustering ([`kmeans::weighted_kmeans`]: double precision, exact
+    /// The reference clustering ([`kmeans::weighted_kmeans_reference`]: double precision, exact
     /// k-means++ inversion, `reference_iterations` Lloyd passes unless nothing changes) with the
     /// same RNG stream as [`clustered_belief`](Self::clustered_belief): the yardstick of its
     /// quality tests and benchmarks.
     pub fn clustered_belief_reference(&self, reference_iterations: usize) -> ClusteredBelief {
-        kmeans::weighted_kmeans(
+        kmeans::weighted_kmeans_reference(
             &self.particles,
             &self.weights,
             self.config.cluster_count,

@@ -5,29 +5,20 @@
 //! Q ∈ [0, 1000] does not drown z ∈ [0, 3]), and θ, when its prior is the full circle, embedded as
 //! (cos θ, sin θ)/2π so that 359° and 1° are neighbours (chord ≈ angle/2π for small angles).
 //!
-//! [`weighted_kmeans`] is the plain algorithm ([`weighted_kmeans_reference`]: k-means++ seeding,
-//! then Lloyd passes until no assignment changes or `iterations` further passes) organized for
-//! speed:
-//! - the features are stored as columns (one array per dimension), so distance loops vectorize
-//!   (compiled for AVX2/FMA when the CPU has them, chosen at run time);
-//! - the seeding keeps, for every point, its nearest centre so far: when the last centre is drawn
-//!   this *is* Lloyd's first assignment (same distances, same first-minimum tie rule), so that
-//!   pass costs nothing; the k-means++ draw uses the same sequential running sum as the plain
-//!   inversion, stored as a prefix array and searched by bisection (the first index whose running
-//!   sum exceeds the target is the one the linear scan returns). Seeding and first assignment are
-//!   therefore bit-identical to the plain algorithm's;
-//! - the later passes score every centre by |c|² − 2 x·c (one fused multiply-add per dimension,
-//!   the point's own |x|² dropped as it does not change the order) instead of Σ (x − c)²: the
-//!   same nearest centre except for near-ties within rounding (~1e-15 of the scores), where the
-//!   two forms may choose differently. The tests compare with the plain algorithm: same
-//!   objective to 1e-9 and (nearly) the same assignment.
+//! [`weighted_kmeans_reference`] is the plain algorithm in double precision: k-means++ seeding,
+//! then Lloyd passes over all n × k distances until no assignment changes or `iterations` further
+//! passes. It is the yardstick of the tests and benchmarks
+//! ([`ParticleFilter::clustered_belief_reference`](crate::ParticleFilter::clustered_belief_reference)).
+//! A double-precision AVX2 version of it (columns, seeding by prefix-sum bisection, |c|² − 2 x·c
+//! scores) was written in session 2 and removed once the filter ran the fast path: nothing but
+//! tests and benchmarks used it.
 //! Hamerly's bounds (SDM 2010) were tried and dropped: on 10k-particle beliefs in this 9-D
 //! space 55-95 % of the points failed the bound test in every pass (measured), so they saved
 //! little and cost memory traffic.
 //!
-//! [`weighted_kmeans_fast`] is what the filter runs (10k → 100 in about a third of the time):
-//! the same k-means++ seeding and Lloyd passes, with the distances in single precision on
-//! features centred on the weighted mean (eight lanes per instruction, half the memory), the
+//! [`weighted_kmeans_fast`] is what the filter runs (timings: `demait bench estimator`): the
+//! same k-means++ seeding and Lloyd passes, with the distances in single precision on features
+//! centred on the weighted mean (eight lanes per instruction, half the memory), the
 //! k-means++ inversion over per-chunk masses, and the passes stopped when one improves the
 //! weighted within-cluster sum of squares by less than a tolerance. Tested against
 //! [`weighted_kmeans_reference`] by that objective (within 3 %, measured ≤ 2.7 %).
@@ -50,9 +41,6 @@ use crate::config::PriorRanges;
 const FEATURES: usize = 9;
 /// Points per rayon task in the assignment step.
 const CHUNK: usize = 256;
-/// Centres scored together by the assignment kernel (4 AVX2 registers of 4 f64; two points at a
-/// time give 8 independent fused multiply-add chains, enough to hide their latency).
-const LANES: usize = 16;
 
 /// The compressed belief: n_cp centroids with weights summing to 1.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -155,227 +143,6 @@ fn nearest(f: &[f64; FEATURES], centres_by_dim: &[Vec<f64>; FEATURES], k: usize,
     (best, dist[best])
 }
 
-/// Seeding step for points `start..start + best.len()`: squared distance to a new centre (the
-/// plain difference form, dimension by dimension, exactly as `distance2`), kept with the centre's
-/// index when strictly nearer than every earlier centre.
-#[inline(always)]
-fn fold_chunk_generic(
-    columns: &[Vec<f64>; FEATURES],
-    start: usize,
-    centre: &[f64; FEATURES],
-    index: u32,
-    best: &mut [f64],
-    assignment: &mut [u32],
-) {
-    let len = best.len();
-    let mut e = [0.0; CHUNK];
-    let e = &mut e[..len];
-    for d in 0..FEATURES {
-        let x = centre[d];
-        for (acc, v) in e.iter_mut().zip(&columns[d][start..start + len]) {
-            let t = v - x;
-            *acc += t * t;
-        }
-    }
-    for ((v, b), a) in e.iter().zip(best.iter_mut()).zip(assignment.iter_mut()) {
-        let better = *v < *b;
-        *b = if better { *v } else { *b };
-        *a = if better { index } else { *a };
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn fold_chunk_avx2(
-    columns: &[Vec<f64>; FEATURES],
-    start: usize,
-    centre: &[f64; FEATURES],
-    index: u32,
-    best: &mut [f64],
-    assignment: &mut [u32],
-) {
-    fold_chunk_generic(columns, start, centre, index, best, assignment)
-}
-
-/// [`fold_chunk_generic`], 4 lanes wide when the CPU has AVX2 (same operations, same bits).
-fn fold_chunk(columns: &[Vec<f64>; FEATURES], start: usize, centre: &[f64; FEATURES], index: u32, best: &mut [f64], assignment: &mut [u32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports the feature the function was compiled for.
-            return unsafe { fold_chunk_avx2(columns, start, centre, index, best, assignment) };
-        }
-    }
-    fold_chunk_generic(columns, start, centre, index, best, assignment)
-}
-
-/// `LANES` centres of one Lloyd pass, dimension-major (padding: norm +∞, never nearest).
-#[derive(Clone, Copy)]
-struct CentreBlock {
-    /// |c|² of each centre.
-    norms: [f64; LANES],
-    /// Coordinates, one row per feature dimension.
-    coordinates: [[f64; LANES]; FEATURES],
-    /// Centre indices (as f64, to blend in the same lanes as the scores).
-    indices: [f64; LANES],
-}
-
-/// The centres as blocks of `LANES`.
-struct CentreTable {
-    blocks: Vec<CentreBlock>,
-}
-
-impl CentreTable {
-    fn new(centres: &[[f64; FEATURES]]) -> Self {
-        let empty = CentreBlock { norms: [f64::INFINITY; LANES], coordinates: [[0.0; LANES]; FEATURES], indices: [0.0; LANES] };
-        let mut blocks = vec![empty; centres.len().div_ceil(LANES)];
-        for (c, centre) in centres.iter().enumerate() {
-            let (b, l) = (c / LANES, c % LANES);
-            let mut norm = 0.0;
-            for d in 0..FEATURES {
-                blocks[b].coordinates[d][l] = centre[d];
-                norm = centre[d].mul_add(centre[d], norm);
-            }
-            blocks[b].norms[l] = norm;
-            blocks[b].indices[l] = c as f64;
-        }
-        Self { blocks }
-    }
-}
-
-/// Nearest centre of every point of `assignment` (points `start..`): the first minimum of
-/// |c|² − 2 x·c (|x − c|² without the point's own |x|², which does not change the order), each
-/// score one `mul_add` chain over the dimensions. Returns whether any assignment changed.
-#[inline(always)]
-fn assign_chunk_generic(columns: &[Vec<f64>; FEATURES], start: usize, table: &CentreTable, assignment: &mut [u32]) -> bool {
-    let mut changed = false;
-    for (j, slot) in assignment.iter_mut().enumerate() {
-        let mut x = [0.0; FEATURES];
-        for d in 0..FEATURES {
-            x[d] = -2.0 * columns[d][start + j];
-        }
-        let mut best = [f64::INFINITY; LANES];
-        let mut best_index = [0.0; LANES];
-        for block in &table.blocks {
-            let mut score = block.norms;
-            for d in 0..FEATURES {
-                let xd = x[d];
-                let row = &block.coordinates[d];
-                for l in 0..LANES {
-                    score[l] = xd.mul_add(row[l], score[l]);
-                }
-            }
-            for l in 0..LANES {
-                let better = score[l] < best[l];
-                best[l] = if better { score[l] } else { best[l] };
-                best_index[l] = if better { block.indices[l] } else { best_index[l] };
-            }
-        }
-        // first minimum: smallest score, ties to the lowest centre index
-        let mut b = 0;
-        for l in 1..LANES {
-            if best[l] < best[b] || (best[l] == best[b] && best_index[l] < best_index[b]) {
-                b = l;
-            }
-        }
-        let new = best_index[b] as u32;
-        changed |= new != *slot;
-        *slot = new;
-    }
-    changed
-}
-
-/// [`assign_chunk_generic`] with AVX2/FMA intrinsics: the same `mul_add` chains (one fused
-/// multiply-add per dimension, in dimension order) and the same per-lane strict-less blend, so the
-/// same bits.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn assign_chunk_avx2(columns: &[Vec<f64>; FEATURES], start: usize, table: &CentreTable, assignment: &mut [u32]) -> bool {
-    use std::arch::x86_64::*;
-    const V: usize = LANES / 4;
-    /// Scores two points against every block; returns each point's nearest centre.
-    #[inline(always)]
-    unsafe fn two(x: &[[f64; FEATURES]; 2], table: &CentreTable) -> [u32; 2] {
-        let mut best = [[_mm256_set1_pd(f64::INFINITY); V]; 2];
-        let mut best_index = [[_mm256_setzero_pd(); V]; 2];
-        for block in &table.blocks {
-            let mut score = [[_mm256_setzero_pd(); V]; 2];
-            for v in 0..V {
-                let norm = _mm256_loadu_pd(block.norms.as_ptr().add(4 * v));
-                score[0][v] = norm;
-                score[1][v] = norm;
-            }
-            for d in 0..FEATURES {
-                let row = block.coordinates[d].as_ptr();
-                let x0 = _mm256_set1_pd(x[0][d]);
-                let x1 = _mm256_set1_pd(x[1][d]);
-                for v in 0..V {
-                    let r = _mm256_loadu_pd(row.add(4 * v));
-                    score[0][v] = _mm256_fmadd_pd(x0, r, score[0][v]);
-                    score[1][v] = _mm256_fmadd_pd(x1, r, score[1][v]);
-                }
-            }
-            for v in 0..V {
-                let index = _mm256_loadu_pd(block.indices.as_ptr().add(4 * v));
-                for p in 0..2 {
-                    let better = _mm256_cmp_pd::<_CMP_LT_OQ>(score[p][v], best[p][v]);
-                    best[p][v] = _mm256_blendv_pd(best[p][v], score[p][v], better);
-                    best_index[p][v] = _mm256_blendv_pd(best_index[p][v], index, better);
-                }
-            }
-        }
-        let mut out = [0u32; 2];
-        for p in 0..2 {
-            let mut b = [0.0; LANES];
-            let mut bi = [0.0; LANES];
-            for v in 0..V {
-                _mm256_storeu_pd(b.as_mut_ptr().add(4 * v), best[p][v]);
-                _mm256_storeu_pd(bi.as_mut_ptr().add(4 * v), best_index[p][v]);
-            }
-            let mut m = 0;
-            for l in 1..LANES {
-                if b[l] < b[m] || (b[l] == b[m] && bi[l] < bi[m]) {
-                    m = l;
-                }
-            }
-            out[p] = bi[m] as u32;
-        }
-        out
-    }
-    let mut changed = false;
-    let n = assignment.len();
-    let mut j = 0;
-    while j < n {
-        let second = (j + 1).min(n - 1); // an odd tail scores its last point twice
-        let mut x = [[0.0; FEATURES]; 2];
-        for d in 0..FEATURES {
-            x[0][d] = -2.0 * columns[d][start + j];
-            x[1][d] = -2.0 * columns[d][start + second];
-        }
-        let new = two(&x, table);
-        for (p, i) in [j, second].into_iter().enumerate() {
-            changed |= new[p] != assignment[i];
-            assignment[i] = new[p];
-        }
-        j += 2;
-    }
-    changed
-}
-
-/// [`assign_chunk_generic`] compiled for AVX2 + FMA when the CPU has them. `mul_add` is one
-/// correctly rounded operation on every path (hardware FMA, or libm's `fma`), so the result does
-/// not depend on the machine.
-fn assign_chunk(columns: &[Vec<f64>; FEATURES], start: usize, table: &CentreTable, assignment: &mut [u32]) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU supports the features the function was compiled for.
-            return unsafe { assign_chunk_avx2(columns, start, table, assignment) };
-        }
-    }
-    assign_chunk_generic(columns, start, table, assignment)
-}
-
 /// The features of point `i` gathered from the columns.
 #[inline(always)]
 fn gather(columns: &[Vec<f64>; FEATURES], i: usize) -> [f64; FEATURES] {
@@ -439,90 +206,6 @@ fn build_columns_generic(particles: &[[f64; SOURCE_TERM_COUNT]], prior: &PriorRa
         cos_theta.push(c);
     }
     Columns { columns, sin_theta, cos_theta }
-}
-
-/// Weighted k-means of the particles into at most `k` clusters (fewer if fewer distinct weighted
-/// points exist): k-means++ seeding from `rng`, then at most `iterations` further Lloyd passes
-/// (stopping early when no assignment changes). Deterministic for a given RNG state and any
-/// number of rayon threads, and equal to [`weighted_kmeans_reference`] (see the module docs).
-pub fn weighted_kmeans<R: Rng>(
-    particles: &[[f64; SOURCE_TERM_COUNT]],
-    weights: &[f64],
-    k: usize,
-    iterations: usize,
-    prior: &PriorRanges,
-    rng: &mut R,
-) -> ClusteredBelief {
-    let n = particles.len().min(weights.len());
-    let weights = &weights[..n];
-    let total_weight: f64 = weights.iter().sum();
-    if n == 0 || k == 0 || !(total_weight > 0.0) {
-        return ClusteredBelief { centroids: Vec::new(), weights: Vec::new() };
-    }
-    let cols = build_columns(&particles[..n], prior);
-    let columns = &cols.columns;
-
-    // k-means++ seeding with weights: next centre ∝ w_i · D(i)², D the distance to the nearest
-    // centre so far. Each point also keeps its nearest centre.
-    let mut centres: Vec<[f64; FEATURES]> = Vec::with_capacity(k);
-    let first = sample_index(weights, total_weight, rng);
-    centres.push(gather(columns, first));
-    let mut best = vec![f64::INFINITY; n];
-    let mut assignment = vec![0u32; n];
-    let mut prefix = vec![0.0; n];
-    let fold_in_centre = |centre: &[f64; FEATURES], index: u32, best: &mut [f64], assignment: &mut [u32]| {
-        best.par_chunks_mut(CHUNK)
-            .zip(assignment.par_chunks_mut(CHUNK))
-            .enumerate()
-            .for_each(|(chunk, (best, assignment))| fold_chunk(columns, chunk * CHUNK, centre, index, best, assignment));
-    };
-    fold_in_centre(&centres[0], 0, &mut best, &mut assignment);
-    while centres.len() < k {
-        // the plain inversion's running sum, kept: its last value is the total
-        let mut acc = 0.0;
-        for ((p, &w), &d) in prefix.iter_mut().zip(weights).zip(&best) {
-            acc += w * d;
-            *p = acc;
-        }
-        let total = acc;
-        if !(total > 0.0) {
-            break; // every weighted point coincides with a centre
-        }
-        let target = rng.gen::<f64>() * total;
-        // first index whose running sum exceeds the target (its mass is then > 0)
-        let mut index = prefix.partition_point(|&p| p <= target);
-        if index >= n {
-            // rounding at the very end: the last point with mass
-            index = (0..n).rev().find(|&i| weights[i] * best[i] > 0.0).unwrap_or(0);
-        }
-        let centre = gather(columns, index);
-        centres.push(centre);
-        fold_in_centre(&centre, (centres.len() - 1) as u32, &mut best, &mut assignment);
-    }
-    drop(prefix);
-    let k = centres.len();
-
-    // Lloyd pass 0 is the seeding's assignment; then passes until nothing changes.
-    drop(best);
-    update_centres(columns, weights, &assignment, &mut centres);
-    for _ in 0..iterations {
-        let table = CentreTable::new(&centres);
-        let changed = assign_all(columns, &table, &mut assignment);
-        if !changed {
-            break;
-        }
-        update_centres(columns, weights, &assignment, &mut centres);
-    }
-    finish(particles, weights, &assignment, k, &cols, prior, total_weight)
-}
-
-/// One assignment pass over every point (in parallel, one independent result per point).
-fn assign_all(columns: &[Vec<f64>; FEATURES], table: &CentreTable, assignment: &mut [u32]) -> bool {
-    assignment
-        .par_chunks_mut(CHUNK)
-        .enumerate()
-        .map(|(chunk, assignment)| assign_chunk(columns, chunk * CHUNK, table, assignment))
-        .reduce(|| false, |x, y| x || y)
 }
 
 /// The α-space centroids and normalized weights of the clusters of an assignment (empty
@@ -862,7 +545,7 @@ fn objective(columns: &[Vec<f64>; FEATURES], weights: &[f64], assignment: &[u32]
 }
 
 /// The clustering the filter runs: weighted k-means++ seeding and Lloyd passes like
-/// [`weighted_kmeans`], with the distances in single precision on centred features (twice the
+/// [`weighted_kmeans_reference`], with the distances in single precision on centred features (twice the
 /// lanes per instruction, half the memory traffic) and the passes stopped when one lowers the
 /// weighted within-cluster sum of squares by less than `tolerance` (relative; at most
 /// `max_passes` after the seeding's own assignment). Centres, cluster means, the objective and
@@ -974,9 +657,12 @@ pub fn weighted_kmeans_fast<R: Rng>(
     finish(particles, weights, &assignment, k, &cols, prior, total_weight)
 }
 
-/// The plain implementation (k-means++ seeding, then full Lloyd passes over all n × k distances):
-/// the test oracle of [`weighted_kmeans`], which must return exactly the same clusters.
-#[doc(hidden)]
+/// The plain double-precision implementation: k-means++ seeding from `rng` (next centre ∝
+/// w_i · D_i², exact inversion in index order), then at most `iterations` further Lloyd passes
+/// over all n × k distances (stopping early when no assignment changes), into at most `k`
+/// clusters (fewer if fewer distinct weighted points exist). The reference the tests and
+/// benchmarks compare [`weighted_kmeans_fast`] with; deterministic for a given RNG state and any
+/// number of rayon threads.
 pub fn weighted_kmeans_reference<R: Rng>(
     particles: &[[f64; SOURCE_TERM_COUNT]],
     weights: &[f64],
@@ -1187,52 +873,14 @@ mod tests {
         within_cluster_sum_of_squares(particles, weights, &assignment, c.centroids.len(), prior)
     }
 
-    /// The organized k-means against the plain implementation over clouds, seeds, cluster counts
-    /// and iteration limits (including k = 1, k above the number of distinct points, zero
-    /// iterations): the seeding and first assignment are bit-identical (zero iterations: the
-    /// same clusters bit for bit); with further passes the objective agrees to 1e-9 and nearly
-    /// every result is bit-identical (the scores differ only at near-ties within rounding).
-    #[test]
-    fn matches_plain_lloyd() {
-        let (mut compared, mut identical) = (0, 0);
-        for seed in 0..6u64 {
-            let (particles, weights, prior) = cloud(1500, 3 + seed as usize * 4, seed);
-            for (k, iterations) in [(1, 8), (7, 8), (50, 8), (100, 3), (100, 0), (100, 30)] {
-                let fast = weighted_kmeans(&particles, &weights, k, iterations, &prior, &mut ChaCha8Rng::seed_from_u64(seed + 100));
-                let plain =
-                    weighted_kmeans_reference(&particles, &weights, k, iterations, &prior, &mut ChaCha8Rng::seed_from_u64(seed + 100));
-                let exact = same(&fast, &plain);
-                if iterations == 0 || k == 1 {
-                    assert!(exact, "seed {seed}, k {k}, iterations {iterations}");
-                }
-                assert_eq!(fast.centroids.len(), plain.centroids.len());
-                let (a, b) = (objective(&fast, &particles, &weights, &prior), objective(&plain, &particles, &weights, &prior));
-                assert!((a - b).abs() <= 1e-9 * b, "seed {seed}, k {k}, iterations {iterations}: {a} vs {b}");
-                compared += 1;
-                identical += usize::from(exact);
-            }
-        }
-        assert_eq!(compared, 36);
-        assert!(identical >= 30, "only {identical} of 36 bit-identical");
-        // only 4 distinct points: both stop seeding early
-        let (mut particles, weights, prior) = cloud(400, 2, 9);
-        for i in 0..particles.len() {
-            particles[i] = particles[i % 4];
-        }
-        let fast = weighted_kmeans(&particles, &weights, 20, 8, &prior, &mut ChaCha8Rng::seed_from_u64(3));
-        let plain = weighted_kmeans_reference(&particles, &weights, 20, 8, &prior, &mut ChaCha8Rng::seed_from_u64(3));
-        assert!(same(&fast, &plain));
-        assert!(fast.centroids.len() <= 4);
-    }
-
-    /// Lloyd's invariant on the accelerated results: the weighted within-cluster sum of squares
+    /// Lloyd's invariant on the reference's results: the weighted within-cluster sum of squares
     /// does not increase with the iteration limit (same seeding).
     #[test]
     fn objective_does_not_increase_with_iterations() {
         let (particles, weights, prior) = cloud(2000, 12, 42);
         let mut last = f64::INFINITY;
         for iterations in [0, 1, 2, 4, 8] {
-            let c = weighted_kmeans(&particles, &weights, 40, iterations, &prior, &mut ChaCha8Rng::seed_from_u64(5));
+            let c = weighted_kmeans_reference(&particles, &weights, 40, iterations, &prior, &mut ChaCha8Rng::seed_from_u64(5));
             let assignment = assign_to_centroids(&particles, &c.centroids, &prior);
             let wcss = within_cluster_sum_of_squares(&particles, &weights, &assignment, c.centroids.len(), &prior);
             assert!(wcss <= last * (1.0 + 1e-9), "{iterations} iterations: {wcss} > {last}");
@@ -1240,13 +888,13 @@ mod tests {
         }
     }
 
-    /// Same clusters in rayon pools of 1 and 2 threads.
+    /// Same reference clusters in rayon pools of 1 and 2 threads.
     #[test]
     fn thread_count_does_not_matter() {
         let (particles, weights, prior) = cloud(3000, 9, 7);
         let run = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
-            pool.install(|| weighted_kmeans(&particles, &weights, 100, 8, &prior, &mut ChaCha8Rng::seed_from_u64(1)))
+            pool.install(|| weighted_kmeans_reference(&particles, &weights, 100, 8, &prior, &mut ChaCha8Rng::seed_from_u64(1)))
         };
         assert!(same(&run(1), &run(2)));
     }
