@@ -8,7 +8,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{Config, ConfigError, LocationTermMode, PriorRanges};
-use crate::fastmath;
+use gas_model::fastmath;
 use crate::kmeans::{self, ClusteredBelief};
 use crate::likelihood::{self, LagTerm, PreparedObservation};
 use crate::observation::{self, Observation, RejectReason, SeqWindow, REJECT_REASON_COUNT};
@@ -165,7 +165,7 @@ fn sin_cos_into_generic(particles: &[[f64; SOURCE_TERM_COUNT]], out: &mut [[f64;
     }
 }
 
-fastmath::fma_dispatch!(fn sin_cos_into via sin_cos_into_fma = sin_cos_into_generic(particles: &[[f64; SOURCE_TERM_COUNT]], out: &mut [[f64; 2]]));
+gas_model::fma_dispatch!(fn sin_cos_into via sin_cos_into_fma = sin_cos_into_generic(particles: &[[f64; SOURCE_TERM_COUNT]], out: &mut [[f64; 2]]));
 
 /// Eq 7 for one chunk of particles (see `ParticleFilter::predict`).
 #[inline(always)]
@@ -196,7 +196,7 @@ fn predict_chunk_generic(
     }
 }
 
-fastmath::fma_dispatch!(fn predict_chunk via predict_chunk_fma = predict_chunk_generic(
+gas_model::fma_dispatch!(fn predict_chunk via predict_chunk_fma = predict_chunk_generic(
     particles: &mut [[f64; SOURCE_TERM_COUNT]],
     trig: &mut [[f64; 2]],
     rng: &mut ChaCha8Rng,
@@ -214,7 +214,7 @@ fn reweight_chunk_generic(new: &mut [f64], weights: &[f64], log_likelihood: &[f6
     }
 }
 
-fastmath::fma_dispatch!(fn reweight_chunk via reweight_chunk_fma = reweight_chunk_generic(new: &mut [f64], weights: &[f64], log_likelihood: &[f64], shift: f64));
+gas_model::fma_dispatch!(fn reweight_chunk via reweight_chunk_fma = reweight_chunk_generic(new: &mut [f64], weights: &[f64], log_likelihood: &[f64], shift: f64));
 
 /// Draws one particle from the uniform prior.
 fn sample_prior(prior: &PriorRanges, rng: &mut ChaCha8Rng) -> [f64; SOURCE_TERM_COUNT] {

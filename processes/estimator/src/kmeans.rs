@@ -80,7 +80,7 @@ fn feature_of(
         f[k] = (a[i] - prior.lower[i]) * scale[i];
         k += 1;
     }
-    let (s, c) = crate::fastmath::sin_cos(a[5]);
+    let (s, c) = gas_model::fastmath::sin_cos(a[5]);
     if circular {
         f[7] = c / std::f64::consts::TAU;
         f[8] = s / std::f64::consts::TAU;
@@ -187,7 +187,7 @@ struct Columns {
     cos_theta: Vec<f64>,
 }
 
-crate::fastmath::fma_dispatch!(fn build_columns via build_columns_fma = build_columns_generic(particles: &[[f64; SOURCE_TERM_COUNT]], prior: &PriorRanges) -> Columns);
+gas_model::fma_dispatch!(fn build_columns via build_columns_fma = build_columns_generic(particles: &[[f64; SOURCE_TERM_COUNT]], prior: &PriorRanges) -> Columns);
 
 #[inline(always)]
 fn build_columns_generic(particles: &[[f64; SOURCE_TERM_COUNT]], prior: &PriorRanges) -> Columns {
@@ -392,25 +392,18 @@ unsafe fn fold32_avx2(
     ((partial[0] + partial[1]) + (partial[2] + partial[3])) + ((partial[4] + partial[5]) + (partial[6] + partial[7]))
 }
 
-/// [`fold32_generic`], 8 lanes wide when the CPU has AVX2 (same operations, same bits).
-fn fold32(
-    columns: &[Vec<f32>; FEATURES],
-    weights: &[f64],
-    start: usize,
-    centre: &[f32; FEATURES],
-    index: u32,
-    best: &mut [f32],
-    assignment: &mut [u32],
-) -> f64 {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports the feature the function was compiled for.
-            return unsafe { fold32_avx2(columns, weights, start, centre, index, best, assignment) };
-        }
-    }
-    fold32_generic(columns, weights, start, centre, index, best, assignment)
-}
+gas_model::fma_dispatch!(avx2:
+    /// [`fold32_generic`], 8 lanes wide when the CPU has AVX2 (same operations, same bits).
+    fn fold32 calls fold32_avx2 else fold32_generic(
+        columns: &[Vec<f32>; FEATURES],
+        weights: &[f64],
+        start: usize,
+        centre: &[f32; FEATURES],
+        index: u32,
+        best: &mut [f32],
+        assignment: &mut [u32],
+    ) -> f64
+);
 
 /// The centres of a single-precision pass: |c|² and −2c per centre, padded to a multiple of
 /// `CENTRES_AT_ONCE` (padding: |c|² = +∞, never nearest).
@@ -517,17 +510,10 @@ unsafe fn assign32_avx2(columns: &[Vec<f32>; FEATURES], start: usize, table: &Ce
     changed
 }
 
-/// [`assign32_generic`], compiled for AVX2 + FMA when the CPU has them (chosen at run time).
-fn assign32(columns: &[Vec<f32>; FEATURES], start: usize, table: &CentreTable32, assignment: &mut [u32]) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU supports the features the function was compiled for.
-            return unsafe { assign32_avx2(columns, start, table, assignment) };
-        }
-    }
-    assign32_generic(columns, start, table, assignment)
-}
+gas_model::fma_dispatch!(
+    /// [`assign32_generic`], as [`assign32_avx2`] when the CPU has AVX2 + FMA (chosen at run time).
+    fn assign32 calls assign32_avx2 else assign32_generic(columns: &[Vec<f32>; FEATURES], start: usize, table: &CentreTable32, assignment: &mut [u32]) -> bool
+);
 
 /// Σ w_i |x_i − c(i)|² in double precision (difference form, index order).
 fn objective(columns: &[Vec<f64>; FEATURES], weights: &[f64], assignment: &[u32], centres: &[[f64; FEATURES]]) -> f64 {
@@ -756,7 +742,7 @@ pub fn weighted_kmeans_reference<R: Rng>(
         for j in 0..SOURCE_TERM_COUNT {
             sums[c][j] += w * particles[i][j];
         }
-        let (s, co) = crate::fastmath::sin_cos(particles[i][5]);
+        let (s, co) = gas_model::fastmath::sin_cos(particles[i][5]);
         trig[c][0] += w * s;
         trig[c][1] += w * co;
     }

@@ -14,7 +14,6 @@
 pub mod bench;
 pub mod belief_state;
 pub mod config;
-pub mod fastmath;
 pub mod filter;
 pub mod kmeans;
 pub mod likelihood;

@@ -208,14 +208,14 @@ fn fill_columns_generic(c: &mut ParticleColumns, particles: &[[f64; SOURCE_TERM_
         c.q[i] = q;
         // fastmath's ln needs a positive normal argument; below it (Q = 0 or subnormal) −∞,
         // which every use floors at ln min_expected_count exactly as ln Q itself would be
-        c.ln_q[i] = if q >= f64::MIN_POSITIVE { crate::fastmath::ln(q) } else { f64::NEG_INFINITY };
+        c.ln_q[i] = if q >= f64::MIN_POSITIVE { gas_model::fastmath::ln(q) } else { f64::NEG_INFINITY };
         c.inverse_lambda[i] = 1.0 / lambda;
         c.k_cos[i] = k * sin_cos_theta[i][1];
         c.k_sin[i] = k * sin_cos_theta[i][0];
     }
 }
 
-crate::fastmath::fma_dispatch!(fn fill_columns via fill_columns_fma = fill_columns_generic(
+gas_model::fma_dispatch!(fn fill_columns via fill_columns_fma = fill_columns_generic(
     c: &mut ParticleColumns,
     particles: &[[f64; SOURCE_TERM_COUNT]],
     sin_cos_theta: &[[f64; 2]],
@@ -244,7 +244,7 @@ fn geometry(a: f64, o: [f64; 3], x: f64, y: f64, z: f64, k_cos: f64, k_sin: f64,
 }
 
 /// Σ_r ln P(⌈z_r⌉; μ_r(α)) for every particle of a chunk, written into `out` (the Poisson part
-/// of eq 12, as [`poisson_log_likelihood`], with [`crate::fastmath`]'s `exp`/`ln`): observation
+/// of eq 12, as [`poisson_log_likelihood`], with [`gas_model::fastmath`]'s `exp`/`ln`): observation
 /// by observation, each one a branch-free loop over the particles (the observation's case —
 /// lag or not, zero count or not — is chosen once per observation), so it vectorizes. Each
 /// particle's terms are added in observation order.
@@ -257,7 +257,7 @@ fn poisson_columns_generic(
     ln_min_expected_count: f64,
     out: &mut [f64],
 ) {
-    use crate::fastmath::{exp, ln};
+    use gas_model::fastmath::{exp, ln};
     let n = out.len().min(p.x.len());
     let out = &mut out[..n];
     out.fill(0.0);
@@ -303,38 +303,18 @@ fn poisson_columns_generic(
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn poisson_columns_avx2(
-    plume: &PlumeModel,
-    p: &ParticleColumns,
-    observations: &[PreparedObservation],
-    min_expected_count: f64,
-    ln_min_expected_count: f64,
-    out: &mut [f64],
-) {
-    poisson_columns_generic(plume, p, observations, min_expected_count, ln_min_expected_count, out)
-}
-
-/// [`poisson_columns_generic`], compiled for AVX2/FMA when the CPU has them (chosen at run time;
-/// the same correctly rounded operations on every path, so the same bits).
-pub fn poisson_log_likelihood_columns(
-    plume: &PlumeModel,
-    p: &ParticleColumns,
-    observations: &[PreparedObservation],
-    min_expected_count: f64,
-    ln_min_expected_count: f64,
-    out: &mut [f64],
-) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU supports the features the function was compiled for.
-            return unsafe { poisson_columns_avx2(plume, p, observations, min_expected_count, ln_min_expected_count, out) };
-        }
-    }
-    poisson_columns_generic(plume, p, observations, min_expected_count, ln_min_expected_count, out)
-}
+gas_model::fma_dispatch!(
+    /// [`poisson_columns_generic`], compiled for AVX2/FMA when the CPU has them (chosen at run time;
+    /// the same correctly rounded operations on every path, so the same bits).
+    pub fn poisson_log_likelihood_columns via poisson_columns_avx2 = poisson_columns_generic(
+        plume: &PlumeModel,
+        p: &ParticleColumns,
+        observations: &[PreparedObservation],
+        min_expected_count: f64,
+        ln_min_expected_count: f64,
+        out: &mut [f64],
+    )
+);
 
 /// The constant −Σ_j ln(γ_j √(2π)) of the location term (independent of the particle).
 #[inline]

@@ -16,6 +16,8 @@
 
 use serde::{Deserialize, Serialize};
 
+pub mod fastmath;
+
 /// Number of source terms α = [x_s, y_s, z_s, Q, v, θ, D, τ].
 pub const SOURCE_TERM_COUNT: usize = 8;
 

@@ -12,7 +12,6 @@
 #![warn(missing_docs)]
 
 pub mod bench;
-mod fastmath;
 pub mod likelihood;
 pub mod mutual_information;
 pub mod optimizer;

@@ -375,7 +375,7 @@ impl Likelihood for PoissonChemical {
 /// bits as the SSE2 one because no operation is contracted or reordered).
 mod chemical_kernel {
     use super::{term_block, Columns, PreparedPlume};
-    use crate::fastmath;
+    use gas_model::fastmath;
 
     #[inline(always)]
     fn body(p: &PreparedPlume, period: f64, floor: f64, columns: &Columns, row: &mut [f64]) {
@@ -406,7 +406,7 @@ mod chemical_kernel {
             let inv_r = 1.0 / r;
             let downwind = dx * c + dy * s;
             // eq 8: ẑ = a Q / r · exp(−r/λ + (v/2D)·downwind)
-            let rate = aq * inv_r * fastmath::exp(downwind * kk - r * inv_lambda);
+            let rate = aq * inv_r * fastmath::exp_unfused(downwind * kk - r * inv_lambda);
             let mu = rate * period + floor;
             let radial = -(inv_r + inv_lambda) * inv_r;
             let rp = rate * period;
@@ -423,7 +423,7 @@ mod chemical_kernel {
         }
         for k in 0..k_cols {
             let mu = b[k];
-            let ln_mu = fastmath::ln(mu);
+            let ln_mu = fastmath::ln_unfused(mu);
             let va = mu * ln_mu - mu;
             let vdg = 1.0 / mu;
             a[k] = va;
@@ -434,24 +434,10 @@ mod chemical_kernel {
         }
     }
 
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn body_avx2(p: &PreparedPlume, period: f64, floor: f64, columns: &Columns, row: &mut [f64]) {
-        body(p, period, floor, columns, row);
-    }
-
-    /// Fills `row` (exactly TERM_BLOCKS·K long); the DB block holds the check value.
-    pub(super) fn run(p: &PreparedPlume, period: f64, floor: f64, columns: &Columns, row: &mut [f64]) {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx2") {
-                // SAFETY: the CPU supports AVX2 (checked just above)
-                unsafe { body_avx2(p, period, floor, columns, row) };
-                return;
-            }
-        }
-        body(p, period, floor, columns, row);
-    }
+    gas_model::fma_dispatch!(avx2:
+        /// Fills `row` (exactly TERM_BLOCKS·K long); the DB block holds the check value.
+        pub(super) fn run via body_avx2 = body(p: &PreparedPlume, period: f64, floor: f64, columns: &Columns, row: &mut [f64])
+    );
 }
 
 /// Softening length (m) of the range and bearing models: `r = sqrt(|δ|² + ε²)` so that both are

@@ -16,7 +16,7 @@
 //! model), then three n×n×K products (F Gᵀ, P G, Pᵀ F) with matrixmultiply's dgemm (on this
 //! 2 GHz Zen 1 machine ~6 Gflop-pairs/s, 75 % of its peak: at n = 100, K = 25 they are ~40 % of
 //! an evaluation); the only transcendental left per pair is one `exp`, a branch-free
-//! polynomial ([`crate::fastmath`]) so that the pair loop vectorizes.
+//! polynomial ([`gas_model::fastmath`]) so that the pair loop vectorizes.
 //!
 //! Threads: the outer loops run over fixed blocks of rows on the current rayon pool (eq 22);
 //! every block is computed by the same sequential code whatever the pool size, and the per-row
@@ -28,7 +28,7 @@
 //! and `0 ≤ MI ≤ H(w)`. Non-finite intermediate values (which the likelihoods should not
 //! produce) are replaced by 0, and a non-finite total gives MI = 0 with a zero gradient.
 
-use crate::fastmath;
+use gas_model::fastmath;
 use crate::likelihood::{default_column_terms, term_block as tb, Columns, Likelihood, SourceTerms, MAX_CHANNELS, TERM_BLOCKS};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -214,31 +214,17 @@ fn pair_row_body(row: &mut [f64], a_i: f64, limit_i: f64, b: &[f64], w: &[f64], 
     for j in 0..n {
         let s = a_i + b[j] - row[j];
         let clamped = if s > 0.0 { s } else { 0.0 };
-        let e = w[j] * fastmath::exp(-clamped);
+        let e = w[j] * fastmath::exp_unfused(-clamped);
         let keep = (s < EXPONENT_CUTOFF) & (s < limit_i + ln_w[j]);
         row[j] = if keep { e } else { 0.0 };
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn pair_row_avx2(row: &mut [f64], a_i: f64, limit_i: f64, b: &[f64], w: &[f64], ln_w: &[f64]) {
-    pair_row_body(row, a_i, limit_i, b, w, ln_w);
-}
-
-/// [`pair_row_body`] with the widest vectors the CPU has (same bits either way: no
-/// contraction, no reordering).
-fn pair_row(row: &mut [f64], a_i: f64, limit_i: f64, b: &[f64], w: &[f64], ln_w: &[f64]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: AVX2 is available (checked just above)
-            unsafe { pair_row_avx2(row, a_i, limit_i, b, w, ln_w) };
-            return;
-        }
-    }
-    pair_row_body(row, a_i, limit_i, b, w, ln_w);
-}
+gas_model::fma_dispatch!(avx2:
+    /// [`pair_row_body`] with the widest vectors the CPU has (same bits either way: no
+    /// contraction, no reordering).
+    fn pair_row via pair_row_avx2 = pair_row_body(row: &mut [f64], a_i: f64, limit_i: f64, b: &[f64], w: &[f64], ln_w: &[f64])
+);
 
 /// [`pair_row_body`] with libm's exp (the plain evaluation of the tests).
 fn pair_row_plain(row: &mut [f64], a_i: f64, limit_i: f64, b: &[f64], w: &[f64], ln_w: &[f64]) {
