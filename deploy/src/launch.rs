@@ -155,6 +155,25 @@ pub struct ProcessSpec {
     /// Extra environment.
     #[serde(default)]
     pub env: BTreeMap<String, String>,
+    /// How a hot swap replaces this process (see [`SwapMode`]).
+    #[serde(default)]
+    pub swap_mode: SwapMode,
+}
+
+/// How [`Supervisor::swap`] replaces a process.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SwapMode {
+    /// Start the replacement, stop the old instance once the new one is ready: no gap in its
+    /// outputs. For stages that own nothing but their iceoryx2 ports.
+    #[default]
+    MakeBeforeBreak,
+    /// Stop the old instance, then start the replacement: for a stage that owns a device (a UDP
+    /// port, a serial line) that two instances cannot hold at once (controller, radio gateway,
+    /// a sensor ingest on a serial port). Under the lockstep clock the gap costs no simulated
+    /// time (the clock waits for the replacement, as after a crash); in flight it is the
+    /// replacement's start-up time.
+    BreakBeforeMake,
 }
 
 fn default_backoff_ms() -> u64 {
@@ -191,6 +210,7 @@ impl ProcessSpec {
             heartbeat_startup_ms: None,
             stop_timeout_ms: None,
             env: BTreeMap::new(),
+            swap_mode: SwapMode::default(),
         }
     }
 
@@ -390,6 +410,8 @@ enum AfterExit {
     StayDown,
     /// Swapped out: the pending replacement takes its place.
     SwapIn,
+    /// Swapped out break-before-make: start the replacement spec now.
+    StartReplacement,
 }
 
 /// A make-before-break replacement waiting to take over (see [`Supervisor::swap`]).
@@ -444,6 +466,8 @@ struct Managed {
     after_exit: AfterExit,
     /// A replacement started by [`Supervisor::swap`], not yet in charge.
     swap: Option<PendingSwap>,
+    /// A break-before-make replacement (spec, epoch), started once the old instance is gone.
+    replacement: Option<(ProcessSpec, u32)>,
     /// Swaps completed.
     swaps: u32,
     /// CPU time and peak memory of every reaped incarnation (restarts and swaps included).
@@ -469,6 +493,7 @@ impl Managed {
             kill_at: None,
             after_exit: AfterExit::Policy,
             swap: None,
+            replacement: None,
             swaps: 0,
             usage: ResourceUsage::default(),
         }
@@ -766,6 +791,21 @@ impl Supervisor {
                     return false;
                 }
             }
+            AfterExit::StartReplacement => {
+                if let Some((spec, epoch)) = self.running[i].replacement.take() {
+                    self.running[i].spec = spec;
+                    if self.start(i).is_ok() {
+                        self.running[i].swaps += 1;
+                        let pid = self.running[i].last_pid;
+                        let binary = self.running[i].spec.binary.clone();
+                        self.log(&name, "swapped", format!("pid {pid} ({binary}, epoch {epoch}) in charge (break-before-make)"));
+                        return false;
+                    }
+                    // the replacement cannot even be spawned: the restart policy brings the
+                    // process back (with the replacement's spec)
+                    self.log(&name, "swap_failed", "the replacement could not be started".into());
+                }
+            }
             AfterExit::Policy => {}
         }
         let entry = &mut self.running[i];
@@ -899,6 +939,8 @@ impl Supervisor {
     /// replacement's first output on the old one's are ignored. Returns the new epoch. The swap
     /// completes in later [`poll`](Self::poll)s; [`swap_completed`](Self::swap_completed) tells.
     /// A replacement that exits before it is ready is reaped and logged, and the old one stays.
+    /// A process whose spec says [`SwapMode::BreakBeforeMake`] (it owns a device) is stopped
+    /// first and the replacement started once it has exited.
     pub fn swap(&mut self, name: &str, binary: Option<&str>, config: Option<PathBuf>) -> Result<u32, SwapError> {
         if self.ipc.is_none() {
             return Err(SwapError::NoIpc);
@@ -908,7 +950,7 @@ impl Supervisor {
         if entry.child.is_none() || entry.state != control::state::RUNNING {
             return Err(SwapError::NotRunning(name.to_string()));
         }
-        if entry.swap.is_some() {
+        if entry.swap.is_some() || entry.replacement.is_some() {
             return Err(SwapError::InProgress(name.to_string()));
         }
         let epoch = epoch_of(&entry.spec.args).saturating_add(1);
@@ -920,6 +962,18 @@ impl Supervisor {
             spec.config = Some(c);
         }
         spec.args = with_epoch(&spec.args, epoch);
+        if spec.swap_mode == SwapMode::BreakBeforeMake {
+            // Checked before the old instance goes: a missing binary must not cost a restart.
+            let binary = resolve_binary(&spec.binary);
+            if binary.components().count() > 1 && !binary.is_file() {
+                let source = std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
+                return Err(SwapError::Spawn(SupervisorError::Spawn { process: name.to_string(), binary: binary.display().to_string(), source }));
+            }
+            self.log(name, "swapping", format!("break-before-make: stopping the old instance, then starting {} (epoch {epoch})", spec.binary));
+            self.running[i].replacement = Some((spec, epoch));
+            self.begin_stop(i, AfterExit::StartReplacement, "swapped out (break-before-make)");
+            return Ok(epoch);
+        }
         let child = self.spawn_spec(&spec).map_err(SwapError::Spawn)?;
         let pid = child.id();
         self.log(name, "swapping", format!("replacement pid {pid} ({}, epoch {epoch}) started; old one stops once it is ready", spec.binary));
@@ -929,7 +983,7 @@ impl Supervisor {
 
     /// Whether the last swap of `name` has completed (the replacement is in charge).
     pub fn swap_completed(&self, name: &str) -> bool {
-        self.running.iter().find(|r| r.spec.name == name).is_some_and(|r| r.swap.is_none() && r.swaps > 0)
+        self.running.iter().find(|r| r.spec.name == name).is_some_and(|r| r.swap.is_none() && r.replacement.is_none() && r.swaps > 0)
     }
 
     /// Stops the old instance of every ready replacement; reaps replacements that died early.

@@ -335,6 +335,11 @@ fn write_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs,
                 max_restarts: 1000,
                 restart_window_s: 60.0,
                 env: env.clone(),
+                // the controller holds its MAVLink UDP port, the gateway its radio port
+                swap_mode: match stage {
+                    StageKind::Controller | StageKind::RadioGateway => crate::launch::SwapMode::BreakBeforeMake,
+                    _ => crate::launch::SwapMode::MakeBeforeBreak,
+                },
                 ..ProcessSpec::new("", "")
             });
         }

@@ -1,6 +1,7 @@
 //! Live hot swap in a mission (`demait mission --swap-at T:STAGE=BIN`): at simulated time `T`
 //! the supervisor replaces one robot's stage by another binary speaking the same services,
-//! make-before-break (see [`crate::launch::Supervisor::swap`]), and the mission measures the gap
+//! make-before-break, or break-before-make for a stage that owns a device (see
+//! [`crate::launch::Supervisor::swap`]), and the mission measures the gap
 //! between the old instance's last output and the new instance's first one.
 
 use anyhow::{anyhow, bail, Result};
