@@ -11,6 +11,7 @@ use crate::config::{Config, ConfigError, LocationTermMode, PriorRanges};
 use gas_model::fastmath;
 use crate::kmeans::{self, ClusteredBelief};
 use crate::likelihood::{self, LagTerm, PreparedObservation};
+use crate::normal;
 use crate::observation::{self, Observation, RejectReason, SeqWindow, REJECT_REASON_COUNT};
 use crate::resample;
 use crate::{MAX_AGENTS, MAX_QUEUED_OBSERVATIONS, SOURCE_COUNT};
@@ -167,39 +168,103 @@ fn sin_cos_into_generic(particles: &[[f64; SOURCE_TERM_COUNT]], out: &mut [[f64;
 
 gas_model::fma_dispatch!(fn sin_cos_into via sin_cos_into_fma = sin_cos_into_generic(particles: &[[f64; SOURCE_TERM_COUNT]], out: &mut [[f64; 2]]));
 
-/// Eq 7 for one chunk of particles (see `ParticleFilter::predict`).
-#[inline(always)]
-fn predict_chunk_generic(
+/// Particles per block of the prediction: their 4 ChaCha words each and the 8 normals stay in
+/// L1 (2 KB of words, 4 KB of normals) between the bulk draw and the step.
+const PREDICT_BLOCK: usize = 64;
+
+/// Eq 7 for one chunk of particles (see `ParticleFilter::predict`): per block of
+/// `PREDICT_BLOCK` particles, 4 ChaCha8 words per particle in one `fill`, then
+/// [`normal::box_muller`] (vectorized) gives its 8 normals, then [`predict_step`] moves them.
+fn predict_chunk(
     particles: &mut [[f64; SOURCE_TERM_COUNT]],
     trig: &mut [[f64; 2]],
     rng: &mut ChaCha8Rng,
     rw: &crate::config::RandomWalk,
     prior: &PriorRanges,
 ) {
+    let mut words = [0u64; 4 * PREDICT_BLOCK];
+    let mut cosines = [0.0; 4 * PREDICT_BLOCK];
+    let mut sines = [0.0; 4 * PREDICT_BLOCK];
+    for (particles, trig) in particles.chunks_mut(PREDICT_BLOCK).zip(trig.chunks_mut(PREDICT_BLOCK)) {
+        let pairs = 4 * particles.len();
+        let words = &mut words[..pairs];
+        rng.fill(words);
+        normal::box_muller(words, &mut cosines[..pairs], &mut sines[..pairs]);
+        predict_step(particles, trig, &cosines[..pairs], &sines[..pairs], rw, prior);
+    }
+}
+
+/// [`reflect`] with its in-range test inlined: the same value for every input (the fold itself
+/// is out of line, it is rare).
+#[inline(always)]
+fn reflect_fast(v: f64, lo: f64, hi: f64) -> f64 {
+    if v >= lo && v <= hi {
+        v
+    } else {
+        reflect_cold(v, lo, hi)
+    }
+}
+
+#[cold]
+#[inline(never)]
+fn reflect_cold(v: f64, lo: f64, hi: f64) -> f64 {
+    reflect(v, lo, hi)
+}
+
+/// [`wrap_angle`] without its `rem_euclid` (a libm `fmod` call) for v − lo in [0, 2π), where
+/// `rem_euclid` is the identity: the same value for every input.
+#[inline(always)]
+fn wrap_angle_fast(v: f64, lo: f64) -> f64 {
+    let d = v - lo;
+    if d >= 0.0 && d < std::f64::consts::TAU {
+        lo + d
+    } else {
+        wrap_angle_cold(v, lo)
+    }
+}
+
+#[cold]
+#[inline(never)]
+fn wrap_angle_cold(v: f64, lo: f64) -> f64 {
+    wrap_angle(v, lo)
+}
+
+/// The eq 7 step of one block: particle i takes the normals (cos, sin) of words 4i … 4i+3 in the
+/// order x-along, x-cross, z, Q, v, θ, D, τ; the position step is rotated by the particle's own
+/// θ (sin/cos in `trig`, replaced by those of the new θ), every term folded back into the prior.
+#[inline(always)]
+fn predict_step_generic(
+    particles: &mut [[f64; SOURCE_TERM_COUNT]],
+    trig: &mut [[f64; 2]],
+    cosines: &[f64],
+    sines: &[f64],
+    rw: &crate::config::RandomWalk,
+    prior: &PriorRanges,
+) {
     let circular = prior.wind_direction_is_circular();
     let sigma = [rw.height_m, rw.rate, rw.wind_speed_m_s, rw.wind_direction_rad, rw.diffusivity_m2_s, rw.lifetime_s];
-    for (a, sc) in particles.iter_mut().zip(trig.iter_mut()) {
+    let (lower, upper) = (prior.lower, prior.upper);
+    for (((a, sc), c4), s4) in particles.iter_mut().zip(trig.iter_mut()).zip(cosines.chunks_exact(4)).zip(sines.chunks_exact(4)) {
+        let z = [c4[0], s4[0], c4[1], s4[1], c4[2], s4[2], c4[3], s4[3]];
         let [s, c] = *sc;
-        let n_along: f64 = rng.sample(StandardNormal);
-        let n_cross: f64 = rng.sample(StandardNormal);
-        let (da, dc) = (rw.along_wind_m * n_along, rw.cross_wind_m * n_cross);
-        a[0] = reflect(a[0] + c * da - s * dc, prior.lower[0], prior.upper[0]);
-        a[1] = reflect(a[1] + s * da + c * dc, prior.lower[1], prior.upper[1]);
+        let (da, dc) = (rw.along_wind_m * z[0], rw.cross_wind_m * z[1]);
+        a[0] = reflect_fast(a[0] + c * da - s * dc, lower[0], upper[0]);
+        a[1] = reflect_fast(a[1] + s * da + c * dc, lower[1], upper[1]);
         for (k, sd) in sigma.iter().enumerate() {
             let j = k + 2;
-            let z: f64 = rng.sample(StandardNormal);
-            let v = a[j] + sd * z;
-            a[j] = if j == 5 && circular { wrap_angle(v, prior.lower[5]) } else { reflect(v, prior.lower[j], prior.upper[j]) };
+            let v = a[j] + sd * z[j];
+            a[j] = if j == 5 && circular { wrap_angle_fast(v, lower[5]) } else { reflect_fast(v, lower[j], upper[j]) };
         }
         let (s, c) = fastmath::sin_cos(a[5]);
         *sc = [s, c];
     }
 }
 
-gas_model::fma_dispatch!(fn predict_chunk via predict_chunk_fma = predict_chunk_generic(
+gas_model::fma_dispatch!(fn predict_step via predict_step_fma = predict_step_generic(
     particles: &mut [[f64; SOURCE_TERM_COUNT]],
     trig: &mut [[f64; 2]],
-    rng: &mut ChaCha8Rng,
+    cosines: &[f64],
+    sines: &[f64],
     rw: &crate::config::RandomWalk,
     prior: &PriorRanges,
 ));
@@ -758,5 +823,93 @@ impl ParticleFilter {
         let mut rng = ChaCha8Rng::from_seed(self.rng.get_seed());
         rng.set_stream(1 + self.counters.updates);
         rng
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        /// The inlined fast paths give the bits of the documented functions, in range and out.
+        #[test]
+        fn fast_reflect_and_wrap_are_the_reference_functions(
+            v in -200.0f64..250.0,
+            lo in -5.0f64..5.0,
+            width in prop_oneof![Just(0.0), 0.001f64..60.0],
+        ) {
+            let hi = lo + width;
+            prop_assert_eq!(reflect_fast(v, lo, hi).to_bits(), reflect(v, lo, hi).to_bits());
+            let angle = v * 0.05;
+            prop_assert_eq!(wrap_angle_fast(angle, lo).to_bits(), wrap_angle(angle, lo).to_bits());
+        }
+    }
+
+    #[test]
+    fn fast_reflect_and_wrap_edge_cases() {
+        let tau = std::f64::consts::TAU;
+        for (v, lo, hi) in [(0.0, 0.0, 1.0), (1.0, 0.0, 1.0), (-0.0, 0.0, 1.0), (1.0 + 1e-16, 0.0, 1.0), (f64::NAN, 0.0, 1.0), (3.0, 2.0, 2.0), (2.0, 2.0, 2.0), (1.0, 2.0, 1.0)] {
+            assert_eq!(reflect_fast(v, lo, hi).to_bits(), reflect(v, lo, hi).to_bits(), "{v} {lo} {hi}");
+        }
+        for (v, lo) in [(0.0, 0.0), (tau, 0.0), (-1e-300, 0.0), (tau - 1e-16, 0.0), (-3.0, -std::f64::consts::PI), (f64::NAN, 0.0)] {
+            assert_eq!(wrap_angle_fast(v, lo).to_bits(), wrap_angle(v, lo).to_bits(), "{v} {lo}");
+        }
+    }
+
+    /// Eq 7: the displacement of particles started far from every bound has mean 0 and the
+    /// covariance blockdiag(R(θ) diag(σ_along², σ_cross²) R(θ)ᵀ, σ_z², σ_Q², σ_v², σ_θ², σ_D², σ_τ²),
+    /// every entry within 5 sampling standard errors √((Σ_ii Σ_jj + Σ_ij²)/N).
+    #[test]
+    fn prediction_covariance_is_the_rotated_covariance_of_eq7() {
+        let n = crate::MAX_PARTICLES;
+        let config = Config { particle_count: n, ..Config::default() };
+        let rw = config.random_walk;
+        let mut filter = ParticleFilter::new(config, 3).expect("valid config");
+        let theta = 1.0f64;
+        let start = [25.0, 25.0, 1.5, 500.0, 5.0, theta, 1.2, 1.2];
+        let (s, c) = theta.sin_cos();
+        let (va, vc) = (rw.along_wind_m.powi(2), rw.cross_wind_m.powi(2));
+        let mut want = [[0.0; 8]; 8];
+        want[0][0] = c * c * va + s * s * vc;
+        want[1][1] = s * s * va + c * c * vc;
+        want[0][1] = s * c * (va - vc);
+        want[1][0] = want[0][1];
+        for (j, sd) in [rw.height_m, rw.rate, rw.wind_speed_m_s, rw.wind_direction_rad, rw.diffusivity_m2_s, rw.lifetime_s].iter().enumerate() {
+            want[j + 2][j + 2] = sd * sd;
+        }
+        let mut sum = [0.0; 8];
+        let mut cross = [[0.0; 8]; 8];
+        let repetitions = 10;
+        for rep in 0..repetitions {
+            filter.particles = vec![start; n];
+            let mut trig = vec![[s, c]; n];
+            filter.counters.updates = rep;
+            filter.predict(&mut trig);
+            for (a, sc) in filter.particles.iter().zip(&trig) {
+                let (s_new, c_new) = a[5].sin_cos();
+                assert!((sc[0] - s_new).abs() < 1e-15 && (sc[1] - c_new).abs() < 1e-15, "trig follows θ");
+                let d: Vec<f64> = a.iter().zip(&start).map(|(x, x0)| x - x0).collect();
+                for i in 0..8 {
+                    sum[i] += d[i];
+                    for j in 0..8 {
+                        cross[i][j] += d[i] * d[j];
+                    }
+                }
+            }
+        }
+        let samples = (n * repetitions as usize) as f64;
+        for i in 0..8 {
+            let mean = sum[i] / samples;
+            assert!(mean.abs() < 5.0 * (want[i][i] / samples).sqrt(), "mean of term {i}: {mean}");
+            for j in 0..8 {
+                let got = cross[i][j] / samples - (sum[i] / samples) * (sum[j] / samples);
+                let se = ((want[i][i] * want[j][j] + want[i][j] * want[i][j]) / samples).sqrt();
+                assert!((got - want[i][j]).abs() < 5.0 * se, "cov[{i}][{j}] = {got:e}, eq 7 {:e} (se {se:e})", want[i][j]);
+            }
+        }
+        // the rotation is visible: the x–y covariance is many standard errors from 0
+        let se_xy = ((want[0][0] * want[1][1]) / samples).sqrt();
+        assert!(want[0][1] > 50.0 * se_xy);
     }
 }

@@ -17,6 +17,7 @@ pub mod config;
 pub mod filter;
 pub mod kmeans;
 pub mod likelihood;
+pub mod normal;
 pub mod observation;
 pub mod resample;
 pub mod scenario;
