@@ -168,13 +168,14 @@ fn sin_cos_into_generic(particles: &[[f64; SOURCE_TERM_COUNT]], out: &mut [[f64;
 
 gas_model::fma_dispatch!(fn sin_cos_into via sin_cos_into_fma = sin_cos_into_generic(particles: &[[f64; SOURCE_TERM_COUNT]], out: &mut [[f64; 2]]));
 
-/// Particles per block of the prediction: their 4 ChaCha words each and the 8 normals stay in
-/// L1 (2 KB of words, 4 KB of normals) between the bulk draw and the step.
+/// Particles per block of the prediction: their 8 32-bit ChaCha words each and the 8 normals stay
+/// in L1 (2 KB of words, 4 KB of normals) between the bulk draw and the step.
 const PREDICT_BLOCK: usize = 64;
 
 /// Eq 7 for one chunk of particles (see `ParticleFilter::predict`): per block of
-/// `PREDICT_BLOCK` particles, 4 ChaCha8 words per particle in one `fill`, then
-/// [`normal::box_muller`] (vectorized) gives its 8 normals, then [`predict_step`] moves them.
+/// `PREDICT_BLOCK` particles, the block's radius words then its angle words (4 + 4 32-bit words
+/// per particle) in one ChaCha8 `fill`, then [`normal::box_muller`] (vectorized) gives each
+/// particle 8 normals, then [`predict_step`] moves them.
 fn predict_chunk(
     particles: &mut [[f64; SOURCE_TERM_COUNT]],
     trig: &mut [[f64; 2]],
@@ -182,29 +183,20 @@ fn predict_chunk(
     rw: &crate::config::RandomWalk,
     prior: &PriorRanges,
 ) {
-    let mut words = [0u64; 4 * PREDICT_BLOCK];
-    let mut cosines = [0.0; 4 * PREDICT_BLOCK];
-    let mut sines = [0.0; 4 * PREDICT_BLOCK];
+    let mut words = [0u32; 8 * PREDICT_BLOCK];
+    let mut cosines = [0.0f32; 4 * PREDICT_BLOCK];
+    let mut sines = [0.0f32; 4 * PREDICT_BLOCK];
     for (particles, trig) in particles.chunks_mut(PREDICT_BLOCK).zip(trig.chunks_mut(PREDICT_BLOCK)) {
         let pairs = 4 * particles.len();
-        let words = &mut words[..pairs];
-        rng.fill(words);
-        normal::box_muller(words, &mut cosines[..pairs], &mut sines[..pairs]);
+        let words = &mut words[..2 * pairs];
+        rng.fill(&mut words[..]);
+        let (radius, angle) = words.split_at(pairs);
+        normal::box_muller(radius, angle, &mut cosines[..pairs], &mut sines[..pairs]);
         predict_step(particles, trig, &cosines[..pairs], &sines[..pairs], rw, prior);
     }
 }
 
-/// [`reflect`] with its in-range test inlined: the same value for every input (the fold itself
-/// is out of line, it is rare).
-#[inline(always)]
-fn reflect_fast(v: f64, lo: f64, hi: f64) -> f64 {
-    if v >= lo && v <= hi {
-        v
-    } else {
-        reflect_cold(v, lo, hi)
-    }
-}
-
+/// [`reflect`] out of line: the prediction's fold of a particle that left the support (rare).
 #[cold]
 #[inline(never)]
 fn reflect_cold(v: f64, lo: f64, hi: f64) -> f64 {
@@ -229,42 +221,114 @@ fn wrap_angle_cold(v: f64, lo: f64) -> f64 {
     wrap_angle(v, lo)
 }
 
-/// The eq 7 step of one block: particle i takes the normals (cos, sin) of words 4i … 4i+3 in the
+/// The eq 7 step of one block: particle i takes the normals (cos, sin) of pairs 4i … 4i+3 in the
 /// order x-along, x-cross, z, Q, v, θ, D, τ; the position step is rotated by the particle's own
 /// θ (sin/cos in `trig`, replaced by those of the new θ), every term folded back into the prior.
 #[inline(always)]
 fn predict_step_generic(
     particles: &mut [[f64; SOURCE_TERM_COUNT]],
     trig: &mut [[f64; 2]],
-    cosines: &[f64],
-    sines: &[f64],
+    cosines: &[f32],
+    sines: &[f32],
     rw: &crate::config::RandomWalk,
     prior: &PriorRanges,
 ) {
+    let mut theta = [0.0; PREDICT_BLOCK];
     let circular = prior.wind_direction_is_circular();
-    let sigma = [rw.height_m, rw.rate, rw.wind_speed_m_s, rw.wind_direction_rad, rw.diffusivity_m2_s, rw.lifetime_s];
+    let step = [0.0, 0.0, rw.height_m, rw.rate, rw.wind_speed_m_s, rw.wind_direction_rad, rw.diffusivity_m2_s, rw.lifetime_s];
     let (lower, upper) = (prior.lower, prior.upper);
-    for (((a, sc), c4), s4) in particles.iter_mut().zip(trig.iter_mut()).zip(cosines.chunks_exact(4)).zip(sines.chunks_exact(4)) {
-        let z = [c4[0], s4[0], c4[1], s4[1], c4[2], s4[2], c4[3], s4[3]];
+    // θ on the full circle wraps instead (after the test): leave it out of the in-range test
+    let (mut check_lower, mut check_upper) = (lower, upper);
+    if circular {
+        check_lower[5] = f64::NEG_INFINITY;
+        check_upper[5] = f64::INFINITY;
+    }
+    for ((((a, sc), c4), s4), th) in
+        particles.iter_mut().zip(trig.iter()).zip(cosines.chunks_exact(4)).zip(sines.chunks_exact(4)).zip(theta.iter_mut())
+    {
+        let z = [c4[0], s4[0], c4[1], s4[1], c4[2], s4[2], c4[3], s4[3]].map(f64::from);
         let [s, c] = *sc;
         let (da, dc) = (rw.along_wind_m * z[0], rw.cross_wind_m * z[1]);
-        a[0] = reflect_fast(a[0] + c * da - s * dc, lower[0], upper[0]);
-        a[1] = reflect_fast(a[1] + s * da + c * dc, lower[1], upper[1]);
-        for (k, sd) in sigma.iter().enumerate() {
-            let j = k + 2;
-            let v = a[j] + sd * z[j];
-            a[j] = if j == 5 && circular { wrap_angle_fast(v, lower[5]) } else { reflect_fast(v, lower[j], upper[j]) };
+        let mut v = [0.0; SOURCE_TERM_COUNT];
+        v[0] = a[0] + c * da - s * dc;
+        v[1] = a[1] + s * da + c * dc;
+        for j in 2..SOURCE_TERM_COUNT {
+            v[j] = a[j] + step[j] * z[j];
         }
-        let (s, c) = fastmath::sin_cos(a[5]);
+        // one branch per particle: all terms inside the support (non-short-circuit `&`, so the
+        // comparisons vectorize); the rare fold goes term by term through `reflect`, which is
+        // the identity inside, so the result is `reflect` of every term either way
+        let mut inside = true;
+        for j in 0..SOURCE_TERM_COUNT {
+            inside &= (v[j] >= check_lower[j]) & (v[j] <= check_upper[j]);
+        }
+        if inside {
+            *a = v;
+        } else {
+            for j in 0..SOURCE_TERM_COUNT {
+                a[j] = reflect_cold(v[j], lower[j], upper[j]);
+            }
+        }
+        if circular {
+            a[5] = wrap_angle_fast(v[5], lower[5]);
+        }
+        *th = a[5];
+    }
+    // sin/cos of the new θ in a separate, vectorizable pass (in the loop above it was scalar)
+    let theta = &theta[..particles.len().min(PREDICT_BLOCK)];
+    for (x, sc) in theta.iter().zip(trig.iter_mut()) {
+        let (s, c) = sin_cos_kernel(*x);
         *sc = [s, c];
     }
+    for (x, sc) in theta.iter().zip(trig.iter_mut()) {
+        if !(x.abs() <= 1e5) {
+            let (s, c) = fastmath::sin_cos(*x);
+            *sc = [s, c];
+        }
+    }
+}
+
+/// `fastmath::sin_cos` for |x| ≤ 1e5 without its out-of-range branch and with the quadrant's
+/// swap and signs as selects and bit operations, so a loop over it vectorizes: the same
+/// operations, so the same bits (tested; the trig of a restored filter is recomputed with
+/// `fastmath::sin_cos`). Larger |x| give unspecified values (the caller patches them).
+#[inline(always)]
+fn sin_cos_kernel(x: f64) -> (f64, f64) {
+    const ROUND_SHIFT: f64 = 6_755_399_441_055_744.0;
+    let shifted = x.mul_add(std::f64::consts::FRAC_2_PI, ROUND_SHIFT);
+    let k = shifted - ROUND_SHIFT;
+    let quadrant = shifted.to_bits() & 3;
+    let r = (-k).mul_add(1.570_796_326_794_896_6, x);
+    let r = (-k).mul_add(6.123_233_995_736_766e-17, r);
+    let r = (-k).mul_add(-1.497_384_904_859_169_8e-33, r);
+    let z = r * r;
+    let mut ps: f64 = 1.589_690_995_211_550_1e-10;
+    ps = ps.mul_add(z, -2.505_076_025_340_686_3e-8);
+    ps = ps.mul_add(z, 2.755_731_370_707_006_8e-6);
+    ps = ps.mul_add(z, -1.984_126_982_985_795e-4);
+    ps = ps.mul_add(z, 8.333_333_333_322_49e-3);
+    ps = ps.mul_add(z, -1.666_666_666_666_663_2e-1);
+    let sin = (r * z).mul_add(ps, r);
+    let mut pc: f64 = -1.135_964_755_778_819_5e-11;
+    pc = pc.mul_add(z, 2.087_572_321_298_175e-9);
+    pc = pc.mul_add(z, -2.755_731_435_139_066_3e-7);
+    pc = pc.mul_add(z, 2.480_158_728_947_673e-5);
+    pc = pc.mul_add(z, -1.388_888_888_887_411e-3);
+    pc = pc.mul_add(z, 4.166_666_666_666_66e-2);
+    let cos = (z * z).mul_add(pc, (-0.5f64).mul_add(z, 1.0));
+    // quadrant 0: (s, c), 1: (c, −s), 2: (−s, −c), 3: (−c, s)
+    let swap = quadrant & 1 == 1;
+    let (a, b) = if swap { (cos, sin) } else { (sin, cos) };
+    let sin_sign = (quadrant & 2) << 62;
+    let cos_sign = ((quadrant + 1) & 2) << 62;
+    (f64::from_bits(a.to_bits() ^ sin_sign), f64::from_bits(b.to_bits() ^ cos_sign))
 }
 
 gas_model::fma_dispatch!(fn predict_step via predict_step_fma = predict_step_generic(
     particles: &mut [[f64; SOURCE_TERM_COUNT]],
     trig: &mut [[f64; 2]],
-    cosines: &[f64],
-    sines: &[f64],
+    cosines: &[f32],
+    sines: &[f32],
     rw: &crate::config::RandomWalk,
     prior: &PriorRanges,
 ));
@@ -832,28 +896,115 @@ mod tests {
     use proptest::prelude::*;
 
     proptest! {
-        /// The inlined fast paths give the bits of the documented functions, in range and out.
+        /// The inlined fast path gives the bits of `wrap_angle`, in range and out.
         #[test]
-        fn fast_reflect_and_wrap_are_the_reference_functions(
-            v in -200.0f64..250.0,
-            lo in -5.0f64..5.0,
-            width in prop_oneof![Just(0.0), 0.001f64..60.0],
-        ) {
-            let hi = lo + width;
-            prop_assert_eq!(reflect_fast(v, lo, hi).to_bits(), reflect(v, lo, hi).to_bits());
-            let angle = v * 0.05;
-            prop_assert_eq!(wrap_angle_fast(angle, lo).to_bits(), wrap_angle(angle, lo).to_bits());
+        fn fast_wrap_is_the_reference_function(v in -20.0f64..25.0, lo in -5.0f64..5.0) {
+            prop_assert_eq!(wrap_angle_fast(v, lo).to_bits(), wrap_angle(v, lo).to_bits());
         }
     }
 
     #[test]
-    fn fast_reflect_and_wrap_edge_cases() {
+    fn fast_wrap_edge_cases() {
         let tau = std::f64::consts::TAU;
-        for (v, lo, hi) in [(0.0, 0.0, 1.0), (1.0, 0.0, 1.0), (-0.0, 0.0, 1.0), (1.0 + 1e-16, 0.0, 1.0), (f64::NAN, 0.0, 1.0), (3.0, 2.0, 2.0), (2.0, 2.0, 2.0), (1.0, 2.0, 1.0)] {
-            assert_eq!(reflect_fast(v, lo, hi).to_bits(), reflect(v, lo, hi).to_bits(), "{v} {lo} {hi}");
-        }
-        for (v, lo) in [(0.0, 0.0), (tau, 0.0), (-1e-300, 0.0), (tau - 1e-16, 0.0), (-3.0, -std::f64::consts::PI), (f64::NAN, 0.0)] {
+        for (v, lo) in [(0.0, 0.0), (-0.0, 0.0), (tau, 0.0), (-1e-300, 0.0), (tau - 1e-16, 0.0), (-3.0, -std::f64::consts::PI), (f64::NAN, 0.0)] {
             assert_eq!(wrap_angle_fast(v, lo).to_bits(), wrap_angle(v, lo).to_bits(), "{v} {lo}");
+        }
+    }
+
+    /// The step as documented, one term at a time: rotate, `reflect` / `wrap_angle`,
+    /// `fastmath::sin_cos`.
+    fn reference_step(
+        particles: &mut [[f64; SOURCE_TERM_COUNT]],
+        trig: &mut [[f64; 2]],
+        cosines: &[f32],
+        sines: &[f32],
+        rw: &crate::config::RandomWalk,
+        prior: &PriorRanges,
+    ) {
+        let sigma = [rw.height_m, rw.rate, rw.wind_speed_m_s, rw.wind_direction_rad, rw.diffusivity_m2_s, rw.lifetime_s];
+        for (i, (a, sc)) in particles.iter_mut().zip(trig.iter_mut()).enumerate() {
+            let z: Vec<f64> = (0..8).map(|k| f64::from(if k % 2 == 0 { cosines[4 * i + k / 2] } else { sines[4 * i + k / 2] })).collect();
+            let [s, c] = *sc;
+            let (da, dc) = (rw.along_wind_m * z[0], rw.cross_wind_m * z[1]);
+            a[0] = reflect(a[0] + c * da - s * dc, prior.lower[0], prior.upper[0]);
+            a[1] = reflect(a[1] + s * da + c * dc, prior.lower[1], prior.upper[1]);
+            for (k, sd) in sigma.iter().enumerate() {
+                let j = k + 2;
+                let v = a[j] + sd * z[j];
+                a[j] = if j == 5 && prior.wind_direction_is_circular() { wrap_angle(v, prior.lower[5]) } else { reflect(v, prior.lower[j], prior.upper[j]) };
+            }
+            let (s, c) = fastmath::sin_cos(a[5]);
+            *sc = [s, c];
+        }
+    }
+
+    /// The branch-light step gives the reference step's bits, with particles inside, near and
+    /// on the bounds and normals large enough to fold many of them, for a circular and a
+    /// bounded θ prior.
+    #[test]
+    fn step_is_the_reference_step_bit_for_bit() {
+        use rand::Rng;
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        for circular in [true, false] {
+            let mut prior = PriorRanges::default();
+            if !circular {
+                prior.lower[5] = 1.0;
+                prior.upper[5] = 2.0;
+            }
+            let rw = crate::config::RandomWalk { along_wind_m: 3.0, rate: 100.0, wind_direction_rad: 0.5, ..Default::default() };
+            let n = PREDICT_BLOCK;
+            let particles: Vec<[f64; SOURCE_TERM_COUNT]> = (0..n)
+                .map(|i| {
+                    let mut a = sample_prior(&prior, &mut rng);
+                    if i % 3 == 0 {
+                        a[i % 8] = if i % 2 == 0 { prior.lower[i % 8] } else { prior.upper[i % 8] };
+                    }
+                    a
+                })
+                .collect();
+            let trig: Vec<[f64; 2]> = particles.iter().map(|a| { let (s, c) = fastmath::sin_cos(a[5]); [s, c] }).collect();
+            let cosines: Vec<f32> = (0..4 * n).map(|_| rng.gen_range(-6.0f32..6.0)).collect();
+            let sines: Vec<f32> = (0..4 * n).map(|_| rng.gen_range(-6.0f32..6.0)).collect();
+            // the Q steps (normal 3 of each particle) that leave [0, 1000]: the fold is exercised
+            let folded = (0..n)
+                .filter(|&i| {
+                    let v = particles[i][3] + rw.rate * f64::from(sines[4 * i + 1]);
+                    v < prior.lower[3] || v > prior.upper[3]
+                })
+                .count();
+            assert!(folded > 0);
+            let (mut p1, mut t1, mut p2, mut t2) = (particles.clone(), trig.clone(), particles, trig);
+            predict_step(&mut p1, &mut t1, &cosines, &sines, &rw, &prior);
+            reference_step(&mut p2, &mut t2, &cosines, &sines, &rw, &prior);
+            for i in 0..n {
+                for j in 0..8 {
+                    assert_eq!(p1[i][j].to_bits(), p2[i][j].to_bits(), "particle {i} term {j}");
+                }
+                assert_eq!(t1[i].map(f64::to_bits), t2[i].map(f64::to_bits));
+                assert!(prior.contains(&p1[i]));
+            }
+        }
+    }
+
+    /// The vectorizable kernel is `fastmath::sin_cos`, bit for bit, wherever it is used.
+    #[test]
+    fn sin_cos_kernel_is_fastmath_sin_cos() {
+        use rand::Rng;
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        for i in 0..300_000 {
+            let x: f64 = match i % 3 {
+                0 => rng.gen_range(-20.0..20.0),
+                1 => rng.gen_range(-1e5..1e5),
+                _ => rng.gen_range(0.0..std::f64::consts::TAU),
+            };
+            let (s, c) = sin_cos_kernel(x);
+            let (s0, c0) = fastmath::sin_cos(x);
+            assert_eq!((s.to_bits(), c.to_bits()), (s0.to_bits(), c0.to_bits()), "{x}");
+        }
+        for x in [0.0, -0.0, std::f64::consts::FRAC_PI_4, std::f64::consts::FRAC_PI_2, std::f64::consts::PI, -std::f64::consts::PI, 1e5, -1e5] {
+            let (s, c) = sin_cos_kernel(x);
+            let (s0, c0) = fastmath::sin_cos(x);
+            assert_eq!((s.to_bits(), c.to_bits()), (s0.to_bits(), c0.to_bits()), "{x}");
         }
     }
 

@@ -1,104 +1,113 @@
 //! Standard normal draws in bulk for the eq 7 random walk: raw ChaCha8 words, then a
-//! branch-free Box–Muller transform that the compiler vectorizes (no calls, no tables, no
-//! rejection), in place of one scalar ziggurat draw at a time.
+//! branch-free single-precision Box–Muller transform that the compiler vectorizes eight lanes
+//! wide (no calls, no tables, no rejection), in place of one scalar ziggurat draw at a time.
 //!
-//! Each 64-bit word gives one pair: its high 32 bits the radius uniform u₁ ∈ (0, 1] (so
-//! |z| ≤ √(2·32 ln 2) ≈ 6.66: the tail beyond has probability 3e−11, irrelevant to a random walk),
-//! its low 32 bits the angle uniform u₂ ∈ [0, 1); z₁ = r cos 2πu₂, z₂ = r sin 2πu₂ with
-//! r = √(−2 ln u₁). 32-bit angles and radii are far finer than the walk can resolve (tested:
-//! moments, Kolmogorov–Smirnov distance and tails over 2²⁰ draws).
+//! Each pair of normals takes two 32-bit words: the radius word gives u₁ ∈ (0, 1] at full 32-bit
+//! resolution near 0 (so |z| ≤ √(2·32 ln 2) ≈ 6.66: the tail beyond has probability 3e−11), the
+//! angle word u₂ ∈ [0, 1) at 24 bits; z₁ = r cos 2πu₂, z₂ = r sin 2πu₂ with r = √(−2 ln u₁).
+//! Single precision (relative error ~1e−7 per draw, the polynomials truncated accordingly) is far
+//! finer than a random walk can resolve, and it doubles the SIMD width: the double-precision
+//! transform with full-accuracy `ln`/`sin_cos` was latency bound at ~10 ns per pair. Tested:
+//! moments, Kolmogorov–Smirnov distance, tails over 2²⁰ draws.
 //!
-//! Every operation is a correctly rounded IEEE operation (`ln` and the polynomials use
-//! `mul_add`), so the values are the same bits with or without AVX2/FMA and on every thread.
+//! Only correctly rounded IEEE single-precision operations (no `mul_add`, which Rust never
+//! contracts into), so the values are the same bits with or without AVX2 and on every thread.
 
-use gas_model::fastmath;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-/// 2⁵²: `from_bits(0x4330… | n) − 2⁵²` is the integer n < 2³² as f64, exactly and without an
-/// integer conversion instruction (AVX2 has none for unsigned 64-bit lanes).
-const TWO_POW_52: f64 = 4_503_599_627_370_496.0;
-/// 2⁻³².
-const TWO_POW_MINUS_32: f64 = 1.0 / 4_294_967_296.0;
-/// 1.5 · 2⁵²: adding and subtracting it rounds |y| < 2⁵¹ to the nearest integer and leaves the
+/// 2⁻³¹ and 2⁻²⁴: the scales of the radius and the angle uniforms.
+const TWO_POW_MINUS_31: f32 = 1.0 / 2_147_483_648.0;
+const TWO_POW_MINUS_24: f32 = 1.0 / 16_777_216.0;
+/// 1.5 · 2²³: adding and subtracting it rounds |y| < 2²² to the nearest integer and leaves the
 /// integer in the low mantissa bits.
-const ROUND_SHIFT: f64 = 6_755_399_441_055_744.0;
+const ROUND_SHIFT_F32: f32 = 12_582_912.0;
 
-/// (sin 2πu, cos 2πu) for u ∈ [0, 1] (any |u| < 2²⁰ works), branch-free: 4u = k + f with k the
-/// nearest integer (quadrant k mod 4) and |f| ≤ ½ exact, r = f·π/2 with |r| ≤ π/4, then fdlibm's
-/// kernel sin/cos polynomials (as `fastmath::sin_cos`) and the quadrant's swap and signs as bit
-/// operations. Accuracy: within a few units in the last place of `f64::sin_cos` (tested).
+/// (sin 2πu, cos 2πu) in single precision for u ∈ [0, 1], branch-free: 4u = k + f with k the
+/// nearest integer (quadrant k mod 4) and |f| ≤ ½ exact, r = f·π/2 with |r| ≤ π/4, Taylor
+/// polynomials to r⁹ / r¹⁰ (truncation < 2e−9, below f32's 6e−8), then the quadrant's swap and
+/// signs as bit operations. Accuracy: a few f32 ulp (tested against `f64::sin_cos`).
 #[inline(always)]
-pub fn sin_cos_turns(u: f64) -> (f64, f64) {
+pub fn sin_cos_turns_f32(u: f32) -> (f32, f32) {
     let y = 4.0 * u;
-    let shifted = y + ROUND_SHIFT;
-    let k = shifted - ROUND_SHIFT;
+    let shifted = y + ROUND_SHIFT_F32;
+    let k = shifted - ROUND_SHIFT_F32;
     let quadrant = shifted.to_bits() & 3;
-    let r = (y - k) * std::f64::consts::FRAC_PI_2;
+    let r = (y - k) * std::f32::consts::FRAC_PI_2;
     let z = r * r;
-    let mut ps: f64 = 1.589_690_995_211_550_1e-10;
-    ps = ps.mul_add(z, -2.505_076_025_340_686_3e-8);
-    ps = ps.mul_add(z, 2.755_731_370_707_006_8e-6);
-    ps = ps.mul_add(z, -1.984_126_982_985_795e-4);
-    ps = ps.mul_add(z, 8.333_333_333_322_49e-3);
-    ps = ps.mul_add(z, -1.666_666_666_666_663_2e-1);
-    let sin = (r * z).mul_add(ps, r);
-    let mut pc: f64 = -1.135_964_755_778_819_5e-11;
-    pc = pc.mul_add(z, 2.087_572_321_298_175e-9);
-    pc = pc.mul_add(z, -2.755_731_435_139_066_3e-7);
-    pc = pc.mul_add(z, 2.480_158_728_947_673e-5);
-    pc = pc.mul_add(z, -1.388_888_888_887_411e-3);
-    pc = pc.mul_add(z, 4.166_666_666_666_66e-2);
-    let cos = (z * z).mul_add(pc, (-0.5f64).mul_add(z, 1.0));
+    let sin = r + r * z * (-1.0 / 6.0 + z * (1.0 / 120.0 + z * (-1.0 / 5_040.0 + z * (1.0 / 362_880.0))));
+    let cos = 1.0 - 0.5 * z + z * z * (1.0 / 24.0 + z * (-1.0 / 720.0 + z * (1.0 / 40_320.0 - z * (1.0 / 3_628_800.0))));
     // quadrant 0: (s, c), 1: (c, −s), 2: (−s, −c), 3: (−c, s)
     let swap = quadrant & 1 == 1;
     let (a, b) = if swap { (cos, sin) } else { (sin, cos) };
-    let sin_sign = (quadrant & 2) << 62;
-    let cos_sign = ((quadrant + 1) & 2) << 62;
-    (f64::from_bits(a.to_bits() ^ sin_sign), f64::from_bits(b.to_bits() ^ cos_sign))
+    let sin_sign = (quadrant & 2) << 30;
+    let cos_sign = ((quadrant + 1) & 2) << 30;
+    (f32::from_bits(a.to_bits() ^ sin_sign), f32::from_bits(b.to_bits() ^ cos_sign))
 }
 
-/// Box–Muller on raw words: pair i from `words[i]` goes to `cosines[i]` (r cos 2πu₂) and
-/// `sines[i]` (r sin 2πu₂). Extra output slots (if a slice is longer) are left alone.
+/// ln x in single precision for positive normal x (the radius uniforms, in [2⁻³², 1]),
+/// branch-free: x = 2ᵉ·m with m ∈ [√½, √2), ln m = 2 atanh s, s = (m−1)/(m+1), |s| ≤ 0.1716, as
+/// the odd series to s⁹ (truncation < 3e−9 relative). Accuracy: a few f32 ulp (tested).
 #[inline(always)]
-fn box_muller_generic(words: &[u64], cosines: &mut [f64], sines: &mut [f64]) {
-    for ((w, c), s) in words.iter().zip(cosines.iter_mut()).zip(sines.iter_mut()) {
-        let high = w >> 32;
-        let low = w & 0xFFFF_FFFF;
-        let radius_uniform = (f64::from_bits(0x4330_0000_0000_0000 | high) - TWO_POW_52 + 1.0) * TWO_POW_MINUS_32;
-        let angle_uniform = (f64::from_bits(0x4330_0000_0000_0000 | low) - TWO_POW_52) * TWO_POW_MINUS_32;
-        // ln u₁ ≤ 0 for u₁ ∈ (0, 1]; the max keeps a −0 away from the square root
-        let r = (-2.0 * fastmath::ln(radius_uniform)).max(0.0).sqrt();
-        let (sin, cos) = sin_cos_turns(angle_uniform);
+pub fn ln_f32(x: f32) -> f32 {
+    let bits = x.to_bits();
+    let mantissa = f32::from_bits((bits & 0x007F_FFFF) | 0x3F80_0000);
+    let big = mantissa > std::f32::consts::SQRT_2;
+    let m = if big { mantissa * 0.5 } else { mantissa };
+    let e = ((bits >> 23) as i32 - 127 + i32::from(big)) as f32;
+    let f = m - 1.0;
+    let s = f / (2.0 + f);
+    let z = s * s;
+    let ln_m = 2.0 * s + 2.0 * s * z * (1.0 / 3.0 + z * (1.0 / 5.0 + z * (1.0 / 7.0 + z * (1.0 / 9.0))));
+    e * std::f32::consts::LN_2 + ln_m
+}
+
+/// Box–Muller on raw words: pair i from `radius_words[i]` and `angle_words[i]` goes to
+/// `cosines[i]` (r cos 2πu₂) and `sines[i]` (r sin 2πu₂), in single precision (f32 outputs keep
+/// the loop eight lanes wide; f64 ones made the compiler choose four). Extra slots of longer slices are left
+/// alone.
+#[inline(always)]
+fn box_muller_generic(radius_words: &[u32], angle_words: &[u32], cosines: &mut [f32], sines: &mut [f32]) {
+    for (((rw, aw), c), s) in radius_words.iter().zip(angle_words).zip(cosines.iter_mut()).zip(sines.iter_mut()) {
+        // (⌊w/2⌋ + ½)·2⁻³¹ ∈ (0, 1]: exact near 0 (the tail), rounded to 24 bits near 1
+        let radius_uniform = (((rw >> 1) as i32) as f32 + 0.5) * TWO_POW_MINUS_31;
+        let angle_uniform = (((aw >> 8) as i32) as f32) * TWO_POW_MINUS_24;
+        // ln u₁ ≤ 0 for u₁ ∈ (0, 1]; the select (not `max`, whose choice between −0 and +0 is
+        // unspecified and differs between SSE and AVX code) keeps a −0 away from the square root
+        let t = -2.0 * ln_f32(radius_uniform);
+        let r = (if t > 0.0 { t } else { 0.0 }).sqrt();
+        let (sin, cos) = sin_cos_turns_f32(angle_uniform);
         *c = r * cos;
         *s = r * sin;
     }
 }
 
-gas_model::fma_dispatch!(
+gas_model::fma_dispatch!(avx2:
     /// Box–Muller on raw ChaCha words (see the module docs): `cosines[i]`, `sines[i]` are the two
-    /// independent standard normals of `words[i]`. Compiled for AVX2 + FMA when the CPU has them
-    /// (same bits either way).
-    pub fn box_muller via box_muller_fma = box_muller_generic(words: &[u64], cosines: &mut [f64], sines: &mut [f64])
+    /// independent standard normals of `radius_words[i]` and `angle_words[i]`. Compiled for AVX2
+    /// when the CPU has it (same bits either way).
+    pub fn box_muller via box_muller_avx2 = box_muller_generic(radius_words: &[u32], angle_words: &[u32], cosines: &mut [f32], sines: &mut [f32])
 );
 
 /// Pairs per block of [`fill_standard_normal`]: the words and both halves stay in L1.
 const FILL_BLOCK: usize = 256;
 
-/// Fills `out` with independent standard normals from `rng` (one 64-bit word per two values, in
-/// the order cos, sin of each word; an odd last value uses a word of its own).
+/// Fills `out` with independent standard normals from `rng` (per block of up to 2·`FILL_BLOCK`
+/// values: its radius words, then its angle words in one `fill`; values in the order cos, sin of
+/// each pair; an odd last value uses a pair of its own).
 pub fn fill_standard_normal(rng: &mut ChaCha8Rng, out: &mut [f64]) {
-    let mut words = [0u64; FILL_BLOCK];
-    let mut cosines = [0.0; FILL_BLOCK];
-    let mut sines = [0.0; FILL_BLOCK];
+    let mut words = [0u32; 2 * FILL_BLOCK];
+    let mut cosines = [0.0f32; FILL_BLOCK];
+    let mut sines = [0.0f32; FILL_BLOCK];
     for block in out.chunks_mut(2 * FILL_BLOCK) {
         let pairs = block.len().div_ceil(2);
-        let words = &mut words[..pairs];
-        rng.fill(words);
-        box_muller(words, &mut cosines[..pairs], &mut sines[..pairs]);
+        let words = &mut words[..2 * pairs];
+        rng.fill(&mut words[..]);
+        let (radius, angle) = words.split_at(pairs);
+        box_muller(radius, angle, &mut cosines[..pairs], &mut sines[..pairs]);
         for (i, o) in block.iter_mut().enumerate() {
             let pair = i / 2;
-            *o = if i % 2 == 0 { cosines[pair] } else { sines[pair] };
+            *o = f64::from(if i % 2 == 0 { cosines[pair] } else { sines[pair] });
         }
     }
 }
@@ -153,42 +162,65 @@ mod tests {
     }
 
     #[test]
-    fn sin_cos_turns_matches_std() {
+    fn sin_cos_turns_f32_matches_std() {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let mut worst: f64 = 0.0;
         for i in 0..200_000u32 {
-            let u: f64 = if i % 2 == 0 { rng.gen() } else { f64::from(rng.gen::<u32>()) * TWO_POW_MINUS_32 };
-            let (s, c) = sin_cos_turns(u);
-            let (s0, c0) = (std::f64::consts::TAU * u).sin_cos();
-            worst = worst.max((s - s0).abs()).max((c - c0).abs());
+            let u: f32 = if i % 2 == 0 { rng.gen() } else { (rng.gen::<u32>() >> 8) as f32 * TWO_POW_MINUS_24 };
+            let (s, c) = sin_cos_turns_f32(u);
+            let (s0, c0) = (std::f64::consts::TAU * f64::from(u)).sin_cos();
+            worst = worst.max((f64::from(s) - s0).abs()).max((f64::from(c) - c0).abs());
         }
-        // 2πu itself is rounded once in the reference: a few ulp of 2π
-        assert!(worst < 2e-15, "worst absolute error {worst:e}");
-        for (u, s0, c0) in [(0.0, 0.0, 1.0), (0.25, 1.0, 0.0), (0.5, 0.0, -1.0), (0.75, -1.0, 0.0), (1.0, 0.0, 1.0)] {
-            let (s, c) = sin_cos_turns(u);
-            assert!((s - s0).abs() < 1e-16 && (c - c0).abs() < 1e-16, "u = {u}: ({s}, {c})");
+        // a few f32 ulp of 1 (6e−8)
+        assert!(worst < 3e-7, "worst absolute error {worst:e}");
+        for (u, s0, c0) in [(0.0f32, 0.0f32, 1.0f32), (0.25, 1.0, 0.0), (0.5, 0.0, -1.0), (0.75, -1.0, 0.0), (1.0, 0.0, 1.0)] {
+            let (s, c) = sin_cos_turns_f32(u);
+            assert!((s - s0).abs() < 1e-7 && (c - c0).abs() < 1e-7, "u = {u}: ({s}, {c})");
         }
-        let (s, c) = sin_cos_turns(0.125);
-        assert!((s - std::f64::consts::FRAC_1_SQRT_2).abs() < 3e-16 && (c - std::f64::consts::FRAC_1_SQRT_2).abs() < 3e-16);
+        let (s, c) = sin_cos_turns_f32(0.125);
+        assert!((s - std::f32::consts::FRAC_1_SQRT_2).abs() < 2e-7 && (c - std::f32::consts::FRAC_1_SQRT_2).abs() < 2e-7);
+    }
+
+    #[test]
+    fn ln_f32_matches_std() {
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mut worst: f64 = 0.0;
+        for i in 0..200_000u32 {
+            let x: f32 = match i % 3 {
+                0 => rng.gen_range(0.5f32..2.0),
+                1 => (((rng.gen::<u32>() >> 1) as f32) + 0.5) * TWO_POW_MINUS_31,
+                _ => 2f32.powf(rng.gen_range(-32.0f32..0.0)),
+            };
+            let want = f64::from(x).ln();
+            // relative to max(|ln x|, 1e−3): near x = 1 the radius √(−2 ln x) needs ln x only
+            // to absolute accuracy
+            let err = (f64::from(ln_f32(x)) - want).abs() / want.abs().max(1e-3);
+            worst = worst.max(err);
+        }
+        assert!(worst < 5e-7, "worst error {worst:e}");
+        assert_eq!(ln_f32(1.0), 0.0);
+        assert!((ln_f32(TWO_POW_MINUS_31 * 0.5) - (-32.0 * std::f32::consts::LN_2)).abs() < 1e-5);
     }
 
     #[test]
     fn dispatched_and_generic_give_the_same_bits() {
         let mut rng = ChaCha8Rng::seed_from_u64(6);
-        let mut words = vec![0u64; 4096];
+        let mut words = vec![0u32; 8192];
         rng.fill(&mut words[..]);
-        words[0] = 0;
-        words[1] = u64::MAX;
-        let (mut c1, mut s1, mut c2, mut s2) = (vec![0.0; 4096], vec![0.0; 4096], vec![0.0; 4096], vec![0.0; 4096]);
-        box_muller(&words, &mut c1, &mut s1);
-        box_muller_generic(&words, &mut c2, &mut s2);
+        let (radius, angle) = words.split_at_mut(4096);
+        radius[0] = 0;
+        angle[0] = 0;
+        radius[1] = u32::MAX;
+        let (mut c1, mut s1, mut c2, mut s2) = (vec![0.0f32; 4096], vec![0.0f32; 4096], vec![0.0f32; 4096], vec![0.0f32; 4096]);
+        box_muller(radius, angle, &mut c1, &mut s1);
+        box_muller_generic(radius, angle, &mut c2, &mut s2);
         for i in 0..4096 {
             assert_eq!(c1[i].to_bits(), c2[i].to_bits());
             assert_eq!(s1[i].to_bits(), s2[i].to_bits());
         }
-        // word 0: u₁ = 2⁻³² (the largest radius), u₂ = 0 (angle 0)
-        assert!((c1[0] - (64.0 * std::f64::consts::LN_2).sqrt()).abs() < 1e-12 && s1[0] == 0.0);
-        // all ones: u₁ = 1 (radius 0)
+        // pair 0: u₁ = 2⁻³² (the largest radius, √(64 ln 2) ≈ 6.66), u₂ = 0 (angle 0)
+        assert!((f64::from(c1[0]) - (64.0 * std::f64::consts::LN_2).sqrt()).abs() < 1e-5 && s1[0] == 0.0);
+        // radius word all ones: u₁ = 1 (radius 0)
         assert_eq!(c1[1], 0.0);
     }
 
