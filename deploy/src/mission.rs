@@ -4,8 +4,10 @@
 //! Multi-process: the mission writes the effective scenario, one strict TOML config per stage
 //! and a launch file into the output folder, then supervises 6 stage processes per robot plus
 //! the simulator (`demait-sim`, the lockstep master). It records every robot's `Estimate` and the
-//! ground truth over iceoryx2, stops early once the leak is found (unless `--full`), stops every
-//! process cleanly, and writes `result.json`, `map.svg` and `error.svg`.
+//! ground truth over iceoryx2, stops early once the leak is found (unless `--full`; judged at
+//! whole simulated seconds on what had been published by then, and the results cut there, so
+//! both hosts end alike), stops every process cleanly, and writes `result.json`, `map.svg` and
+//! `error.svg`.
 
 use crate::report::{EstimatePoint, Recorder, SuccessCriterion};
 use anyhow::{anyhow, bail, Context as _, Result};
@@ -198,6 +200,13 @@ pub fn robot_configs(scenario: &sim::world::Scenario, agent: u32, ports: Ports, 
 pub struct Outcome {
     /// Estimates of every robot.
     pub recorder: Recorder,
+    /// Every estimate received with the simulated time it was sent at, in arrival order: the
+    /// early stop is judged on what had been published by a whole simulated second, which both
+    /// hosts agree on (see [`StopJudge`]).
+    pub published: Vec<(u64, EstimatePoint)>,
+    /// The simulated second at which the leak was judged found and the mission stopped (its
+    /// results are cut there); `None` for a mission that ran to its end.
+    pub cut_ns: Option<u64>,
     /// True source terms.
     pub truth: [f64; 8],
     /// True positions over time: (t_s, positions).
@@ -380,6 +389,59 @@ fn write_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs,
     Ok(launch)
 }
 
+fn record_estimate(outcome: &mut Outcome, e: &ipc_types::Estimate) {
+    let point = estimate_point(e);
+    outcome.published.push((e.header.sent_ns, point));
+    outcome.recorder.push(point);
+}
+
+/// The estimates that had been published by simulated time `t_ns`.
+fn recorder_upto(published: &[(u64, EstimatePoint)], t_ns: u64) -> Recorder {
+    let mut r = Recorder::default();
+    for (_, p) in published.iter().filter(|(sent, _)| *sent <= t_ns) {
+        r.push(*p);
+    }
+    r
+}
+
+/// Decides the early stop at whole simulated seconds, from the estimates published by then, so
+/// that the multi-process mission (which sees the simulation asynchronously and stops it a
+/// little late) and the in-process one cut their results at the same instant and agree on the
+/// digest.
+#[derive(Debug, Default)]
+struct StopJudge {
+    /// The last whole second judged.
+    judged_s: Option<u64>,
+}
+
+impl StopJudge {
+    /// Judges every whole second up to `complete_ns` (everything published at or before it has
+    /// been received) not judged yet; returns the first one at which the leak is found.
+    fn judge(&mut self, outcome: &Outcome, criterion: SuccessCriterion, complete_ns: u64) -> Option<u64> {
+        let last = complete_ns / NS_PER_S;
+        let first = self.judged_s.map_or(0, |s| s + 1);
+        for second in first..=last {
+            self.judged_s = Some(second);
+            let t_ns = second * NS_PER_S;
+            let truth = [outcome.truth[0], outcome.truth[1], outcome.truth[2]];
+            if recorder_upto(&outcome.published, t_ns).time_to_success_s(truth, criterion, t_ns).is_some() {
+                return Some(t_ns);
+            }
+        }
+        None
+    }
+}
+
+const NS_PER_S: u64 = 1_000_000_000;
+
+/// Cuts the results at the judged stop: the estimates published by then, and the end time.
+fn apply_cut(outcome: &mut Outcome) {
+    if let Some(cut) = outcome.cut_ns {
+        outcome.recorder = recorder_upto(&outcome.published, cut);
+        outcome.sim_end_ns = cut;
+    }
+}
+
 fn estimate_point(e: &ipc_types::Estimate) -> EstimatePoint {
     EstimatePoint {
         agent: e.header.agent,
@@ -405,11 +467,6 @@ fn record_health(outcome: &mut Outcome, h: &ipc_types::Health) {
     for c in h.counters.iter().take((h.counter_count as usize).min(ipc_types::HEALTH_COUNTERS)) {
         outcome.counters.insert(format!("a{}.{stage}.{}", h.header.agent, ipc_types::name_str(&c.name)), c.value);
     }
-}
-
-fn found(outcome: &Outcome, criterion: SuccessCriterion, now_ns: u64) -> bool {
-    let truth = [outcome.truth[0], outcome.truth[1], outcome.truth[2]];
-    outcome.recorder.time_to_success_s(truth, criterion, now_ns).is_some()
 }
 
 fn progress(outcome: &Outcome, started: Instant, last: &mut Instant) {
@@ -440,10 +497,14 @@ fn run_processes(scenario: &sim::world::Scenario, args: &MissionArgs, criterion:
     let started = Instant::now();
     let mut last_progress = Instant::now();
     let mut asked_to_stop = false;
+    let mut judge = StopJudge::default();
     loop {
         let primary_exited = supervisor.poll();
+        // A ground-truth sample stamped T means every tick before T has completed, and what the
+        // stages published in those ticks is in our queues by now.
+        let complete_ns = outcome.sim_end_ns.checked_sub(1);
         for s in &mut estimates {
-            s.drain(|e| outcome.recorder.push(estimate_point(e)));
+            s.drain(|e| record_estimate(&mut outcome, e));
         }
         for s in &mut health {
             s.drain(|h| {
@@ -461,9 +522,12 @@ fn run_processes(scenario: &sim::world::Scenario, args: &MissionArgs, criterion:
             supervisor.signal("sim", libc::SIGTERM);
             asked_to_stop = true;
         }
-        if !args.full && !asked_to_stop && found(&outcome, criterion, outcome.sim_end_ns) {
-            supervisor.signal("sim", libc::SIGTERM);
-            asked_to_stop = true;
+        if let (false, false, Some(complete_ns)) = (args.full, asked_to_stop, complete_ns) {
+            if let Some(cut) = judge.judge(&outcome, criterion, complete_ns) {
+                outcome.cut_ns = Some(cut);
+                supervisor.signal("sim", libc::SIGTERM);
+                asked_to_stop = true;
+            }
         }
         progress(&outcome, started, &mut last_progress);
         // 5 ms: the supervisor's reaction time to a dead stage (the lockstep clock waits for it)
@@ -471,7 +535,7 @@ fn run_processes(scenario: &sim::world::Scenario, args: &MissionArgs, criterion:
     }
     supervisor.stop_all();
     for s in &mut estimates {
-        s.drain(|e| outcome.recorder.push(estimate_point(e)));
+        s.drain(|e| record_estimate(&mut outcome, e));
     }
     for s in &mut health {
         s.drain(|h| record_health(&mut outcome, h));
@@ -546,9 +610,10 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
     let mut last_progress = Instant::now();
     let end_ns = (scenario.duration_s * 1e9) as u64;
     let full = args.full;
+    let mut judge = StopJudge::default();
     host.run(0, end_ns, 100_000_000, |_, now| {
         for p in &mut estimates {
-            p.drain(|e| outcome.recorder.push(estimate_point(e)));
+            p.drain(|e| record_estimate(&mut outcome, e));
         }
         for (agent, (o, t)) in (0u32..).zip(own.iter_mut().zip(team.iter_mut())) {
             o.drain(|m| outcome.deliveries.record(agent, m));
@@ -560,7 +625,12 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
         if !args.quiet {
             progress(&outcome, started, &mut last_progress);
         }
-        full || !found(&outcome, criterion, now)
+        if full {
+            return true;
+        }
+        // every tick up to `now` has run: what was published by `now` is all here
+        outcome.cut_ns = judge.judge(&outcome, criterion, now);
+        outcome.cut_ns.is_none()
     })?;
     for (i, stage) in host.stages().enumerate() {
         let kind = stage.kind();
@@ -617,8 +687,9 @@ pub fn run(args: MissionArgs) -> Result<()> {
         if args.in_process { "in-process" } else { "processes" }
     );
     let started = Instant::now();
-    let outcome = if args.in_process { run_in_process(&scenario, &args, criterion)? } else { run_processes(&scenario, &args, criterion)? };
+    let mut outcome = if args.in_process { run_in_process(&scenario, &args, criterion)? } else { run_processes(&scenario, &args, criterion)? };
     let wall_s = started.elapsed().as_secs_f64();
+    apply_cut(&mut outcome);
     let truth_xyz = [scenario.source.x_m, scenario.source.y_m, scenario.source.z_m];
     let end = outcome.sim_end_ns;
     let time_to_success = outcome.recorder.time_to_success_s(truth_xyz, criterion, end);

@@ -45,3 +45,21 @@ fn mission_multi_process_and_in_process_agree() {
     assert!(estimator["peak_rss_mb"].as_f64().unwrap() < processes.last().unwrap()["peak_rss_mb"].as_f64().unwrap());
     let _ = std::fs::remove_dir_all(&base);
 }
+
+/// A mission that stops early once the leak is found: the multi-process host sees the simulation
+/// asynchronously and stops it a little late, yet both hosts cut their results at the same judged
+/// whole second, so they report the same end, time to success and digest.
+#[test]
+fn early_stop_is_judged_alike_by_both_hosts() {
+    let base = std::env::temp_dir().join(format!("demait_early_stop_test_{}", std::process::id()));
+    let args = ["--duration-s", "150", "--particles", "2000", "--seed", "1", "--confirm-s", "5"];
+    let processes = common::run_mission(&base.join("p"), &args);
+    let in_process = common::run_mission(&base.join("ip"), &[&args[..], &["--in-process"]].concat());
+    assert_eq!(processes["success"], true, "{processes}");
+    let end_s = processes["sim_time_s"].as_f64().unwrap();
+    assert!(end_s < 150.0 && end_s.fract() == 0.0, "stopped at a whole second before the end: {end_s}");
+    for key in ["digest", "sim_time_s", "time_to_success_s", "final_error_m", "final_std_m", "timeline"] {
+        assert_eq!(processes[key], in_process[key], "{key}");
+    }
+    let _ = std::fs::remove_dir_all(&base);
+}
