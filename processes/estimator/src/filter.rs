@@ -277,7 +277,7 @@ fn predict_step_generic(
     // sin/cos of the new θ in a separate, vectorizable pass (in the loop above it was scalar)
     let theta = &theta[..particles.len().min(PREDICT_BLOCK)];
     for (x, sc) in theta.iter().zip(trig.iter_mut()) {
-        let (s, c) = sin_cos_kernel(*x);
+        let (s, c) = fastmath::sin_cos_in_range(*x);
         *sc = [s, c];
     }
     for (x, sc) in theta.iter().zip(trig.iter_mut()) {
@@ -286,42 +286,6 @@ fn predict_step_generic(
             *sc = [s, c];
         }
     }
-}
-
-/// `fastmath::sin_cos` for |x| ≤ 1e5 without its out-of-range branch and with the quadrant's
-/// swap and signs as selects and bit operations, so a loop over it vectorizes: the same
-/// operations, so the same bits (tested; the trig of a restored filter is recomputed with
-/// `fastmath::sin_cos`). Larger |x| give unspecified values (the caller patches them).
-#[inline(always)]
-fn sin_cos_kernel(x: f64) -> (f64, f64) {
-    const ROUND_SHIFT: f64 = 6_755_399_441_055_744.0;
-    let shifted = x.mul_add(std::f64::consts::FRAC_2_PI, ROUND_SHIFT);
-    let k = shifted - ROUND_SHIFT;
-    let quadrant = shifted.to_bits() & 3;
-    let r = (-k).mul_add(1.570_796_326_794_896_6, x);
-    let r = (-k).mul_add(6.123_233_995_736_766e-17, r);
-    let r = (-k).mul_add(-1.497_384_904_859_169_8e-33, r);
-    let z = r * r;
-    let mut ps: f64 = 1.589_690_995_211_550_1e-10;
-    ps = ps.mul_add(z, -2.505_076_025_340_686_3e-8);
-    ps = ps.mul_add(z, 2.755_731_370_707_006_8e-6);
-    ps = ps.mul_add(z, -1.984_126_982_985_795e-4);
-    ps = ps.mul_add(z, 8.333_333_333_322_49e-3);
-    ps = ps.mul_add(z, -1.666_666_666_666_663_2e-1);
-    let sin = (r * z).mul_add(ps, r);
-    let mut pc: f64 = -1.135_964_755_778_819_5e-11;
-    pc = pc.mul_add(z, 2.087_572_321_298_175e-9);
-    pc = pc.mul_add(z, -2.755_731_435_139_066_3e-7);
-    pc = pc.mul_add(z, 2.480_158_728_947_673e-5);
-    pc = pc.mul_add(z, -1.388_888_888_887_411e-3);
-    pc = pc.mul_add(z, 4.166_666_666_666_66e-2);
-    let cos = (z * z).mul_add(pc, (-0.5f64).mul_add(z, 1.0));
-    // quadrant 0: (s, c), 1: (c, −s), 2: (−s, −c), 3: (−c, s)
-    let swap = quadrant & 1 == 1;
-    let (a, b) = if swap { (cos, sin) } else { (sin, cos) };
-    let sin_sign = (quadrant & 2) << 62;
-    let cos_sign = ((quadrant + 1) & 2) << 62;
-    (f64::from_bits(a.to_bits() ^ sin_sign), f64::from_bits(b.to_bits() ^ cos_sign))
 }
 
 gas_model::fma_dispatch!(fn predict_step via predict_step_fma = predict_step_generic(
@@ -988,7 +952,7 @@ mod tests {
 
     /// The vectorizable kernel is `fastmath::sin_cos`, bit for bit, wherever it is used.
     #[test]
-    fn sin_cos_kernel_is_fastmath_sin_cos() {
+    fn sin_cos_in_range_is_fastmath_sin_cos() {
         use rand::Rng;
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         for i in 0..300_000 {
@@ -997,12 +961,12 @@ mod tests {
                 1 => rng.gen_range(-1e5..1e5),
                 _ => rng.gen_range(0.0..std::f64::consts::TAU),
             };
-            let (s, c) = sin_cos_kernel(x);
+            let (s, c) = fastmath::sin_cos_in_range(x);
             let (s0, c0) = fastmath::sin_cos(x);
             assert_eq!((s.to_bits(), c.to_bits()), (s0.to_bits(), c0.to_bits()), "{x}");
         }
         for x in [0.0, -0.0, std::f64::consts::FRAC_PI_4, std::f64::consts::FRAC_PI_2, std::f64::consts::PI, -std::f64::consts::PI, 1e5, -1e5] {
-            let (s, c) = sin_cos_kernel(x);
+            let (s, c) = fastmath::sin_cos_in_range(x);
             let (s0, c0) = fastmath::sin_cos(x);
             assert_eq!((s.to_bits(), c.to_bits()), (s0.to_bits(), c0.to_bits()), "{x}");
         }

@@ -166,14 +166,22 @@ const PI_2_MID: f64 = 6.123_233_995_736_766e-17;
 const PI_2_LOW: f64 = -1.497_384_904_859_169_8e-33;
 
 /// (sin x, cos x) for |x| ≤ 1e5 (the filter's angles are within a few turns of 0); larger
-/// arguments fall back to `f64::sin_cos`. Branch-free for the usual range: x = kπ/2 + r with
-/// |r| ≤ π/4, then the minimax polynomials of fdlibm's kernel sin/cos (degree 13 / 14) on r and
-/// the quadrant's swap and signs. Accuracy: within a few units in the last place (tested).
+/// arguments fall back to `f64::sin_cos`. Branch-free for the usual range: see
+/// [`sin_cos_in_range`]. Accuracy: within a few units in the last place (tested).
 #[inline(always)]
 pub fn sin_cos(x: f64) -> (f64, f64) {
     if !(x.abs() <= 1e5) {
         return x.sin_cos();
     }
+    sin_cos_in_range(x)
+}
+
+/// [`sin_cos`] without its out-of-range branch, so a loop over it vectorizes: x = kπ/2 + r with
+/// |r| ≤ π/4, the minimax polynomials of fdlibm's kernel sin/cos (degree 13 / 14) on r, and the
+/// quadrant's swap and signs as selects and bit operations. For |x| ≤ 1e5; larger |x| give
+/// unspecified values (the caller patches them with [`sin_cos`]).
+#[inline(always)]
+pub fn sin_cos_in_range(x: f64) -> (f64, f64) {
     let shifted = x.mul_add(FRAC_2_PI, ROUND_SHIFT);
     let k = shifted - ROUND_SHIFT;
     let quadrant = shifted.to_bits() & 3;
@@ -195,12 +203,12 @@ pub fn sin_cos(x: f64) -> (f64, f64) {
     pc = pc.mul_add(z, -1.388_888_888_887_411e-3);
     pc = pc.mul_add(z, 4.166_666_666_666_66e-2);
     let cos = (z * z).mul_add(pc, (-0.5f64).mul_add(z, 1.0));
-    match quadrant {
-        0 => (sin, cos),
-        1 => (cos, -sin),
-        2 => (-sin, -cos),
-        _ => (-cos, sin),
-    }
+    // quadrant 0: (s, c), 1: (c, −s), 2: (−s, −c), 3: (−c, s)
+    let swap = quadrant & 1 == 1;
+    let (a, b) = if swap { (cos, sin) } else { (sin, cos) };
+    let sin_sign = (quadrant & 2) << 62;
+    let cos_sign = ((quadrant + 1) & 2) << 62;
+    (f64::from_bits(a.to_bits() ^ sin_sign), f64::from_bits(b.to_bits() ^ cos_sign))
 }
 
 /// e^x without `mul_add`; 0 below [`EXP_UNFUSED_MIN_ARG`], e^[`EXP_UNFUSED_MAX_ARG`] above it;
