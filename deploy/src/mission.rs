@@ -391,6 +391,7 @@ fn write_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs,
 
 fn record_estimate(outcome: &mut Outcome, e: &ipc_types::Estimate) {
     let point = estimate_point(e);
+    tracing::trace!(agent = e.header.agent, stamp_ns = e.header.stamp_ns, mean = ?e.mean, std = ?e.std, mle = ?e.mle, ess = e.effective_sample_size, "estimate");
     outcome.published.push((e.header.sent_ns, point));
     outcome.recorder.push(point);
 }
