@@ -126,7 +126,7 @@ pub struct ParticleFilter {
     /// This update's log-likelihood per particle (carried through resampling): breaks weight ties
     /// when choosing LLEs after a resampling made all weights equal.
     pub(crate) last_log_likelihood: Vec<f64>,
-    /// Maximum observation so far: value and location χ.
+    /// Maximum observation so far that counts as a detection (⌈z − d⌉ ≥ 1): value and location χ.
     pub(crate) max_observation: Option<(f64, [f64; 3])>,
     /// χ whose Gaussian factor the weights currently carry (`LocationTermMode::Single`).
     pub(crate) location_term_applied: Option<[f64; 3]>,
@@ -399,7 +399,8 @@ impl ParticleFilter {
         &self.lle_indices
     }
 
-    /// Location χ and value of the maximum observation so far.
+    /// Location χ and value of the maximum observation so far, among those that count at least one
+    /// encounter (`value > count_dead_band`); `None` until the first detection.
     pub fn max_observation(&self) -> Option<(f64, [f64; 3])> {
         self.max_observation
     }
@@ -519,7 +520,12 @@ impl ParticleFilter {
             let sensor = *self.config.sensor(obs.sensor);
             let sample_rate_hz = if obs.sample_rate_hz > 0.0 { obs.sample_rate_hz } else { sensor.sample_rate_hz };
             let value = self.observed_value(obs);
-            if value > 0.0 && self.max_observation.is_none_or(|(max, _)| value > max) {
+            // χ is where the largest *detection* was: a reading inside the dead band counts as 0
+            // encounters, and its sign is sensor noise. Taking it would put χ wherever clean-air
+            // noise first peaked (the start corner), and the γ term would pull the belief there.
+            let detected = value - self.config.count_dead_band > 0.0;
+            if detected && self.max_observation.is_none_or(|(max, _)| value > max) {
+                tracing::debug!(value, position_m = ?obs.position_m, agent = obs.agent_id, stamp_ns = obs.stamp_ns, "new maximum observation χ");
                 self.max_observation = Some((value, obs.position_m));
             }
             let source = &mut self.sources[obs.agent_id as usize * observation::SENSOR_KIND_COUNT + obs.sensor.index()];

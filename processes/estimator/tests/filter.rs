@@ -368,6 +368,39 @@ fn all_likelihoods_underflow_resets_the_belief_without_nan() {
     assert!(near > 1600, "{near} of 2000 near χ");
 }
 
+/// Clean-air noise is no detection: readings inside the count dead band (0 encounters) leave χ
+/// unset and the belief where the prior has it; the first reading of a whole encounter sets χ.
+#[test]
+fn noise_inside_the_dead_band_sets_no_maximum_location() {
+    let config = Config { particle_count: 2000, ..Config::default() };
+    let mut f = ParticleFilter::new(config, 5).unwrap();
+    let band = f.config().count_dead_band;
+    let noise = |i: u32, value: f64| Observation {
+        agent_id: i,
+        sensor: SensorKind::Mox,
+        seq: 0,
+        stamp_ns: HALF_SECOND_NS,
+        position_m: [2.0 + i as f64, 2.0, 1.0],
+        compensated_value: value,
+        raw_value: value,
+        sample_rate_hz: 2.0,
+    };
+    for (i, v) in [0.05, 0.3, band, -0.2, 0.49].into_iter().enumerate() {
+        f.push_observation(noise(i as u32, v)).unwrap();
+    }
+    let out = f.update(HALF_SECOND_NS).unwrap();
+    assert_eq!(f.max_observation(), None);
+    // the uniform prior over the 50 m box has mean 25 m; a γ term at the start corner (2, 2)
+    // with γ = 10 m would have pulled it below 15 m
+    assert!(out.estimate.mean[0] > 20.0 && out.estimate.mean[1] > 20.0, "{:?}", out.estimate.mean);
+    let mut detection = noise(0, band + 0.7);
+    detection.seq = 1;
+    detection.stamp_ns = 2 * HALF_SECOND_NS;
+    f.push_observation(detection).unwrap();
+    f.update(2 * HALF_SECOND_NS).unwrap();
+    assert_eq!(f.max_observation(), Some((band + 0.7, [2.0, 2.0, 1.0])));
+}
+
 /// The stage's clustering (single precision, tolerance-stopped Lloyd) against the
 /// double-precision reference with 8 Lloyd passes and the same k-means++ stream, on 10k-particle
 /// ring-of-sensors beliefs after 0, 5 and 20 updates, three seeds: the weighted within-cluster
