@@ -9,7 +9,7 @@
 //! both hosts end alike), stops every process cleanly, and writes `result.json`, `map.svg` and
 //! `error.svg`.
 
-use crate::report::{EstimatePoint, Recorder, SuccessCriterion};
+use crate::report::{EstimatePoint, Recorder, SuccessCriterion, SuccessTracker};
 use anyhow::{anyhow, bail, Context as _, Result};
 use ipc_types::{EstimateTopic, GroundTruthTopic, HealthTopic, StageKind};
 use runtime::PortDeclarations;
@@ -408,11 +408,18 @@ fn recorder_upto(published: &[(u64, EstimatePoint)], t_ns: u64) -> Recorder {
 /// Decides the early stop at whole simulated seconds, from the estimates published by then, so
 /// that the multi-process mission (which sees the simulation asynchronously and stops it a
 /// little late) and the in-process one cut their results at the same instant and agree on the
-/// digest.
+/// digest. Estimates enter its tracker in the second they were sent (in arrival order within
+/// it), so each judgement sees exactly those sent by that second.
 #[derive(Debug, Default)]
 struct StopJudge {
     /// The last whole second judged.
     judged_s: Option<u64>,
+    /// The estimates sent by the last judged second.
+    tracker: SuccessTracker,
+    /// How many of `Outcome::published` have been looked at.
+    seen: usize,
+    /// Estimates received but sent after the last judged second.
+    pending: Vec<(u64, EstimatePoint)>,
 }
 
 impl StopJudge {
@@ -421,11 +428,21 @@ impl StopJudge {
     fn judge(&mut self, outcome: &Outcome, criterion: SuccessCriterion, complete_ns: u64) -> Option<u64> {
         let last = complete_ns / NS_PER_S;
         let first = self.judged_s.map_or(0, |s| s + 1);
+        self.pending.extend_from_slice(outcome.published.get(self.seen..).unwrap_or(&[]));
+        self.seen = outcome.published.len();
+        let truth = [outcome.truth[0], outcome.truth[1], outcome.truth[2]];
         for second in first..=last {
             self.judged_s = Some(second);
             let t_ns = second * NS_PER_S;
-            let truth = [outcome.truth[0], outcome.truth[1], outcome.truth[2]];
-            if recorder_upto(&outcome.published, t_ns).time_to_success_s(truth, criterion, t_ns).is_some() {
+            let tracker = &mut self.tracker;
+            self.pending.retain(|&(sent_ns, point)| {
+                let due = sent_ns <= t_ns;
+                if due {
+                    tracker.push(point);
+                }
+                !due
+            });
+            if self.tracker.time_to_success_s(truth, criterion, t_ns).is_some() {
                 return Some(t_ns);
             }
         }

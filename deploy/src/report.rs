@@ -1,7 +1,8 @@
 //! The mission's success metric (eq 34-35), timeline, digest and pictures.
 
 use serde::Serialize;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
+use std::ops::Bound;
 
 /// One robot's estimate at one instant (the parts the report needs).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -28,7 +29,7 @@ pub struct TimelinePoint {
 }
 
 /// Settings of the success criterion.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SuccessCriterion {
     /// Error bound of eq 34 (m).
     pub error_bound_m: f64,
@@ -71,7 +72,7 @@ impl Recorder {
         let latest: Vec<&EstimatePoint> = self
             .estimates
             .values()
-            .filter_map(|s| s.iter().take_while(|p| p.stamp_ns <= t_ns).last())
+            .filter_map(|s| s[..s.partition_point(|p| p.stamp_ns <= t_ns)].last())
             .collect();
         if latest.is_empty() {
             return None;
@@ -100,25 +101,25 @@ impl Recorder {
     /// When the criterion first began to hold without a break for the confirmation window
     /// (s), judged up to `end_ns`; `None` if it never did.
     pub fn time_to_success_s(&self, truth_m: [f64; 3], criterion: SuccessCriterion, end_ns: u64) -> Option<f64> {
-        let window_ns = (criterion.confirmation_s * 1e9) as u64;
+        let window_ns = window_ns(criterion);
         let mut holding_since: Option<u64> = None;
         for t in self.change_times().into_iter().filter(|&t| t <= end_ns) {
-            let holds = self
-                .team_at(t, truth_m)
-                .is_some_and(|(e, s)| e < criterion.error_bound_m && s < criterion.std_bound_m);
-            match (holds, holding_since) {
-                (true, None) => holding_since = Some(t),
-                (false, Some(_)) => holding_since = None,
-                _ => {}
-            }
-            if let Some(since) = holding_since {
-                if t.saturating_sub(since) >= window_ns {
-                    return Some(since as f64 * 1e-9);
-                }
+            holding_since = self.judge_instant(t, holding_since, truth_m, criterion);
+            if let Some(since) = confirmed(t, holding_since, window_ns) {
+                return Some(since as f64 * 1e-9);
             }
         }
-        // still holding at the end for the whole window
-        holding_since.filter(|&since| end_ns.saturating_sub(since) >= window_ns).map(|s| s as f64 * 1e-9)
+        still_holding_at_end(end_ns, holding_since, window_ns)
+    }
+
+    /// One step of the success scan: `holding_since` after the change instant `t`.
+    fn judge_instant(&self, t: u64, holding_since: Option<u64>, truth_m: [f64; 3], criterion: SuccessCriterion) -> Option<u64> {
+        let holds = self.team_at(t, truth_m).is_some_and(|(e, s)| e < criterion.error_bound_m && s < criterion.std_bound_m);
+        match (holds, holding_since) {
+            (true, None) => Some(t),
+            (false, Some(_)) => None,
+            (_, since) => since,
+        }
     }
 
     /// Timeline every `step_s` from 0 to `end_ns` (points before any estimate are left out).
@@ -156,6 +157,74 @@ impl Recorder {
     }
 }
 
+fn window_ns(criterion: SuccessCriterion) -> u64 {
+    (criterion.confirmation_s * 1e9) as u64
+}
+
+/// The start of the holding stretch if it has lasted the whole window at instant `t`.
+fn confirmed(t: u64, holding_since: Option<u64>, window_ns: u64) -> Option<u64> {
+    holding_since.filter(|&since| t.saturating_sub(since) >= window_ns)
+}
+
+/// Still holding at the end for the whole window.
+fn still_holding_at_end(end_ns: u64, holding_since: Option<u64>, window_ns: u64) -> Option<f64> {
+    confirmed(end_ns, holding_since, window_ns).map(|s| s as f64 * 1e-9)
+}
+
+/// [`Recorder::time_to_success_s`] kept up to date while estimates arrive, for a judgement every
+/// simulated second of a mission. The scan over the change instants resumes where the last one
+/// stopped and is rewound only to the earliest estimate pushed since (estimates arrive nearly in
+/// stamp order), so a 15-minute mission's 900 judgements cost about one scan in all; judging
+/// each from scratch cost O(n²) per judgement, 30 s of CPU by the end of the default mission.
+/// Same answers as `Recorder::time_to_success_s` on the same estimates (tested).
+#[derive(Debug, Default, Clone)]
+pub struct SuccessTracker {
+    recorder: Recorder,
+    /// Every estimate stamp: the instants at which the team estimate can change.
+    change_times: BTreeSet<u64>,
+    /// The scan so far, in order: each change instant judged and `holding_since` after it.
+    scanned: Vec<(u64, Option<u64>)>,
+    /// The truth and criterion the scan was made with (another one starts it again).
+    judged_with: Option<([f64; 3], SuccessCriterion)>,
+}
+
+impl SuccessTracker {
+    /// Adds an estimate ([`Recorder::push`]); the scan from its stamp on is judged again.
+    pub fn push(&mut self, point: EstimatePoint) {
+        self.recorder.push(point);
+        self.change_times.insert(point.stamp_ns);
+        let keep = self.scanned.partition_point(|(t, _)| *t < point.stamp_ns);
+        self.scanned.truncate(keep);
+    }
+
+    /// [`Recorder::time_to_success_s`] on the estimates pushed so far.
+    pub fn time_to_success_s(&mut self, truth_m: [f64; 3], criterion: SuccessCriterion, end_ns: u64) -> Option<f64> {
+        let window_ns = window_ns(criterion);
+        if self.judged_with != Some((truth_m, criterion)) {
+            self.scanned.clear();
+            self.judged_with = Some((truth_m, criterion));
+        }
+        let keep = self.scanned.partition_point(|(t, _)| *t <= end_ns);
+        self.scanned.truncate(keep);
+        if let Some(&(t, since)) = self.scanned.last() {
+            // the scan stops at the first confirmed instant, so only the last one can be
+            if let Some(since) = confirmed(t, since, window_ns) {
+                return Some(since as f64 * 1e-9);
+            }
+        }
+        let mut holding_since = self.scanned.last().and_then(|(_, since)| *since);
+        let from = self.scanned.last().map_or(Bound::Unbounded, |(t, _)| Bound::Excluded(*t));
+        for &t in self.change_times.range((from, Bound::Included(end_ns))) {
+            holding_since = self.recorder.judge_instant(t, holding_since, truth_m, criterion);
+            self.scanned.push((t, holding_since));
+            if let Some(since) = confirmed(t, holding_since, window_ns) {
+                return Some(since as f64 * 1e-9);
+            }
+        }
+        still_holding_at_end(end_ns, holding_since, window_ns)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -165,6 +234,31 @@ mod tests {
     }
 
     const TRUTH: [f64; 3] = [0.0, 0.0, 0.0];
+
+    proptest::proptest! {
+        /// The tracker, judged after every push at a growing end, answers what a recorder of the
+        /// same estimates answers from scratch, whatever the arrival order (late estimates too).
+        #[test]
+        fn tracker_agrees_with_the_recorder(
+            arrivals in proptest::collection::vec((0u32..3, 0u32..60, 0.0f64..8.0, 0.0f64..8.0, 0u32..3), 1..120),
+            confirmation_s in 0.0f64..8.0,
+        ) {
+            let criterion = SuccessCriterion { error_bound_m: 4.0, std_bound_m: 4.0, confirmation_s };
+            let (mut tracker, mut recorder) = (SuccessTracker::default(), Recorder::default());
+            let mut end_s = 0u32;
+            for (agent, stamp_s, error, std, advance_s) in arrivals {
+                let p = point(agent, f64::from(stamp_s.min(end_s + 2)), error, std);
+                tracker.push(p);
+                recorder.push(p);
+                end_s += advance_s;
+                let end_ns = u64::from(end_s) * 1_000_000_000;
+                // the truth arrives after the first judgements (zeros until then)
+                let truth = if end_s < 20 { [3.0, 0.0, 0.0] } else { TRUTH };
+                let expected = recorder.time_to_success_s(truth, criterion, end_ns);
+                proptest::prop_assert_eq!(tracker.time_to_success_s(truth, criterion, end_ns), expected);
+            }
+        }
+    }
 
     #[test]
     fn success_needs_the_whole_window() {
