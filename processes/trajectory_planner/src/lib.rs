@@ -437,8 +437,7 @@ impl TrajectoryPlanner {
         let speed = norm(start_state[1]);
         let a = start_state[2];
         let thrust = norm([a[0], a[1], a[2] + g]);
-        // small slack: the previous trajectory was feasible and is evaluated with rounding
-        if speed > self.config.max_speed_m_s * (1.0 + 1e-9) || thrust > self.config.max_thrust_m_s2 * (1.0 + 1e-9) {
+        if speed > self.config.max_speed_m_s * (1.0 + START_TOLERANCE) || thrust > self.config.max_thrust_m_s2 * (1.0 + START_TOLERANCE) {
             return Err(PlanError::StartStateInfeasible { speed_m_s: speed, thrust_m_s2: thrust });
         }
         Ok(())
@@ -593,6 +592,7 @@ impl TrajectoryPlanner {
         let prepared = self.prepare(&start_state, waypoints, true)?;
         let start_at_rest = start_state[1..].iter().all(|v| norm(*v) == 0.0);
         let start_curved = start_state[2..].iter().any(|v| norm(*v) != 0.0);
+        let limits = Limits::from_start(config, &start_state);
         let transition = config.transition_segment && start_curved && prepared.waypoints.len() < MAX_SEGMENTS;
         let segments = prepared.waypoints.len() + usize::from(transition);
 
@@ -638,9 +638,9 @@ impl TrajectoryPlanner {
             let times: Vec<f64> = s.iter().map(|v| v * time_scale).collect();
             let trajectory = Self::to_trajectory(&prepared, &solution, &times, length, start_ns)?;
             let extrema = trajectory.extrema(config.gravity_m_s2);
-            let speed_ratio = extrema.max_speed_m_s / config.max_speed_m_s;
-            let thrust_ok = extrema.max_thrust_m_s2 <= config.max_thrust_m_s2;
-            if speed_ratio <= 1.0 && thrust_ok {
+            let speed_ratio = extrema.max_speed_m_s / limits.speed_m_s;
+            let thrust_ok = extrema.max_thrust_m_s2 <= limits.thrust_m_s2 * (1.0 + LIMIT_TOLERANCE);
+            if speed_ratio <= 1.0 + LIMIT_TOLERANCE && thrust_ok {
                 if !published_solve {
                     // the closed form chose the times: solve the published QP with clarabel
                     // there and check it again (it agrees to ~1e-10, so this rarely stretches)
@@ -678,10 +678,10 @@ impl TrajectoryPlanner {
             let thrust_factor = if thrust_ok {
                 1.0
             } else {
-                (extrema.max_acceleration_m_s2 / (config.max_thrust_m_s2 - config.gravity_m_s2)).sqrt()
+                (extrema.max_acceleration_m_s2 / (limits.thrust_m_s2 - config.gravity_m_s2)).sqrt()
             };
             let mut factor = speed_ratio.max(thrust_factor).max(1.0) * (1.0 + 1e-6) + 1e-6;
-            let violation = speed_ratio.max(extrema.max_thrust_m_s2 / config.max_thrust_m_s2);
+            let violation = speed_ratio.max(extrema.max_thrust_m_s2 / limits.thrust_m_s2);
             let infeasible = || PlanError::Infeasible {
                 rounds,
                 max_speed_m_s: extrema.max_speed_m_s,
@@ -694,7 +694,7 @@ impl TrajectoryPlanner {
                         return Err(infeasible());
                     }
                     scanned = true;
-                    match self.scan_for_feasible(&prepared, length, time_scale, &evaluate, &allocated_s, transition) {
+                    match self.scan_for_feasible(&prepared, length, time_scale, &evaluate, &allocated_s, transition, limits) {
                         Some((found_s, found)) => {
                             s = found_s;
                             solution = found;
@@ -748,6 +748,7 @@ impl TrajectoryPlanner {
         evaluate: &dyn Fn(&[f64]) -> Result<qp::ScaledSolution, QpError>,
         allocated_s: &[f64],
         transition: bool,
+        limits: Limits,
     ) -> Option<(Vec<f64>, qp::ScaledSolution)> {
         let config = &self.config;
         let offset = usize::from(transition);
@@ -778,7 +779,7 @@ impl TrajectoryPlanner {
                     let times: Vec<f64> = s.iter().map(|v| v * time_scale_s).collect();
                     let Ok(trajectory) = Self::to_trajectory(prepared, &solution, &times, length_m, 0) else { continue };
                     let e = trajectory.extrema(config.gravity_m_s2);
-                    if e.max_speed_m_s <= config.max_speed_m_s && e.max_thrust_m_s2 <= config.max_thrust_m_s2 {
+                    if limits.allow(&e) {
                         best = Some((objective, s, solution));
                     }
                 }
@@ -787,6 +788,48 @@ impl TrajectoryPlanner {
         tracing::debug!(tried, found = best.is_some(), "feasibility scan from a moving start");
         best.map(|(_, s, solution)| (s, solution))
     }
+}
+
+/// Relative slack of a plan's check against its [`Limits`]: 3.5 µm/s at 3.5 m/s, far below what
+/// a vehicle or its state estimate can tell, far above the rounding of evaluating a trajectory.
+pub const LIMIT_TOLERANCE: f64 = 1e-6;
+
+/// Relative slack on a start state (a replan takes over a trajectory that was accepted with
+/// [`LIMIT_TOLERANCE`] above its own start, and evaluating it there rounds): bounds how far the
+/// limits can creep over successive replans at the limit, to 0.35 mm/s at 3.5 m/s.
+pub const START_TOLERANCE: f64 = 1e-4;
+
+/// The speed and thrust a plan may reach: v_max and f_max, or the start state's own speed and
+/// thrust where those are higher (within [`START_TOLERANCE`]). Why: a replan taking over a
+/// trajectory flown at v_max starts at v_max give or take rounding, and its first instants can
+/// overshoot the start speed by ~4e-8 relative (seen in missions); no stretch lowers the start
+/// speed, so a strict `speed ≤ v_max` failed every stretch round of such replans.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Limits {
+    speed_m_s: f64,
+    thrust_m_s2: f64,
+}
+
+impl Limits {
+    fn from_start(config: &Config, start_state: &[[f64; 3]; 5]) -> Self {
+        let a = start_state[2];
+        let start_thrust = norm([a[0], a[1], a[2] + config.gravity_m_s2]);
+        Self {
+            speed_m_s: config.max_speed_m_s.max(norm(start_state[1])),
+            thrust_m_s2: config.max_thrust_m_s2.max(start_thrust),
+        }
+    }
+
+    fn allow(&self, e: &Extrema) -> bool {
+        e.max_speed_m_s <= self.speed_m_s * (1.0 + LIMIT_TOLERANCE) && e.max_thrust_m_s2 <= self.thrust_m_s2 * (1.0 + LIMIT_TOLERANCE)
+    }
+}
+
+/// Whether extrema are within what [`TrajectoryPlanner::plan`] can return: v_max and f_max
+/// with both tolerances ([`START_TOLERANCE`], then [`LIMIT_TOLERANCE`]).
+pub fn within_planned_limits(config: &Config, e: &Extrema) -> bool {
+    let slack = (1.0 + START_TOLERANCE) * (1.0 + LIMIT_TOLERANCE);
+    e.max_speed_m_s <= config.max_speed_m_s * slack && e.max_thrust_m_s2 <= config.max_thrust_m_s2 * slack
 }
 
 /// Scale factors of all waypoint segments tried by the feasibility scan.

@@ -267,7 +267,7 @@ impl TrajectoryPlannerStage {
         // the planner's extrema were computed exactly on this trajectory (exact root
         // isolation, the planner's costliest step): checking them again here would repeat it
         let e = planned.extrema;
-        if !(e.max_speed_m_s <= config.max_speed_m_s && e.max_thrust_m_s2 <= config.max_thrust_m_s2) {
+        if !crate::within_planned_limits(config, &e) {
             return Err(PlanError::Infeasible { rounds: planned.stretch_rounds, max_speed_m_s: e.max_speed_m_s, max_thrust_m_s2: e.max_thrust_m_s2 });
         }
         Ok(planned)

@@ -35,8 +35,8 @@ fn assert_finite(planned: &Planned) {
 
 fn assert_feasible(planned: &Planned, config: &Config) {
     let e = planned.trajectory.extrema(config.gravity_m_s2);
-    assert!(e.max_speed_m_s <= config.max_speed_m_s, "speed {e:?}");
-    assert!(e.max_thrust_m_s2 <= config.max_thrust_m_s2, "thrust {e:?}");
+    // the limits may creep to START_TOLERANCE over replans at the limit (see `Limits`)
+    assert!(within_planned_limits(config, &e), "{e:?}");
     // independent cross-check by dense sampling: the exact maxima bound every sample
     for segment in &planned.trajectory.segments {
         for i in 0..=64 {
@@ -416,3 +416,21 @@ fn replan_success_rate_from_moving_states() {
     assert!(ok * 100 >= total * 85, "only {ok}/{total} replans feasible");
 }
 
+
+/// A replan that takes over a trajectory flown at v_max starts at v_max, give or take rounding
+/// (plans of 3.5000001 m/s were seen in missions): no stretch can lower the start speed, so a
+/// strict `speed ≤ v_max` check failed every such replan after all its stretch rounds. The
+/// limit is now the larger of v_max and the start speed, within `LIMIT_TOLERANCE`.
+#[test]
+fn a_start_at_the_speed_limit_is_plannable() {
+    let config = Config::default();
+    let p = planner(config.clone());
+    for excess in [0.0, 3.7e-8, 1e-7, 5e-5] {
+        let speed = config.max_speed_m_s * (1.0 + excess);
+        let start = [[0.0, 0.0, 2.0], [speed, 0.0, 0.0], [0.0; 3], [0.0; 3], [0.0; 3]];
+        let planned = p.plan(start, &[[20.0, 3.0, 2.0], [30.0, 10.0, 2.5]], 0).unwrap_or_else(|e| panic!("excess {excess}: {e}"));
+        let e = planned.trajectory.extrema(config.gravity_m_s2);
+        assert!(e.max_speed_m_s <= speed.max(config.max_speed_m_s) * (1.0 + LIMIT_TOLERANCE), "excess {excess}: {e:?}");
+        assert!(e.max_thrust_m_s2 <= config.max_thrust_m_s2 * (1.0 + LIMIT_TOLERANCE), "excess {excess}: {e:?}");
+    }
+}

@@ -84,7 +84,7 @@ pub fn minsnap_json(waypoints_json: &str, times: Option<Vec<f64>>, degree: Optio
             })
         })
         .collect();
-    let feasible = planned.extrema.max_speed_m_s <= config.max_speed_m_s && planned.extrema.max_thrust_m_s2 <= config.max_thrust_m_s2;
+    let feasible = crate::within_planned_limits(&config, &planned.extrema);
     Ok(json!({
         "degree": config.degree,
         "coefficient_order": "ascending powers of t in s from each segment start, per axis x, y, z",

@@ -180,7 +180,7 @@ fn waypoints_published_at(publish_ns: u64, stamp_ns: u64, compute_time_ns: u64, 
 
 fn assert_feasible(t: &Trajectory, config: &Config) {
     let e = t.extrema(config.gravity_m_s2);
-    assert!(e.max_speed_m_s <= config.max_speed_m_s && e.max_thrust_m_s2 <= config.max_thrust_m_s2, "{e:?}");
+    assert!(trajectory_planner::within_planned_limits(config, &e), "{e:?}");
 }
 
 #[test]
