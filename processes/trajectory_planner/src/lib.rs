@@ -433,10 +433,7 @@ impl TrajectoryPlanner {
         if waypoints.is_empty() {
             return Err(PlanError::NoWaypoints);
         }
-        let g = self.config.gravity_m_s2;
-        let speed = norm(start_state[1]);
-        let a = start_state[2];
-        let thrust = norm([a[0], a[1], a[2] + g]);
+        let (speed, thrust) = start_speed_and_thrust(&self.config, start_state);
         if speed > self.config.max_speed_m_s * (1.0 + START_TOLERANCE) || thrust > self.config.max_thrust_m_s2 * (1.0 + START_TOLERANCE) {
             return Err(PlanError::StartStateInfeasible { speed_m_s: speed, thrust_m_s2: thrust });
         }
@@ -812,17 +809,19 @@ struct Limits {
 
 impl Limits {
     fn from_start(config: &Config, start_state: &[[f64; 3]; 5]) -> Self {
-        let a = start_state[2];
-        let start_thrust = norm([a[0], a[1], a[2] + config.gravity_m_s2]);
-        Self {
-            speed_m_s: config.max_speed_m_s.max(norm(start_state[1])),
-            thrust_m_s2: config.max_thrust_m_s2.max(start_thrust),
-        }
+        let (speed, thrust) = start_speed_and_thrust(config, start_state);
+        Self { speed_m_s: config.max_speed_m_s.max(speed), thrust_m_s2: config.max_thrust_m_s2.max(thrust) }
     }
 
     fn allow(&self, e: &Extrema) -> bool {
         e.max_speed_m_s <= self.speed_m_s * (1.0 + LIMIT_TOLERANCE) && e.max_thrust_m_s2 <= self.thrust_m_s2 * (1.0 + LIMIT_TOLERANCE)
     }
+}
+
+/// The start state's speed ‖v‖ and mass-normalised thrust ‖a − g‖ (eq 26).
+fn start_speed_and_thrust(config: &Config, start_state: &[[f64; 3]; 5]) -> (f64, f64) {
+    let a = start_state[2];
+    (norm(start_state[1]), norm([a[0], a[1], a[2] + config.gravity_m_s2]))
 }
 
 /// Whether extrema are within what [`TrajectoryPlanner::plan`] can return: v_max and f_max
