@@ -495,24 +495,60 @@ pub struct Health {
 }
 message!(Health);
 
-/// The simulator's lockstep clock tick: "handle everything sent before `now_ns`, then ack".
+/// Stage-code slots per robot in a tick's wake set (stage codes 1–8 have their own; every code
+/// from 15 on, such as test stages', shares the last: see [`wake_slot`]).
+pub const WAKE_SLOTS_PER_AGENT: usize = 16;
+/// 64-bit words of a tick's wake set: one bit per (robot, stage code) slot.
+pub const WAKE_WORDS: usize = (MAX_AGENTS * WAKE_SLOTS_PER_AGENT).div_ceil(64);
+/// Services an acknowledgement can list (published this tick; or subscribed to).
+pub const ACK_SERVICES: usize = 16;
+
+/// The bit of `(agent, stage code)` in a tick's wake set, if it has one. A participant without
+/// one (an agent past [`MAX_AGENTS`]) runs at every tick. Participants of one lockstep run must
+/// have distinct slots.
+pub fn wake_slot(agent: u32, stage_code: u32) -> Option<usize> {
+    let (agent, code) = (agent as usize, (stage_code as usize).min(WAKE_SLOTS_PER_AGENT - 1));
+    (agent < MAX_AGENTS).then_some(agent * WAKE_SLOTS_PER_AGENT + code)
+}
+
+/// A stable 64-bit id of a service name (FNV-1a), as tick acknowledgements list services.
+pub fn service_id(name: &str) -> u64 {
+    name.bytes().fold(0xcbf2_9ce4_8422_2325_u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3))
+}
+
+/// The simulator's lockstep clock tick: "handle everything sent before `now_ns`, then ack", for
+/// the participants in the wake set; the others sit this tick out.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend, Zeroable, PlainOldDataWithoutPadding)]
 #[repr(C)]
-#[type_name("demait::ClockTick::v1")]
+#[type_name("demait::ClockTick::v2")]
 pub struct ClockTick {
     /// Common header; `seq` is the tick number, `stamp_ns` the simulated time.
     pub header: Header,
     /// 1 when the simulation is over and stages should exit.
     pub shutdown: u32,
-    /// Reserved, zero.
-    pub reserved: u32,
+    /// 1: every participant runs this tick (the start barrier, the shutdown tick).
+    pub wake_all: u32,
+    /// Bit [`wake_slot`] set: that participant runs this tick and acknowledges it.
+    pub wake: [u64; WAKE_WORDS],
 }
 message!(ClockTick);
 
-/// A stage's acknowledgement of a tick.
+impl ClockTick {
+    /// Whether participant `(agent, stage code)` runs this tick.
+    pub fn wakes(&self, agent: u32, stage_code: u32) -> bool {
+        self.wake_all != 0 || wake_slot(agent, stage_code).is_none_or(|b| self.wake[b / 64] & (1 << (b % 64)) != 0)
+    }
+}
+
+/// The `header.seq` of a [`TickAck`] that acknowledges no tick but announces a participant
+/// that has just (re)started: it runs at the next tick, as every participant runs at its first.
+pub const JOIN_SEQ: u64 = u64::MAX;
+
+/// A stage's acknowledgement of a tick, with what the master needs to choose who runs at the
+/// next one: the stage's timer, what it published, and what wakes it.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend, Zeroable, PlainOldDataWithoutPadding)]
 #[repr(C)]
-#[type_name("demait::TickAck::v1")]
+#[type_name("demait::TickAck::v2")]
 pub struct TickAck {
     /// Common header; `agent` and `seq` = the acknowledged tick number.
     pub header: Header,
@@ -522,6 +558,20 @@ pub struct TickAck {
     pub published: u32,
     /// The stage's next timer (ns), or [`NO_WAKEUP`].
     pub next_wakeup_ns: u64,
+    /// 1: run this stage at every tick (it polls links the bus cannot see, or it is not
+    /// event-driven, or its inputs did not fit `input_services`).
+    pub every_tick: u32,
+    /// 1: a waking input still holds messages (e.g. sent at this very tick): run it next tick.
+    pub pending_input: u32,
+    /// Valid entries of `published_services`; more than [`ACK_SERVICES`] means "treat every
+    /// service as published" (every subscriber runs next tick).
+    pub published_service_count: u32,
+    /// Valid entries of `input_services`.
+    pub input_service_count: u32,
+    /// [`service_id`]s of the services published on while handling this tick.
+    pub published_services: [u64; ACK_SERVICES],
+    /// [`service_id`]s of the stage's waking inputs: a message on one runs it at the next tick.
+    pub input_services: [u64; ACK_SERVICES],
 }
 message!(TickAck);
 
@@ -580,6 +630,41 @@ mod tests {
         for s in StageKind::ROBOT_STAGES {
             assert_eq!(StageKind::from_code(s.code()), Some(s));
         }
+    }
+
+    #[test]
+    fn every_mission_participant_has_its_own_wake_slot() {
+        let mut seen = std::collections::BTreeSet::new();
+        for agent in 0..MAX_AGENTS as u32 {
+            for stage in StageKind::ROBOT_STAGES.into_iter().chain([StageKind::Test]) {
+                let slot = wake_slot(agent, stage.code()).expect("a slot");
+                assert!(slot < WAKE_WORDS * 64);
+                assert!(seen.insert(slot), "slot {slot} taken twice");
+            }
+        }
+        assert_eq!(wake_slot(MAX_AGENTS as u32, StageKind::Estimator.code()), None);
+    }
+
+    #[test]
+    fn a_tick_wakes_its_wake_set_only() {
+        let slot = wake_slot(3, StageKind::Estimator.code()).unwrap();
+        let mut tick = ClockTick::default();
+        tick.wake[slot / 64] |= 1 << (slot % 64);
+        assert!(tick.wakes(3, StageKind::Estimator.code()));
+        assert!(!tick.wakes(3, StageKind::Controller.code()));
+        assert!(!tick.wakes(2, StageKind::Estimator.code()));
+        // a participant without a slot always runs; the barrier and shutdown wake everyone
+        assert!(tick.wakes(MAX_AGENTS as u32, StageKind::Estimator.code()));
+        tick.wake_all = 1;
+        assert!(tick.wakes(2, StageKind::Estimator.code()));
+    }
+
+    #[test]
+    fn service_ids_are_fnv1a() {
+        // FNV-1a 64 reference values (the empty string is the offset basis)
+        assert_eq!(service_id(""), 0xcbf2_9ce4_8422_2325);
+        assert_eq!(service_id("a"), 0xaf63_dc4c_8601_ec8c);
+        assert_ne!(service_id("demait/1/measurement"), service_id("demait/2/measurement"));
     }
 
     #[test]

@@ -158,6 +158,34 @@ pub fn open_topic<T: Topic, S: iceoryx2::service::Service>(
     Ok(TopicService { data, event, name })
 }
 
+/// Nodes that may attach to one participant's wake-up event: the participant (and a hot-swap
+/// overlap) and the simulator.
+const WAKE_MAX_NODES: usize = 16;
+
+/// The name of the lockstep wake-up event of one participant.
+pub fn stage_wake_service_name(agent: u32, stage: StageKind) -> String {
+    format!("demait/{agent}/clock/wake/{}", stage.name())
+}
+
+/// Opens (or creates) the lockstep wake-up event of participant `(agent, stage)`: the simulator
+/// notifies it when a tick is in the participant's wake set, so a stage with nothing to do at a
+/// tick is not woken at all.
+pub fn open_stage_wake<S: iceoryx2::service::Service>(
+    node: &Node<S>,
+    agent: u32,
+    stage: StageKind,
+) -> Result<EventFactory<S>, OpenServiceError> {
+    let name = stage_wake_service_name(agent, stage);
+    let service_name = ServiceName::new(&name).map_err(|source| OpenServiceError::InvalidName { name: name.clone(), source })?;
+    node.service_builder(&service_name)
+        .event()
+        .max_nodes(WAKE_MAX_NODES)
+        .max_notifiers(4)
+        .max_listeners(8)
+        .open_or_create()
+        .map_err(|source| OpenServiceError::Event { name, source })
+}
+
 macro_rules! topic {
     ($(#[$doc:meta])* $marker:ident, $open:ident, $msg:ty, $name:literal, $scope:expr, $qos:expr, epochs_unrelated) => {
         topic!($(#[$doc])* $marker, $open, $msg, $name, $scope, $qos, false);

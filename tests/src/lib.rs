@@ -2,8 +2,10 @@
 //!
 //! The graph: `source` (agent 1) publishes pings at seeded random intervals; `relay` (agent 2)
 //! folds them into running sums; `sink` (agent 3) hashes everything it has seen from both and
-//! publishes the hash. The sink's output sequence depends on every delivery decision, so equal
-//! sequences across runs and hosts show the lockstep semantics hold.
+//! publishes the hash; `sampling_sink` (agent 4) does the same but only samples the source's
+//! pings, running when the relay's sums arrive. The sinks' output sequences depend on every
+//! delivery and activation decision, so equal sequences across runs and hosts show the lockstep
+//! semantics hold. Every test stage is event-driven: in lockstep it runs only for input or timer.
 #![warn(missing_docs)]
 
 use ipc_types::{Ping64Topic, PongTopic, StageKind};
@@ -74,6 +76,9 @@ impl Stage for Source {
     fn next_wakeup_ns(&self) -> Option<u64> {
         Some(self.next_ns)
     }
+    fn needs_every_tick(&self) -> bool {
+        false
+    }
 }
 
 /// Folds pings into running sums.
@@ -112,6 +117,9 @@ impl Stage for Relay {
         }
         Ok(())
     }
+    fn needs_every_tick(&self) -> bool {
+        false
+    }
 }
 
 /// Hashes everything seen from source and relay; publishes the hash once per activation with input.
@@ -119,6 +127,7 @@ pub struct Sink {
     from_source: Input<Ping64Topic>,
     from_relay: Input<Ping64Topic>,
     out: Output<PongTopic>,
+    agent: u32,
     hash: u64,
     seq: u64,
 }
@@ -130,6 +139,20 @@ impl Sink {
             from_source: ports.input::<Ping64Topic>(1),
             from_relay: ports.input::<Ping64Topic>(2),
             out: ports.output::<PongTopic>(3),
+            agent: 3,
+            hash: 0xcbf2_9ce4_8422_2325,
+            seq: 0,
+        }
+    }
+
+    /// As [`Sink::new`], but the source's pings are a sampled input (they do not wake it), and
+    /// the pongs go to agent 4.
+    pub fn sampling(ports: &mut PortDeclarations) -> Self {
+        Self {
+            from_source: ports.sampled_input::<Ping64Topic>(1),
+            from_relay: ports.input::<Ping64Topic>(2),
+            out: ports.output::<PongTopic>(4),
+            agent: 4,
             hash: 0xcbf2_9ce4_8422_2325,
             seq: 0,
         }
@@ -159,15 +182,18 @@ impl Stage for Sink {
         self.hash = h;
         if n > 0 {
             self.seq += 1;
-            let (seq, hash) = (self.seq, self.hash);
+            let (seq, hash, agent) = (self.seq, self.hash, self.agent);
             ctx.publish(self.out, |m| {
-                m.header.agent = 3;
+                m.header.agent = agent;
                 m.header.seq = seq;
                 m.header.stamp_ns = now;
                 m.value = [hash, n, now];
             })?;
         }
         Ok(())
+    }
+    fn needs_every_tick(&self) -> bool {
+        false
     }
 }
 
@@ -177,6 +203,7 @@ pub fn build(role: &str, config: &TestStageConfig, ports: &mut PortDeclarations)
         "source" => Box::new(Source::new(config, ports)),
         "relay" => Box::new(Relay::new(ports)),
         "sink" => Box::new(Sink::new(ports)),
+        "sampling_sink" => Box::new(Sink::sampling(ports)),
         "echo" => Box::new(Echo::new(ports)),
         _ => return None,
     })
@@ -187,6 +214,7 @@ pub fn role_agent(role: &str) -> u32 {
     match role {
         "source" => 1,
         "relay" => 2,
+        "sampling_sink" => 4,
         _ => 3,
     }
 }

@@ -48,16 +48,16 @@ fn lockstep_relay_reports_every_hop_in_simulated_time() {
         relayed.drain(|_| *relay_outputs += 1);
         health.drain(|h| *last_health = Some(*h));
     };
-    master.tick(&node, 0, false).unwrap(); // start barrier
+    master.tick(&node, 0, false, &[]).unwrap(); // start barrier
     let mut now = 0;
     let mut last_active = 0;
     while now < 2_000_000_000 {
-        let outcome = master.tick(&node, now, false).unwrap();
+        let outcome = master.tick(&node, now, false, &[]).unwrap();
         last_active = now;
         drain(&mut sent, &mut relay_outputs, &mut last_health);
         now = outcome.next_wakeup_ns.filter(|&w| w > now).unwrap_or(now + MAX_STEP_NS).min(now + MAX_STEP_NS);
     }
-    master.tick(&node, now, true).unwrap();
+    master.tick(&node, now, true, &[]).unwrap();
     for c in &mut children {
         assert_eq!(support::wait_timeout(c, Duration::from_secs(5)), Some(0), "stage did not exit cleanly");
     }

@@ -331,6 +331,12 @@ impl Stage for EstimatorStage {
         StageKind::Estimator
     }
 
+    /// Folds when measurements or shares arrive; the restore window and the rate-limited
+    /// publications are timers (`next_wakeup_ns`).
+    fn needs_every_tick(&self) -> bool {
+        false
+    }
+
     fn step(&mut self, ctx: &mut dyn Context) -> Result<(), StageError> {
         let now = ctx.now_ns();
         let started = *self.started_ns.get_or_insert(now);

@@ -14,7 +14,7 @@ use iceoryx2::waitset::WaitSetRunResult;
 use iceoryx2_bb_posix::file_descriptor::{FileDescriptor, FileDescriptorBased};
 use iceoryx2_bb_posix::file_descriptor_set::SynchronousMultiplexing;
 use ipc_types::{
-    health_state, open_clock_tick, open_tick_ack, ClockTick, Health, Message, OpenServiceError,
+    health_state, open_clock_tick, open_stage_wake, open_tick_ack, ClockTick, Health, Message, OpenServiceError,
     StageKind, TickAck, Topic, TopicService, NO_WAKEUP,
 };
 use std::any::Any;
@@ -96,6 +96,9 @@ impl<T: Topic> ErasedOpener for TypedOpener<T> {
 pub(crate) trait IpcInput {
     fn listener(&self) -> &Listener<Ipc>;
     fn take(&mut self, now_ns: u64, due_before_ns: Option<u64>, f: &mut dyn FnMut(&dyn Any), health: &mut HealthRecorder);
+    /// Whether messages wait here: held back as not yet due, or not yet received (a receive
+    /// error counts as waiting, so the stage runs and the error shows).
+    fn has_waiting(&self) -> bool;
 }
 
 struct TypedInput<T: Topic> {
@@ -123,6 +126,10 @@ impl<T: Topic> TypedInput<T> {
 impl<T: Topic> IpcInput for TypedInput<T> {
     fn listener(&self) -> &Listener<Ipc> {
         &self.listener
+    }
+
+    fn has_waiting(&self) -> bool {
+        !self.pending.is_empty() || self.subscriber.has_samples().unwrap_or(true)
     }
 
     fn take(&mut self, now_ns: u64, due_before_ns: Option<u64>, f: &mut dyn FnMut(&dyn Any), health: &mut HealthRecorder) {
@@ -258,6 +265,8 @@ struct IpcContext<'a> {
     outputs: &'a mut [Box<dyn IpcOutput>],
     health: &'a mut HealthRecorder,
     published: &'a mut u32,
+    /// Bit i: output i published during this activation (outputs past 63 set bit 63).
+    published_outputs: &'a mut u64,
 }
 
 impl Context for IpcContext<'_> {
@@ -279,6 +288,7 @@ impl Context for IpcContext<'_> {
             self.health.record_output_age(output.topic_name(), sent_ns - origin_ns);
         }
         *self.published += 1;
+        *self.published_outputs |= 1 << index.min(63);
         Ok(())
     }
     fn record_latency(&mut self, hop: &'static str, latency_ns: u64) {
@@ -317,6 +327,12 @@ pub struct IpcHost {
     node: Node<Ipc>,
     inputs: Vec<Box<dyn IpcInput>>,
     outputs: Vec<Box<dyn IpcOutput>>,
+    /// Per input: whether an arrival wakes the stage (not a sampled input).
+    input_wakes: Vec<bool>,
+    /// [`ipc_types::service_id`] of each waking input's service (the tick acknowledgement's list).
+    waking_input_ids: Vec<u64>,
+    /// [`ipc_types::service_id`] of each output's service.
+    output_ids: Vec<u64>,
     health_out: TypedOutput<ipc_types::HealthTopic>,
     recorder: HealthRecorder,
     next_health_ns: u64,
@@ -342,6 +358,9 @@ impl IpcHost {
         let inputs = ports.inputs.iter().map(|p| p.opener.open_input(&node)).collect::<Result<Vec<_>, _>>()?;
         let outputs = ports.outputs.iter().map(|p| p.opener.open_output(&node)).collect::<Result<Vec<_>, _>>()?;
         let health_out = TypedOutput::<ipc_types::HealthTopic>::open(&node, options.agent)?;
+        let input_wakes: Vec<bool> = ports.inputs.iter().map(|p| p.wakes).collect();
+        let waking_input_ids = ports.inputs.iter().filter(|p| p.wakes).map(|p| ipc_types::service_id(&p.service_name)).collect();
+        let output_ids = ports.outputs.iter().map(|p| ipc_types::service_id(&p.service_name)).collect();
         tracing::info!(node = %node_name, inputs = ?ports.input_names(), outputs = ?ports.output_names(), "stage attached");
         let host_clock = match options.time {
             TimeSource::Wall(_) => ipc_types::latency_clock::WALL,
@@ -353,6 +372,9 @@ impl IpcHost {
             node,
             inputs,
             outputs,
+            input_wakes,
+            waking_input_ids,
+            output_ids,
             health_out,
             recorder: HealthRecorder::new(host_clock),
             next_health_ns: 0,
@@ -365,8 +387,10 @@ impl IpcHost {
         &self.node
     }
 
-    fn activate(&mut self, now_ns: u64, due_before_ns: Option<u64>) -> Result<u32, HostError> {
+    /// One activation; returns the messages published and the bitmask of outputs published on.
+    fn activate(&mut self, now_ns: u64, due_before_ns: Option<u64>) -> Result<(u32, u64), HostError> {
         let mut published = 0;
+        let mut published_outputs = 0u64;
         let kind = self.stage.kind();
         let _span = tracing::debug_span!("step", stage = %kind.name(), agent = self.options.agent, now_ns).entered();
         let started = crate::clock::monotonic_ns();
@@ -382,6 +406,7 @@ impl IpcHost {
             outputs: &mut self.outputs,
             health: &mut self.recorder,
             published: &mut published,
+            published_outputs: &mut published_outputs,
         };
         match self.stage.step(&mut ctx) {
             Ok(()) => {}
@@ -393,7 +418,17 @@ impl IpcHost {
         }
         self.recorder.record_compute(crate::clock::monotonic_ns().saturating_sub(started));
         self.recorder.count("activations", 1);
-        Ok(published)
+        Ok((published, published_outputs))
+    }
+
+    /// The service ids of the outputs in `mask` (bit 63 stands for every output from 63 on).
+    fn published_service_ids(&self, mask: u64) -> Vec<u64> {
+        self.output_ids
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| mask & (1 << (*i).min(63)) != 0)
+            .map(|(_, &id)| id)
+            .collect()
     }
 
     fn publish_health(&mut self, now_ns: u64, state: u32) {
@@ -444,7 +479,9 @@ impl IpcHost {
         let listener_views: Vec<DescriptorAttachment> = self
             .inputs
             .iter()
-            .filter_map(|i| {
+            .zip(&self.input_wakes)
+            .filter(|(_, &wakes)| wakes)
+            .filter_map(|(i, _)| {
                 // SAFETY: the descriptor stays open while `self.inputs` lives (this whole call).
                 let raw = unsafe { i.listener().file_descriptor().native_handle() };
                 FileDescriptor::non_owning_new(raw).map(DescriptorAttachment)
@@ -490,15 +527,36 @@ impl IpcHost {
         let kind = self.stage.kind();
         let tick_service = open_clock_tick(&self.node, agent)?;
         let tick_in = tick_service.data.subscriber_builder().buffer_size(4).create().map_err(|e| port_error(&tick_service.name, e))?;
-        let tick_listener = tick_service.event.listener_builder().create().map_err(|e| port_error(&tick_service.name, e))?;
+        // Woken only by this participant's own wake-up event, i.e. at the ticks it runs (the tick
+        // service's event would wake every participant at every tick).
+        let wake_service = open_stage_wake(&self.node, agent, kind)?;
+        let wake_listener = wake_service.listener_builder().create().map_err(|e| port_error("clock/wake", e))?;
         let mut ack_out = TypedOutput::<ipc_types::TickAckTopic>::open(&self.node, agent)?;
         let _ack_service = open_tick_ack(&self.node, agent)?;
         let waitset = WaitSetBuilder::new().create::<Ipc>().map_err(|e| HostError::WaitSet(format!("{e:?}")))?;
-        let _guard = waitset.attach_notification(&tick_listener).map_err(|e| HostError::WaitSet(format!("{e:?}")))?;
+        let _guard = waitset.attach_notification(&wake_listener).map_err(|e| HostError::WaitSet(format!("{e:?}")))?;
         // History reaches a new subscriber only on the master's next send or update: the master
         // updates while it waits for acks, and a restarted stage finds the current tick.
         let mut clock = LockstepClock::default();
         let mut last_tick: Option<u64> = None;
+        let code = kind.code();
+        // Too many inputs to list (the master cannot tell which messages are ours) or no slot in
+        // the wake set: run always.
+        let always = self.waking_input_ids.len() > ipc_types::ACK_SERVICES || ipc_types::wake_slot(agent, code).is_none();
+        // Announce this instance: after a restart the master would otherwise wake it only for
+        // input or for the timer of the instance that died (its first run is at the next tick).
+        let join = ack_out.publish(0, self.options.epoch, &mut |any| {
+            if let Some(a) = any.downcast_mut::<TickAck>() {
+                a.header.agent = agent;
+                a.header.seq = ipc_types::JOIN_SEQ;
+                a.stage = code;
+                a.next_wakeup_ns = NO_WAKEUP;
+                a.every_tick = u32::from(always || self.stage.needs_every_tick());
+            }
+        });
+        if let Err(e) = join {
+            return Err(HostError::Port { service: "clock/ack".into(), reason: e.to_string() });
+        }
         loop {
             let mut ticks: Vec<ClockTick> = Vec::new();
             while let Ok(Some(sample)) = tick_in.receive() {
@@ -510,21 +568,39 @@ impl IpcHost {
                     continue;
                 }
                 last_tick = Some(tick.header.seq);
+                if !tick.wakes(agent, code) {
+                    continue;
+                }
                 clock.advance_to(tick.header.stamp_ns);
                 let now = clock.now_ns();
-                let published = if tick.header.seq == 0 || tick.shutdown != 0 { 0 } else { self.activate(now, Some(now))? };
+                let (published, published_outputs) =
+                    if tick.header.seq == 0 || tick.shutdown != 0 { (0, 0) } else { self.activate(now, Some(now))? };
                 // The last health carries the final counters (a mission's accounting reads them).
                 self.publish_health(now, if tick.shutdown != 0 { health_state::STOPPING } else { health_state::READY });
                 let next_wakeup_ns = self.stage.next_wakeup_ns().unwrap_or(NO_WAKEUP);
+                let pending_input = self.inputs.iter().zip(&self.input_wakes).any(|(i, &wakes)| wakes && i.has_waiting());
+                let every_tick = always || self.stage.needs_every_tick();
+                let published_ids = self.published_service_ids(published_outputs);
+                let inputs = &self.waking_input_ids;
                 let seq = tick.header.seq;
                 let ack = ack_out.publish(now, self.options.epoch, &mut |any| {
                     if let Some(a) = any.downcast_mut::<TickAck>() {
                         a.header.agent = agent;
                         a.header.seq = seq;
                         a.header.stamp_ns = now;
-                        a.stage = kind.code();
+                        a.stage = code;
                         a.published = published;
                         a.next_wakeup_ns = next_wakeup_ns;
+                        a.every_tick = u32::from(every_tick);
+                        a.pending_input = u32::from(pending_input);
+                        a.published_service_count = published_ids.len() as u32;
+                        for (slot, id) in a.published_services.iter_mut().zip(&published_ids) {
+                            *slot = *id;
+                        }
+                        a.input_service_count = inputs.len().min(ipc_types::ACK_SERVICES) as u32;
+                        for (slot, id) in a.input_services.iter_mut().zip(inputs) {
+                            *slot = *id;
+                        }
                     }
                 });
                 if let Err(e) = ack {
@@ -542,7 +618,7 @@ impl IpcHost {
                 tracing::info!(stage = kind.name(), "terminated cleanly");
                 return Ok(());
             }
-            let _ = tick_listener.try_wait(|_| {});
+            let _ = wake_listener.try_wait(|_| {});
         }
     }
 }
@@ -568,13 +644,14 @@ impl IpcHost {
     pub fn run_master(mut self, options: MasterOptions) -> Result<crate::lockstep::MasterReport, crate::lockstep::LockstepError> {
         use crate::lockstep::{next_tick_ns, LockstepError, LockstepMaster, MasterReport};
         let mut master = LockstepMaster::new(&self.node, options.participants.iter().copied(), options.stall_timeout)?;
-        master.tick(&self.node, 0, false)?; // start barrier: everyone attached
+        master.tick(&self.node, 0, false, &[])?; // start barrier: everyone attached
         let mut now = 0u64;
         let mut terminated = false;
         loop {
-            self.activate(now, Some(now))?;
+            let (_, own_published) = self.activate(now, Some(now))?;
             self.publish_health(now, health_state::READY);
-            let outcome = match master.tick(&self.node, now, false) {
+            let own_published = self.published_service_ids(own_published);
+            let outcome = match master.tick(&self.node, now, false, &own_published) {
                 Ok(o) => o,
                 Err(LockstepError::Terminated) => {
                     terminated = true;
@@ -593,7 +670,7 @@ impl IpcHost {
         }
         let shutdown_at = now + 1;
         // Participants may already be gone after a termination request; do not wait long for them.
-        let _ = master.tick(&self.node, shutdown_at, true);
+        let _ = master.tick(&self.node, shutdown_at, true, &[]);
         Ok(MasterReport { ticks: master.next_seq(), end_ns: now, slow_ticks: master.slow_ticks, terminated })
     }
 }

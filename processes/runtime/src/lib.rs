@@ -21,6 +21,16 @@
 //! timer of anyone. Because visibility depends only on stamps, not on which process ran first,
 //! one seed gives one result in either host. Tick 0 is a start barrier: stages attach all ports
 //! and acknowledge without running, so no early message can miss a late subscriber.
+//!
+//! A tick runs only the stages with something to do (ARCHITECTURE.md 4): every stage at its
+//! first tick; a stage whose [`Stage::needs_every_tick`] is true (link pollers such as the
+//! controller, and any stage not written for event-driven running) at every tick; the others only
+//! when a *waking* input holds a message sent before the tick or their timer is due. Inputs
+//! declared with [`PortDeclarations::sampled_input`] (50 Hz telemetry in a 1 Hz planner) never
+//! wake a stage; they are read when it runs. The process host's master learns from each
+//! acknowledgement what the stage published, what it subscribes to and its timer, and wakes
+//! each participant through its own event; the in-process host applies the same rule to its
+//! queues, so both hosts run the same activations (`tests/tests/lockstep.rs` compares them).
 #![warn(missing_docs)]
 
 pub mod clock;

@@ -2,9 +2,13 @@
 //! participant's acknowledgement before time advances.
 
 use crate::ipc::{HostError, TopicPublisher, TopicSubscriber};
+use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
-use ipc_types::{ClockTickTopic, StageKind, TickAckTopic, NO_WAKEUP};
-use std::collections::BTreeSet;
+use ipc_types::{
+    open_stage_wake, stage_wake_service_name, wake_slot, ClockTickTopic, StageKind, TickAckTopic, ACK_SERVICES, JOIN_SEQ, NO_WAKEUP,
+    WAKE_WORDS,
+};
+use std::collections::{BTreeMap, BTreeSet};
 use std::time::{Duration, Instant};
 
 /// Why a tick could not complete.
@@ -42,20 +46,45 @@ pub struct TickOutcome {
     pub published: u32,
 }
 
-/// Publishes ticks and collects acknowledgements.
+/// What the master knows of one participant between ticks.
+struct Participant {
+    /// Its notifier on the participant's wake-up event.
+    wake: Notifier<ipc::Service>,
+    /// Runs at every tick (not event-driven, polls links, or not heard from yet).
+    every_tick: bool,
+    /// Its timer, as of its last acknowledgement.
+    next_wakeup_ns: u64,
+    /// A message for it was published (or left waiting) since it last ran.
+    has_input: bool,
+    /// Service ids of its waking inputs.
+    inputs: Vec<u64>,
+}
+
+impl Participant {
+    fn runs_at(&self, now_ns: u64) -> bool {
+        self.every_tick || self.has_input || self.next_wakeup_ns <= now_ns
+    }
+}
+
+/// Publishes ticks and collects acknowledgements. A tick runs only the participants with
+/// something to do (ARCHITECTURE.md 4): those that run at every tick, those with a timer due,
+/// and those subscribed to a service published on since they last ran. The others are not
+/// woken, which is what lets a 31-process mission run far faster than real time.
 pub struct LockstepMaster {
     tick_out: TopicPublisher<ClockTickTopic>,
     ack_in: TopicSubscriber<TickAckTopic>,
-    participants: BTreeSet<(u32, u32)>,
+    participants: BTreeMap<(u32, u32), Participant>,
     seq: u64,
     stall_timeout: Duration,
     /// Waits for acks that exceeded 10 ms (a slow or restarting participant).
     pub slow_ticks: u64,
+    /// Participant activations, summed over ticks (each participant once per tick it ran).
+    pub activations: u64,
 }
 
 impl core::fmt::Debug for LockstepMaster {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        f.debug_struct("LockstepMaster").field("seq", &self.seq).field("participants", &self.participants).finish()
+        f.debug_struct("LockstepMaster").field("seq", &self.seq).field("participants", &self.participants.keys()).finish()
     }
 }
 
@@ -67,13 +96,24 @@ impl LockstepMaster {
         participants: impl IntoIterator<Item = (u32, StageKind)>,
         stall_timeout: Duration,
     ) -> Result<Self, LockstepError> {
+        let mut table = BTreeMap::new();
+        for (agent, stage) in participants {
+            let service = open_stage_wake(node, agent, stage).map_err(HostError::from)?;
+            let wake = service
+                .notifier_builder()
+                .create()
+                .map_err(|e| HostError::Port { service: stage_wake_service_name(agent, stage), reason: format!("{e:?}") })?;
+            let participant = Participant { wake, every_tick: true, next_wakeup_ns: 0, has_input: true, inputs: Vec::new() };
+            table.insert((agent, stage.code()), participant);
+        }
         Ok(Self {
             tick_out: TopicPublisher::new(node, 0)?,
             ack_in: TopicSubscriber::new(node, 0)?,
-            participants: participants.into_iter().map(|(a, s)| (a, s.code())).collect(),
+            participants: table,
             seq: 0,
             stall_timeout,
             slow_ticks: 0,
+            activations: 0,
         })
     }
 
@@ -82,45 +122,85 @@ impl LockstepMaster {
         self.seq
     }
 
-    /// Publishes tick `seq` at `now_ns` and blocks until every participant acknowledged it.
-    pub fn tick(&mut self, node: &Node<ipc::Service>, now_ns: u64, shutdown: bool) -> Result<TickOutcome, LockstepError> {
+    /// Publishes tick `seq` at `now_ns` to the participants with something to do and blocks
+    /// until each of them acknowledged it. `own_published` lists the services the master's own
+    /// stage published on just before (their subscribers run at the next tick). The start
+    /// barrier (tick 0) and the shutdown tick wake everyone.
+    pub fn tick(
+        &mut self,
+        node: &Node<ipc::Service>,
+        now_ns: u64,
+        shutdown: bool,
+        own_published: &[u64],
+    ) -> Result<TickOutcome, LockstepError> {
         let seq = self.seq;
         self.seq += 1;
+        let wake_all = seq == 0 || shutdown;
+        let expected: BTreeSet<(u32, u32)> =
+            self.participants.iter().filter(|(_, p)| wake_all || p.runs_at(now_ns)).map(|(&key, _)| key).collect();
+        self.activations += expected.len() as u64;
+        let mut wake = [0u64; WAKE_WORDS];
+        for &(agent, code) in &expected {
+            if let Some(bit) = wake_slot(agent, code) {
+                wake[bit / 64] |= 1 << (bit % 64);
+            }
+        }
         self.tick_out
             .publish(now_ns, 0, |t| {
                 t.header.seq = seq;
                 t.header.stamp_ns = now_ns;
                 t.shutdown = u32::from(shutdown);
+                t.wake_all = u32::from(wake_all);
+                t.wake = wake;
             })
             .map_err(|e| LockstepError::Publish(e.to_string()))?;
+        self.notify(&expected);
         let mut acked: BTreeSet<(u32, u32)> = BTreeSet::new();
         let mut outcome = TickOutcome { next_wakeup_ns: None, published: 0 };
+        let mut published_services: BTreeSet<u64> = own_published.iter().copied().collect();
+        let mut everything_published = false;
         let started = Instant::now();
         let mut last_progress = started;
         loop {
-            let participants = &self.participants;
+            let participants = &mut self.participants;
             self.ack_in.drain(|ack| {
                 let key = (ack.header.agent, ack.stage);
-                if ack.header.seq == seq && participants.contains(&key) && acked.insert(key) {
-                    outcome.published += ack.published;
-                    if ack.next_wakeup_ns != NO_WAKEUP {
-                        outcome.next_wakeup_ns = Some(outcome.next_wakeup_ns.map_or(ack.next_wakeup_ns, |w| w.min(ack.next_wakeup_ns)));
+                if ack.header.seq == JOIN_SEQ {
+                    // a restarted participant: its first run is at the next tick
+                    if let Some(p) = participants.get_mut(&key) {
+                        p.has_input = true;
                     }
-                    last_progress = Instant::now();
+                    return;
                 }
+                if ack.header.seq != seq || !expected.contains(&key) || !acked.insert(key) {
+                    return;
+                }
+                let Some(p) = participants.get_mut(&key) else { return };
+                outcome.published += ack.published;
+                p.next_wakeup_ns = ack.next_wakeup_ns;
+                p.every_tick = ack.every_tick != 0;
+                // the barrier is no run: everyone runs at the first tick
+                p.has_input = ack.pending_input != 0 || seq == 0;
+                let inputs = ack.input_service_count as usize;
+                p.inputs = ack.input_services[..inputs.min(ACK_SERVICES)].to_vec();
+                let published = ack.published_service_count as usize;
+                everything_published |= published > ACK_SERVICES;
+                published_services.extend(&ack.published_services[..published.min(ACK_SERVICES)]);
+                last_progress = Instant::now();
             });
-            if acked.len() == self.participants.len() {
+            if acked.len() == expected.len() {
                 break;
             }
             if !self.ack_in.wait(Duration::from_millis(10)) {
-                // Late or restarted subscribers get the current tick from history now.
+                // Late or restarted subscribers get the current tick from history now, and a
+                // wake-up in case theirs was sent before they listened.
                 self.tick_out.update_connections();
+                self.notify(&expected.difference(&acked).copied().collect());
                 if node.wait(Duration::ZERO).is_err() {
                     return Err(LockstepError::Terminated);
                 }
                 if last_progress.elapsed() > self.stall_timeout {
-                    let missing = self
-                        .participants
+                    let missing = expected
                         .difference(&acked)
                         .map(|&(a, s)| (a, StageKind::from_code(s).unwrap_or(StageKind::Test)))
                         .collect();
@@ -128,10 +208,28 @@ impl LockstepMaster {
                 }
             }
         }
+        for p in self.participants.values_mut() {
+            if everything_published || p.inputs.iter().any(|id| published_services.contains(id)) {
+                p.has_input = true;
+            }
+            // A participant that did not run keeps its earlier timer.
+            if p.next_wakeup_ns != NO_WAKEUP {
+                outcome.next_wakeup_ns = Some(outcome.next_wakeup_ns.map_or(p.next_wakeup_ns, |w| w.min(p.next_wakeup_ns)));
+            }
+        }
         if started.elapsed() > Duration::from_millis(10) {
             self.slow_ticks += 1;
         }
         Ok(outcome)
+    }
+
+    fn notify(&self, who: &BTreeSet<(u32, u32)>) {
+        for key in who {
+            if let Some(p) = self.participants.get(key) {
+                // A participant not listening yet polls the tick history on start.
+                let _ = p.wake.notify();
+            }
+        }
     }
 }
 

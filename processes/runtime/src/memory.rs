@@ -75,6 +75,17 @@ struct MemInput {
     pending: Vec<Shared>,
     highest_epoch: u32,
     topic_name: &'static str,
+    /// Not a sampled input: a due message on it runs the stage.
+    wakes: bool,
+}
+
+impl MemInput {
+    /// Whether a message sent before `now_ns` waits here (one sent at `now_ns` is due only at
+    /// a later tick, as in the process host).
+    fn has_due(&self, now_ns: u64) -> bool {
+        let due = |m: &Shared| m.header().sent_ns < now_ns;
+        self.pending.iter().any(due) || self.queue.borrow().items.iter().any(due)
+    }
 }
 
 struct MemOutput {
@@ -127,6 +138,19 @@ struct Hosted {
     epoch: u32,
     /// The robot of the stage's first per-robot port (trace labels only; -1 for none).
     agent: i64,
+    /// Activated at least once (every stage runs at the first tick).
+    activated: bool,
+}
+
+impl Hosted {
+    /// The process host's rule (`lockstep::LockstepMaster`): a stage runs at its first tick,
+    /// while it needs every tick, and when a waking input has a due message or its timer is due.
+    fn runs_at(&self, now_ns: u64) -> bool {
+        !self.activated
+            || self.stage.needs_every_tick()
+            || self.stage.next_wakeup_ns().is_some_and(|w| w <= now_ns)
+            || self.inputs.iter().any(|i| i.wakes && i.has_due(now_ns))
+    }
 }
 
 /// The agent in a per-robot service name `demait/<agent>/<topic>`.
@@ -214,6 +238,7 @@ impl Context for MemContext<'_> {
 pub struct InProcess {
     bus: RefCell<Bus>,
     stages: Vec<Hosted>,
+    activations: u64,
 }
 
 impl core::fmt::Debug for InProcess {
@@ -240,6 +265,7 @@ impl InProcess {
                 pending: Vec::new(),
                 highest_epoch: 0,
                 topic_name: p.topic_name,
+                wakes: p.wakes,
             })
             .collect();
         let outputs = ports
@@ -257,13 +283,22 @@ impl InProcess {
         let recorder = HealthRecorder::new(ipc_types::latency_clock::SIMULATED);
         let agent = ports.outputs.iter().chain(ports.inputs.iter()).find_map(|p| service_agent(&p.service_name));
         let agent = agent.map_or(-1, i64::from);
-        self.stages.push(Hosted { stage, inputs, outputs, recorder, epoch, agent });
+        self.stages.push(Hosted { stage, inputs, outputs, recorder, epoch, agent, activated: false });
     }
 
-    /// Activates every stage at `now_ns` (each sees what was sent before `now_ns`).
+    /// Activates the stages due at `now_ns` (each sees what was sent before `now_ns`): those
+    /// that need every tick, and the others when they have a due input or timer.
     pub fn tick(&mut self, now_ns: u64) -> Result<TickOutcome, StageError> {
         let mut outcome = TickOutcome { next_wakeup_ns: None, published: 0 };
         for hosted in &mut self.stages {
+            if !hosted.runs_at(now_ns) {
+                if let Some(w) = hosted.stage.next_wakeup_ns().filter(|&w| w != NO_WAKEUP) {
+                    outcome.next_wakeup_ns = Some(outcome.next_wakeup_ns.map_or(w, |o| o.min(w)));
+                }
+                continue;
+            }
+            hosted.activated = true;
+            self.activations += 1;
             let mut published = 0;
             let _span = tracing::debug_span!("step", stage = %hosted.stage.kind().name(), agent = hosted.agent, now_ns).entered();
             let started = crate::clock::monotonic_ns();
@@ -291,6 +326,11 @@ impl InProcess {
             }
         }
         Ok(outcome)
+    }
+
+    /// Stage activations so far, summed over stages (each stage once per tick it ran).
+    pub fn activations(&self) -> u64 {
+        self.activations
     }
 
     /// Runs ticks from `start_ns` until `end_ns` or until the first stage (the simulator) reports

@@ -89,6 +89,8 @@ pub(crate) struct PortSpec {
     pub(crate) topic_name: &'static str,
     pub(crate) opener: Box<dyn crate::ipc::ErasedOpener>,
     pub(crate) new_message: fn() -> Box<dyn AnyMessage>,
+    /// An arrival on this input wakes the stage (false: a [`PortDeclarations::sampled_input`]).
+    pub(crate) wakes: bool,
 }
 
 fn new_boxed<T: Message>() -> Box<dyn AnyMessage> {
@@ -114,6 +116,15 @@ impl PortDeclarations {
         Input { index: self.inputs.len() - 1, _topic: PhantomData }
     }
 
+    /// Declares an input whose arrivals do not wake the stage: it is read when the stage runs
+    /// for another reason (a waking input, its timer). For state the stage only samples, such as
+    /// the vehicle's 50 Hz telemetry in a planner that replans at 1 Hz; the stage must be content
+    /// with what the port buffers meanwhile (its QoS `buffer`, oldest dropped first).
+    pub fn sampled_input<T: Topic>(&mut self, agent: u32) -> Input<T> {
+        self.inputs.push(PortSpec { wakes: false, ..Self::spec::<T>(agent) });
+        Input { index: self.inputs.len() - 1, _topic: PhantomData }
+    }
+
     /// Declares an output: the topic `T` of robot `agent`.
     pub fn output<T: Topic>(&mut self, agent: u32) -> Output<T> {
         self.outputs.push(Self::spec::<T>(agent));
@@ -127,6 +138,7 @@ impl PortDeclarations {
             topic_name: T::NAME,
             opener: Box::new(crate::ipc::TypedOpener::<T>::new(agent)),
             new_message: new_boxed::<T::Msg>,
+            wakes: true,
         }
     }
 
@@ -244,9 +256,22 @@ impl<'a> dyn Context + 'a {
 pub trait Stage {
     /// Which stage this is (health, acks, logs).
     fn kind(&self) -> StageKind;
-    /// One activation: take inputs, publish outputs. Called on every lockstep tick, and in flight
-    /// whenever an input arrives, an external descriptor is readable, or the wake-up time passes.
+    /// One activation: take inputs, publish outputs. Called in flight whenever a waking input
+    /// arrives, an external descriptor is readable, or the wake-up time passes. In lockstep at
+    /// the ticks where the same holds (a waking input sent before the tick, or the wake-up time
+    /// reached), at its first tick, and at every tick while
+    /// [`needs_every_tick`](Self::needs_every_tick).
     fn step(&mut self, ctx: &mut dyn Context) -> Result<(), StageError>;
+    /// Whether, in lockstep, the stage must run at the next tick even with no waking input and
+    /// no timer due. Asked after each activation. True (the default) for stages that poll links
+    /// the message bus cannot see (MAVLink, radio) and for stages not checked for event-driven
+    /// running; an event-driven stage answers false, except while it waits for a sampled input
+    /// (it then runs at each tick until the input is there, as if that input woke it). A stage
+    /// that answers false must change nothing in a `step` with nothing to take, and its
+    /// `next_wakeup_ns` must name every time it needs to run.
+    fn needs_every_tick(&self) -> bool {
+        true
+    }
     /// The next time (ns since mission epoch) the stage wants to run without new input.
     fn next_wakeup_ns(&self) -> Option<u64> {
         None

@@ -104,7 +104,9 @@ impl SensorIngestStage {
     /// by the driver), so their descriptors can be watched from the start.
     pub fn new(config: Config, agent: u32, lockstep: bool, ports: &mut PortDeclarations) -> Result<Self, BuildError> {
         let ingest = SensorIngest::new(&config)?;
-        let vehicle_state = ports.input::<VehicleStateTopic>(agent);
+        // sampled: the poses are read, in order, when a sample arrives (2.5 Hz; the port buffers
+        // 64 states, 1.3 s of 50 Hz telemetry)
+        let vehicle_state = ports.sampled_input::<VehicleStateTopic>(agent);
         let source = if lockstep || config.source == Source::Simulator {
             SampleSource::Simulator(ports.input::<RawSensorTopic>(agent))
         } else {
@@ -174,6 +176,12 @@ impl SensorIngestStage {
 impl Stage for SensorIngestStage {
     fn kind(&self) -> StageKind {
         StageKind::SensorIngest
+    }
+
+    /// Fed by the simulator's samples, it runs when one arrives (the poses are sampled: a
+    /// sample is placed with those received by then); a serial source is polled.
+    fn needs_every_tick(&self) -> bool {
+        !matches!(self.source, SampleSource::Simulator(_))
     }
 
     fn step(&mut self, ctx: &mut dyn Context) -> Result<(), StageError> {

@@ -134,7 +134,9 @@ impl TrajectoryPlannerStage {
             planner,
             // own trajectory first: after a restart it must be restored before the first plan
             own_trajectory_in: ports.input::<TrajectoryTopic>(agent),
-            vehicle_in: ports.input::<VehicleStateTopic>(agent),
+            // sampled: the 50 Hz telemetry is read when waypoints arrive (a plan needs the
+            // vehicle state only when no trajectory is running)
+            vehicle_in: ports.sampled_input::<VehicleStateTopic>(agent),
             waypoints_in: ports.input::<WaypointsTopic>(agent),
             trajectory_out: ports.output::<TrajectoryTopic>(agent),
             vehicle: None,
@@ -277,6 +279,12 @@ impl TrajectoryPlannerStage {
 impl Stage for TrajectoryPlannerStage {
     fn kind(&self) -> StageKind {
         StageKind::TrajectoryPlanner
+    }
+
+    /// Plans when waypoints arrive; an activation with none pending changes nothing. Waypoints
+    /// left pending wait for a first vehicle state (sampled), so then it runs at each tick.
+    fn needs_every_tick(&self) -> bool {
+        self.pending.is_some()
     }
 
     fn step(&mut self, ctx: &mut dyn Context) -> Result<(), StageError> {

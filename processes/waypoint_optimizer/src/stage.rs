@@ -163,8 +163,9 @@ impl WaypointOptimizerStage {
             optimizer,
             compute_time_model: config.compute_time_model,
             belief_in: ports.input::<ClusteredBeliefTopic>(agent),
-            vehicle_in: ports.input::<VehicleStateTopic>(agent),
-            neighbors_in: ports.input::<NeighborStateTopic>(agent),
+            // sampled: the replan (f_p timer, or a new belief) reads the newest state of each
+            vehicle_in: ports.sampled_input::<VehicleStateTopic>(agent),
+            neighbors_in: ports.sampled_input::<NeighborStateTopic>(agent),
             waypoints_out: ports.output::<WaypointsTopic>(agent),
             belief: None,
             own: None,
@@ -231,6 +232,12 @@ impl WaypointOptimizerStage {
 impl Stage for WaypointOptimizerStage {
     fn kind(&self) -> StageKind {
         StageKind::WaypointOptimizer
+    }
+
+    /// Replans at its f_p timer (`next_wakeup_ns`), or at once on the first belief; with a
+    /// belief but no vehicle state yet (sampled) it runs at each tick until one is there.
+    fn needs_every_tick(&self) -> bool {
+        self.belief.is_some() && self.own.is_none()
     }
 
     fn step(&mut self, ctx: &mut dyn Context) -> Result<(), StageError> {
