@@ -135,24 +135,23 @@ pub struct Sink {
 impl Sink {
     /// Declares inputs agents 1 and 2, output pong on agent 3.
     pub fn new(ports: &mut PortDeclarations) -> Self {
-        Self {
-            from_source: ports.input::<Ping64Topic>(1),
-            from_relay: ports.input::<Ping64Topic>(2),
-            out: ports.output::<PongTopic>(3),
-            agent: 3,
-            hash: 0xcbf2_9ce4_8422_2325,
-            seq: 0,
-        }
+        let from_source = ports.input::<Ping64Topic>(1);
+        Self::with_source(from_source, 3, ports)
     }
 
     /// As [`Sink::new`], but the source's pings are a sampled input (they do not wake it), and
     /// the pongs go to agent 4.
     pub fn sampling(ports: &mut PortDeclarations) -> Self {
+        let from_source = ports.sampled_input::<Ping64Topic>(1);
+        Self::with_source(from_source, 4, ports)
+    }
+
+    fn with_source(from_source: Input<Ping64Topic>, agent: u32, ports: &mut PortDeclarations) -> Self {
         Self {
-            from_source: ports.sampled_input::<Ping64Topic>(1),
+            from_source,
             from_relay: ports.input::<Ping64Topic>(2),
-            out: ports.output::<PongTopic>(4),
-            agent: 4,
+            out: ports.output::<PongTopic>(agent),
+            agent,
             hash: 0xcbf2_9ce4_8422_2325,
             seq: 0,
         }
