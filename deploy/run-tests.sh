@@ -4,5 +4,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash deploy/setup.sh
+# A one-shot build gains nothing from incremental caches, which were 6 GB of a clean test build.
+export CARGO_INCREMENTAL=0
 cargo build --workspace --bins --profile test --locked
 cargo test --workspace --locked --no-fail-fast "$@"
