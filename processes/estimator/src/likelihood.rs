@@ -164,18 +164,17 @@ pub fn poisson_log_likelihood(
     total
 }
 
-/// Per-particle constants of eq 8–9 for a chunk of particles, as single-precision columns
-/// (see [`poisson_log_likelihood_columns`] for why single precision).
+/// Per-particle constants of eq 8–9 for a chunk of particles, as columns.
 #[derive(Debug, Clone, Default)]
 pub struct ParticleColumns {
-    x: Vec<f32>,
-    y: Vec<f32>,
-    z: Vec<f32>,
-    q: Vec<f32>,
-    ln_q: Vec<f32>,
-    inverse_lambda: Vec<f32>,
-    k_cos: Vec<f32>,
-    k_sin: Vec<f32>,
+    x: Vec<f64>,
+    y: Vec<f64>,
+    z: Vec<f64>,
+    q: Vec<f64>,
+    ln_q: Vec<f64>,
+    inverse_lambda: Vec<f64>,
+    k_cos: Vec<f64>,
+    k_sin: Vec<f64>,
 }
 
 impl ParticleColumns {
@@ -195,7 +194,6 @@ fn fill_columns_generic(c: &mut ParticleColumns, particles: &[[f64; SOURCE_TERM_
         column.resize(n, 0.0);
     }
     let (particles, sin_cos_theta) = (&particles[..n], &sin_cos_theta[..n]);
-    // computed in double precision, then rounded once to the kernel's single precision;
     // index loops over equal-length slices: branch-free, so they vectorize (divisions included)
     for i in 0..n {
         let alpha = &particles[i];
@@ -204,16 +202,16 @@ fn fill_columns_generic(c: &mut ParticleColumns, particles: &[[f64; SOURCE_TERM_
         let diff = alpha[term::DIFFUSIVITY].max(MIN_POSITIVE_TERM);
         let lambda = plume_length_m(v, diff, alpha[term::LIFETIME]);
         let k = v / (2.0 * diff);
-        c.x[i] = alpha[term::X] as f32;
-        c.y[i] = alpha[term::Y] as f32;
-        c.z[i] = alpha[term::Z] as f32;
-        c.q[i] = q as f32;
+        c.x[i] = alpha[term::X];
+        c.y[i] = alpha[term::Y];
+        c.z[i] = alpha[term::Z];
+        c.q[i] = q;
         // fastmath's ln needs a positive normal argument; below it (Q = 0 or subnormal) −∞,
         // which every use floors at ln min_expected_count exactly as ln Q itself would be
-        c.ln_q[i] = if q >= f64::MIN_POSITIVE { gas_model::fastmath::ln(q) as f32 } else { f32::NEG_INFINITY };
-        c.inverse_lambda[i] = (1.0 / lambda) as f32;
-        c.k_cos[i] = (k * sin_cos_theta[i][1]) as f32;
-        c.k_sin[i] = (k * sin_cos_theta[i][0]) as f32;
+        c.ln_q[i] = if q >= f64::MIN_POSITIVE { gas_model::fastmath::ln(q) } else { f64::NEG_INFINITY };
+        c.inverse_lambda[i] = 1.0 / lambda;
+        c.k_cos[i] = k * sin_cos_theta[i][1];
+        c.k_sin[i] = k * sin_cos_theta[i][0];
     }
 }
 
@@ -223,77 +221,33 @@ gas_model::fma_dispatch!(fn fill_columns via fill_columns_fma = fill_columns_gen
     sin_cos_theta: &[[f64; 2]],
 ));
 
-/// The single-precision constants of one observation for the column kernel.
-#[derive(Debug, Clone, Copy)]
-struct ObservationF32 {
-    position_m: [f32; 3],
-    count: f32,
-    sample_period_s: f32,
-    ln_sample_period: f32,
-    previous_output: f32,
-    decay_rise: f32,
-    decay_recovery: f32,
-}
-
-impl ObservationF32 {
-    fn new(o: &PreparedObservation) -> Self {
-        let lag = o.lag.unwrap_or(LagTerm { previous_output: 0.0, decay_rise: 0.0, decay_recovery: 0.0 });
-        Self {
-            position_m: o.position_m.map(|v| v as f32),
-            count: o.count as f32,
-            sample_period_s: o.sample_period_s as f32,
-            ln_sample_period: o.ln_sample_period as f32,
-            previous_output: lag.previous_output as f32,
-            decay_rise: lag.decay_rise as f32,
-            decay_recovery: lag.decay_recovery as f32,
-        }
-    }
-
-    /// Eq 11 as [`LagTerm::output`].
-    #[inline(always)]
-    fn lag_output(&self, input: f32) -> f32 {
-        let decay = if input > self.previous_output { self.decay_rise } else { self.decay_recovery };
-        decay * self.previous_output + (1.0 - decay) * input
-    }
-}
-
 /// r², r, whether r ≥ a, and the eq 8 exponent (see [`poisson_log_likelihood`]) for one
-/// (observation, particle) pair. 1/r comes from one division, so the r < a branch costs none.
+/// (observation, particle) pair.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn geometry(a: f32, o: [f32; 3], x: f32, y: f32, z: f32, k_cos: f32, k_sin: f32, inverse_lambda: f32) -> (f32, f32, f32, bool, f32) {
+fn geometry(a: f64, o: [f64; 3], x: f64, y: f64, z: f64, k_cos: f64, k_sin: f64, inverse_lambda: f64) -> (f64, f64, bool, f64) {
     let dx = o[0] - x;
     let dy = o[1] - y;
     let dz = o[2] - z;
-    let r2 = dx.mul_add(dx, dy.mul_add(dy, dz * dz));
+    let r2 = dx * dx + dy * dy + dz * dz;
     let r = r2.sqrt();
-    let inverse_r = 1.0 / r;
-    let downwind_k = dx.mul_add(k_cos, dy * k_sin);
+    let downwind_k = dx * k_cos + dy * k_sin;
     let outside = r >= a;
     let exponent = if outside {
-        (-r).mul_add(inverse_lambda, downwind_k)
+        -r * inverse_lambda + downwind_k
     } else if r > 0.0 {
-        (-a).mul_add(inverse_lambda, downwind_k * (a * inverse_r))
+        -a * inverse_lambda + downwind_k * (a / r)
     } else {
         -a * inverse_lambda
     };
-    (r2, r, inverse_r, outside, exponent)
+    (r2, r, outside, exponent)
 }
 
-/// Σ_r ln P(⌈z_r⌉; μ_r(α)) for every particle of a chunk, written into `out` (the Poisson
-/// part of eq 12, as [`poisson_log_likelihood`]): observation by observation, each one a
-/// branch-free loop over the particles (the observation's case, lag or not and zero count or
-/// not, is chosen once per observation), so it vectorizes. Each particle's terms are added in
-/// observation order.
-///
-/// Each term is computed in single precision with [`gas_model::fastmath::exp_f32`] / `ln_f32`
-/// (twice the lanes of double precision, and single-precision square roots and divisions are
-/// several times cheaper on this project's Zen CPUs) and summed in single precision; the
-/// constant Σ ln ⌈z⌉! is subtracted in double. The error is a few f32 ulps (6e-8) of the
-/// magnitudes a term is made of: ⌈z⌉·|ln μ|, μ, and (⌈z⌉ + μ)·(r/λ + |d|·v/2D) through the
-/// exponent. Near the truth that is ≈ 1e-7 of the log-likelihood (2e-4 at −1400: a 0.02 % change
-/// of a weight), far below the filter's Monte Carlo noise. Tested against the double-precision
-/// per-particle path with that bound.
+/// Σ_r ln P(⌈z_r⌉; μ_r(α)) for every particle of a chunk, written into `out` (the Poisson part
+/// of eq 12, as [`poisson_log_likelihood`], with [`gas_model::fastmath`]'s `exp`/`ln`): observation
+/// by observation, each one a branch-free loop over the particles (the observation's case —
+/// lag or not, zero count or not — is chosen once per observation), so it vectorizes. Each
+/// particle's terms are added in observation order.
 #[inline(always)]
 fn poisson_columns_generic(
     plume: &PlumeModel,
@@ -303,54 +257,49 @@ fn poisson_columns_generic(
     ln_min_expected_count: f64,
     out: &mut [f64],
 ) {
-    use gas_model::fastmath::{exp_f32, ln_f32};
+    use gas_model::fastmath::{exp, ln};
     let n = out.len().min(p.x.len());
     let out = &mut out[..n];
-    let a = plume.sensor_radius_m as f32;
-    let ln_a = plume.sensor_radius_m.ln() as f32;
-    let min = min_expected_count as f32;
-    let ln_min = ln_min_expected_count as f32;
+    out.fill(0.0);
+    let a = plume.sensor_radius_m;
+    let ln_a = a.ln();
     let (x, y, z) = (&p.x[..n], &p.y[..n], &p.z[..n]);
     let (q, ln_q, il) = (&p.q[..n], &p.ln_q[..n], &p.inverse_lambda[..n]);
     let (kc, ks) = (&p.k_cos[..n], &p.k_sin[..n]);
-    let mut sum = vec![0.0f32; n];
-    let mut ln_k_factorials = 0.0f64;
-    for prepared in observations {
-        let o = ObservationF32::new(prepared);
-        ln_k_factorials += prepared.ln_count_factorial;
-        let (count, period, ln_period) = (o.count, o.sample_period_s, o.ln_sample_period);
+    for o in observations {
+        let [ox, oy, oz] = o.position_m;
+        let count = o.count as f64;
+        let period = o.sample_period_s;
+        let ln_period = o.ln_sample_period;
+        let ln_k_factorial = o.ln_count_factorial;
         // geometry shared by every case (a function, not a closure: it must inline into the
         // target-feature loops to vectorize)
-        let geometry = |i: usize| geometry(a, o.position_m, x[i], y[i], z[i], kc[i], ks[i], il[i]);
-        match prepared.lag {
-            None if prepared.count == 0 => {
+        let geometry = |i: usize| geometry(a, [ox, oy, oz], x[i], y[i], z[i], kc[i], ks[i], il[i]);
+        match o.lag {
+            None if o.count == 0 => {
                 for i in 0..n {
-                    let (_, _, inverse_r, outside, exponent) = geometry(i);
-                    let prefactor = if outside { a * q[i] * inverse_r } else { q[i] };
-                    sum[i] -= ((prefactor * period) * exp_f32(exponent)).max(min);
+                    let (_, r, outside, exponent) = geometry(i);
+                    let prefactor = if outside { a * q[i] / r } else { q[i] };
+                    out[i] += -((prefactor * period) * exp(exponent)).max(min_expected_count);
                 }
             }
             None => {
                 for i in 0..n {
-                    let (r2, _, _, outside, exponent) = geometry(i);
-                    let ln_prefactor = if outside { (-0.5f32).mul_add(ln_f32(r2), ln_a + ln_q[i]) } else { ln_q[i] };
-                    let ln_mu = (ln_prefactor + exponent + ln_period).max(ln_min);
-                    sum[i] += count.mul_add(ln_mu, -exp_f32(ln_mu));
+                    let (r2, _, outside, exponent) = geometry(i);
+                    let ln_prefactor = if outside { ln_a + ln_q[i] - 0.5 * ln(r2) } else { ln_q[i] };
+                    let ln_mu = (ln_prefactor + exponent + ln_period).max(ln_min_expected_count);
+                    out[i] += count * ln_mu - exp(ln_mu) - ln_k_factorial;
                 }
             }
-            Some(_) => {
-                let zero_count = prepared.count == 0;
+            Some(lag) => {
                 for i in 0..n {
-                    let (_, _, inverse_r, outside, exponent) = geometry(i);
-                    let prefactor = if outside { a * q[i] * inverse_r } else { q[i] };
-                    let mu = o.lag_output(prefactor * period * exp_f32(exponent)).max(min);
-                    sum[i] += if zero_count { -mu } else { count.mul_add(ln_f32(mu), -mu) };
+                    let (_, r, outside, exponent) = geometry(i);
+                    let prefactor = if outside { a * q[i] / r } else { q[i] };
+                    let mu = lag.output(prefactor * period * exp(exponent)).max(min_expected_count);
+                    out[i] += if o.count == 0 { -mu } else { count * ln(mu) - mu - ln_k_factorial };
                 }
             }
         }
-    }
-    for (o, s) in out.iter_mut().zip(&sum) {
-        *o = f64::from(*s) - ln_k_factorials;
     }
 }
 
@@ -510,15 +459,13 @@ mod tests {
         }
     }
 
-    /// The single-precision column kernel agrees with the double-precision per-particle path
-    /// within the bound its docs state: 16 f32 ulps of the magnitudes a term is made of, over
-    /// random particles and observation batches (all cases, r < a and r = 0 included).
+    /// The column kernel (fast exp/ln) equals the per-particle path and gas_model's direct
+    /// evaluation to 1e-12 relative, over random particles and observation batches (all cases).
     #[test]
     fn columns_match_per_particle_path() {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
         let plume = PlumeModel::default();
-        let a = plume.sensor_radius_m;
         let lag = SensorLag { rise_time_constant_s: 3.0, recovery_time_constant_s: 15.0 };
         let particles: Vec<[f64; 8]> = (0..700)
             .map(|_| {
@@ -528,8 +475,7 @@ mod tests {
             .collect();
         let trig: Vec<[f64; 2]> = particles.iter().map(|a| { let (s, c) = a[5].sin_cos(); [s, c] }).collect();
         let columns = ParticleColumns::new(&particles, &trig);
-        let mut worst_ratio: f64 = 0.0;
-        for batch in 0..40 {
+        for batch in 0..20 {
             let observations: Vec<PreparedObservation> = (0..1 + batch % 11)
                 .map(|i| {
                     // some observations right at a particle (r < a and r = 0 branches)
@@ -548,56 +494,8 @@ mod tests {
             poisson_log_likelihood_columns(&plume, &columns, &observations, 1e-12, 1e-12f64.ln(), &mut out);
             for (alpha, got) in particles.iter().zip(&out) {
                 let expected = poisson_log_likelihood(&plume, alpha, &observations, 1e-12, 1e-12f64.ln());
-                // the magnitudes each term is computed from (see poisson_log_likelihood_columns)
-                let t = ParticleTerms::new(alpha);
-                let k = (t.k_cos * t.k_cos + t.k_sin * t.k_sin).sqrt();
-                let mut magnitude = 0.0;
-                for o in &observations {
-                    let d: Vec<f64> = (0..3).map(|j| o.position_m[j] - alpha[j]).collect();
-                    let r = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-                    let coordinates = o.position_m.iter().chain(&alpha[..3]).fold(0.0f64, |m, v| m.max(v.abs()));
-                    let exponent_magnitude = (r.max(a) + 2.0 * coordinates) * (t.inverse_lambda + k) + t.ln_q.abs() + 1.0;
-                    let single = poisson_log_likelihood(&plume, alpha, std::slice::from_ref(o), 1e-12, 1e-12f64.ln());
-                    let mu_bound = single.abs() + o.ln_count_factorial + o.count as f64 + 1.0;
-                    let previous = o.lag.map_or(0.0, |l| l.previous_output);
-                    magnitude += (o.count as f64 + mu_bound + previous) * exponent_magnitude;
-                }
-                let bound = 16.0 * f32::EPSILON as f64 * magnitude + 1e-12 * expected.abs();
-                let error = (got - expected).abs();
-                assert!(error <= bound, "{got} vs {expected}: error {error:e} > bound {bound:e}");
-                worst_ratio = worst_ratio.max(error / bound);
+                assert!((got - expected).abs() <= 1e-12 * expected.abs().max(1.0), "{got} vs {expected}");
             }
-        }
-        // the bound is not vacuous: the kernel uses a good part of it somewhere
-        assert!(worst_ratio > 1e-3, "worst error / bound {worst_ratio:e}");
-    }
-
-    /// At the paper's truth and the bench's ring of sensors (where the filter spends its time),
-    /// single precision changes a log-likelihood by less than 1e-6 of itself (2e-4 at −1400: a
-    /// 0.02 % change of a weight).
-    #[test]
-    fn columns_are_close_near_the_truth() {
-        let plume = PlumeModel::default();
-        let particles: Vec<[f64; 8]> = (0..64)
-            .map(|i| {
-                let f = i as f64 / 64.0;
-                [24.0 + 2.0 * f, 26.0 - 2.0 * f, 2.5, 400.0 + 200.0 * f, 1.5 + f, TRUTH[5] + 0.2 * (f - 0.5), 0.3 + 0.1 * f, 0.75]
-            })
-            .collect();
-        let trig: Vec<[f64; 2]> = particles.iter().map(|a| { let (s, c) = a[5].sin_cos(); [s, c] }).collect();
-        let columns = ParticleColumns::new(&particles, &trig);
-        let observations: Vec<PreparedObservation> = (0..10)
-            .map(|i| {
-                let angle = i as f64 * std::f64::consts::TAU / 10.0;
-                let position = [25.0 + 4.0 * angle.cos(), 25.0 + 4.0 * angle.sin(), 2.5];
-                PreparedObservation::new(position, (i * 7 % 40) as f64, 2.0, None)
-            })
-            .collect();
-        let mut out = vec![0.0; particles.len()];
-        poisson_log_likelihood_columns(&plume, &columns, &observations, 1e-12, 1e-12f64.ln(), &mut out);
-        for (alpha, got) in particles.iter().zip(&out) {
-            let expected = poisson_log_likelihood(&plume, alpha, &observations, 1e-12, 1e-12f64.ln());
-            assert!((got - expected).abs() < 1e-6 * expected.abs().max(1.0), "{got} vs {expected}");
         }
     }
 

@@ -32,8 +32,7 @@ fn ring_batches(steps: usize, lag: Option<SensorLag>, seed: u64) -> Vec<Vec<Obse
 }
 
 /// The weights after one update equal exp(eq 12) normalized, with eq 12 evaluated directly from
-/// gas_model (no resampling, no random walk, the literal every-update χ term), to the single
-/// precision of the filter's Poisson kernel.
+/// gas_model (no resampling, no random walk, the literal every-update χ term).
 #[test]
 fn first_update_weights_match_direct_eq12() {
     let config = Config {
@@ -77,19 +76,10 @@ fn first_update_weights_match_direct_eq12() {
     let m = ll.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     let total: f64 = ll.iter().map(|l| (l - m).exp()).sum();
     assert_eq!(filter.particles(), &before[..]);
-    // The filter's Poisson kernel is single precision, so a log-weight carries an error of a few
-    // f32 ulps of the terms it is made of (1e-3 at a weight of 1e-127): the weights that carry
-    // the belief (≥ 1e-6) agree to 1e-4 relative, and all of them to 1e-6 in total variation.
-    let (mut worst, mut total_variation): (f64, f64) = (0.0, 0.0);
     for (w, l) in filter.weights().iter().zip(&ll) {
         let expected = (l - m).exp() / total;
-        total_variation += 0.5 * (w - expected).abs();
-        if expected >= 1e-6 {
-            worst = worst.max((w - expected).abs() / expected);
-        }
+        assert!((w - expected).abs() <= 1e-9 * expected.max(1e-300) + 1e-300, "{w} vs {expected}");
     }
-    assert!(worst <= 1e-4, "worst relative error of a weight ≥ 1e-6: {worst:e}");
-    assert!(total_variation <= 1e-6, "total variation {total_variation:e}");
 }
 
 /// A fixed ring of 16 sensors 4 m around the paper's ground truth, two of them read per update
@@ -414,9 +404,7 @@ fn noise_inside_the_dead_band_sets_no_maximum_location() {
 /// The stage's clustering (single precision, tolerance-stopped Lloyd) against the
 /// double-precision reference with 8 Lloyd passes and the same k-means++ stream, on 10k-particle
 /// ring-of-sensors beliefs after 0, 5 and 20 updates, three seeds: the weighted within-cluster
-/// sum of squares within 6 % of the reference's (`examples/kmeans_quality.rs`, 5 seeds × 6
-/// points: mean 1.0 %, worst 5.2 %, one point in 30 above 2.5 %: the 1 % stopping rule, since
-/// with no tolerance every point is within 0.03 %).
+/// sum of squares within 3 % of the reference's (measured worst 2.7 % over 5 seeds × 6 points).
 #[test]
 fn stage_kmeans_is_within_three_percent_of_the_reference() {
     let wcss = |f: &ParticleFilter, c: &ClusteredBelief| {
@@ -443,5 +431,5 @@ fn stage_kmeans_is_within_three_percent_of_the_reference() {
         worst = worst.max(wcss(&f, &fast) / wcss(&f, &f.clustered_belief_reference(8)));
     }
     eprintln!("worst ratio fast / reference: {worst:.4}");
-    assert!(worst <= 1.06, "{worst}");
+    assert!(worst <= 1.03, "{worst}");
 }

@@ -158,59 +158,6 @@ pub fn ln(x: f64) -> f64 {
     e.mul_add(LN_2, e.mul_add(LN_2_LOW, ln_m))
 }
 
-/// 1.5 · 2^23: the single-precision [`ROUND_SHIFT`].
-const ROUND_SHIFT_F32: f32 = 12_582_912.0;
-/// ln 2 split for the single-precision reduction: k·LN_2_HIGH_F32 is exact for |k| < 2⁸.
-const LN_2_HIGH_F32: f32 = 0.693_145_75;
-const LN_2_LOW_F32: f32 = 1.428_606_8e-6;
-
-/// Single-precision e^x for x in [−87, 88] (clamped there), for the estimator's eight-lane
-/// likelihood kernel: the same Cody–Waite reduction as [`exp`], then Taylor to degree 7 on
-/// |r| ≤ ln2/2 (truncation < 5e-9 relative, under a tenth of an f32 ulp). Within 2 ulp of
-/// `f32::exp` (tested). Like [`exp`], run it inside an AVX2 + FMA function.
-#[inline(always)]
-pub fn exp_f32(x: f32) -> f32 {
-    let x = x.clamp(-87.0, 88.0);
-    let shifted = x.mul_add(std::f32::consts::LOG2_E, ROUND_SHIFT_F32);
-    let k = shifted - ROUND_SHIFT_F32;
-    let r = (-k).mul_add(LN_2_HIGH_F32, x);
-    let r = (-k).mul_add(LN_2_LOW_F32, r);
-    let mut p: f32 = 1.0 / 5_040.0;
-    p = p.mul_add(r, 1.0 / 720.0);
-    p = p.mul_add(r, 1.0 / 120.0);
-    p = p.mul_add(r, 1.0 / 24.0);
-    p = p.mul_add(r, 1.0 / 6.0);
-    p = p.mul_add(r, 0.5);
-    p = p.mul_add(r, 1.0);
-    p = p.mul_add(r, 1.0);
-    // 2^k from the integer in the low bits of `shifted` (k in [−126, 127], so the biased
-    // exponent stays in [1, 254])
-    let scale = f32::from_bits(shifted.to_bits().wrapping_add(127) << 23);
-    p * scale
-}
-
-/// Single-precision ln x for positive normal x (other inputs give unspecified values, which
-/// callers select away): [`ln`]'s reduction to m ∈ [√½, √2] and 2 atanh s to z⁴ (truncation
-/// < 1e-9). Within 2 ulp of `f32::ln` away from x = 1 (tested).
-#[inline(always)]
-pub fn ln_f32(x: f32) -> f32 {
-    let bits = x.to_bits();
-    let mantissa = f32::from_bits((bits & 0x007F_FFFF) | 0x3F80_0000);
-    let big = mantissa > std::f32::consts::SQRT_2;
-    let m = if big { mantissa * 0.5 } else { mantissa };
-    let e = ((bits >> 23) as i32 - 127 + i32::from(big)) as f32;
-    let f = m - 1.0;
-    let s = f / (2.0 + f);
-    let z = s * s;
-    let mut p: f32 = 1.0 / 9.0;
-    p = p.mul_add(z, 1.0 / 7.0);
-    p = p.mul_add(z, 1.0 / 5.0);
-    p = p.mul_add(z, 1.0 / 3.0);
-    let two_s = 2.0 * s;
-    let ln_m = (two_s * z).mul_add(p, two_s);
-    e.mul_add(LN_2_HIGH_F32, e.mul_add(LN_2_LOW_F32, ln_m))
-}
-
 /// 2/π, and π/2 as a sum of three doubles for the reduction of [`sin_cos`] (with fused
 /// multiply-adds, x − k·π/2 is then accurate to well under an ulp of the result for |k| < 2^17).
 const FRAC_2_PI: f64 = std::f64::consts::FRAC_2_PI;
@@ -358,59 +305,6 @@ mod tests {
         assert_eq!(exp(0.0), 1.0);
         assert_eq!(exp(-1000.0), exp(-708.0));
         assert!(exp(f64::NAN).is_nan());
-    }
-
-    /// Distance in f32 ulps (of the reference), 0 for equal values.
-    fn ulps_f32(got: f32, reference: f32) -> f64 {
-        if got == reference {
-            return 0.0;
-        }
-        let ulp = (f32::from_bits(reference.abs().to_bits() + 1) - reference.abs()) as f64;
-        (got as f64 - reference as f64).abs() / ulp
-    }
-
-    #[test]
-    fn exp_f32_matches_std_to_two_ulp() {
-        let mut rng = ChaCha8Rng::seed_from_u64(11);
-        let mut worst: f64 = 0.0;
-        for i in 0..400_000 {
-            let x: f32 = if i % 2 == 0 { rng.gen_range(-87.0..88.0) } else { rng.gen_range(-30.0..5.0) };
-            // the reference rounded from double precision: correctly rounded but for rare ties
-            worst = worst.max(ulps_f32(exp_f32(x), (x as f64).exp() as f32));
-        }
-        for x in [0.0f32, -0.0, 1.0, -1.0, 0.346_573_6, -0.346_573_6, -87.0, 88.0, 1e-30] {
-            worst = worst.max(ulps_f32(exp_f32(x), (x as f64).exp() as f32));
-        }
-        assert!(worst <= 2.0, "worst {worst} ulp");
-        assert_eq!(exp_f32(0.0), 1.0);
-        assert_eq!(exp_f32(-1000.0), exp_f32(-87.0));
-        assert!(exp_f32(-87.0) > 0.0);
-        assert!(exp_f32(f32::NAN).is_nan());
-    }
-
-    #[test]
-    fn ln_f32_matches_std_to_two_ulp() {
-        let mut rng = ChaCha8Rng::seed_from_u64(12);
-        let mut worst: f64 = 0.0;
-        let mut worst_near_one: f64 = 0.0;
-        for i in 0..400_000 {
-            let x: f32 = match i % 3 {
-                0 => rng.gen_range(1e-12..1e6),
-                1 => rng.gen_range(0.5..2.0),
-                _ => 10f32.powf(rng.gen_range(-37.0..38.0)),
-            };
-            let reference = (x as f64).ln();
-            if (0.9..1.1).contains(&x) {
-                // near 1 the result is small: judge the absolute error against an ulp of 1
-                worst_near_one = worst_near_one.max((ln_f32(x) as f64 - reference).abs() / f32::EPSILON as f64);
-            } else {
-                worst = worst.max(ulps_f32(ln_f32(x), reference as f32));
-            }
-        }
-        assert!(worst <= 2.0, "worst {worst} ulp");
-        assert!(worst_near_one <= 0.5, "worst near 1: {worst_near_one} ulp of 1");
-        assert_eq!(ln_f32(1.0), 0.0);
-        assert_eq!(ln_f32(2.0), std::f32::consts::LN_2);
     }
 
     #[test]
