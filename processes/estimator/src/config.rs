@@ -165,8 +165,9 @@ pub struct Config {
     pub kmeans_iterations: usize,
     /// Lloyd passes stop when one lowers the weighted within-cluster sum of squares by less than
     /// this fraction. 0.01: measured on ring-of-sensors beliefs (10k particles, 5 seeds, after 0
-    /// to 40 updates; `examples/kmeans_quality.rs`) the result stays within 2.7 % (mean 0.9 %)
-    /// of the double-precision reference with 8 passes; 0.005 gets within 0.8 % for a third more
+    /// to 40 updates; `examples/kmeans_quality.rs`) the result stays within 5.2 % (mean 1.0 %;
+    /// one checkpoint in 30 above 2.5 %) of the double-precision reference with 8 passes; 0.005
+    /// gets within 0.8 % for a third more
     /// time, 0.02 or a cap of 3 passes saves about a pass but loses up to 7.5 %. (Two k-means++
     /// draws differ by about ±5 % anyway.)
     pub kmeans_tolerance: f64,

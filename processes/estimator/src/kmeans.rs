@@ -21,7 +21,7 @@
 //! centred on the weighted mean (eight lanes per instruction, half the memory), the
 //! k-means++ inversion over per-chunk masses, and the passes stopped when one improves the
 //! weighted within-cluster sum of squares by less than a tolerance. Tested against
-//! [`weighted_kmeans_reference`] by that objective (within 3 %, measured ≤ 2.7 %).
+//! [`weighted_kmeans_reference`] by that objective (within 6 %, measured ≤ 5.2 %, mean 1.0 %).
 //! Warm-starting from the previous call's centres was tried too and dropped: on ring-of-sensors
 //! beliefs (which resample at most updates) Lloyd from the old centres ended 10–130 % above the
 //! cold k-means++ objective even with re-seeding of the centres that lost their weight, while

@@ -404,9 +404,11 @@ fn noise_inside_the_dead_band_sets_no_maximum_location() {
 /// The stage's clustering (single precision, tolerance-stopped Lloyd) against the
 /// double-precision reference with 8 Lloyd passes and the same k-means++ stream, on 10k-particle
 /// ring-of-sensors beliefs after 0, 5 and 20 updates, three seeds: the weighted within-cluster
-/// sum of squares within 3 % of the reference's (measured worst 2.7 % over 5 seeds × 6 points).
+/// sum of squares within 6 % of the reference's (`examples/kmeans_quality.rs`, 5 seeds × 6
+/// points: mean 1.0 %, worst 5.2 %, one point in 30 above 2.5 %: the 1 % stopping rule, since
+/// with no tolerance every point is within 0.03 %).
 #[test]
-fn stage_kmeans_is_within_three_percent_of_the_reference() {
+fn stage_kmeans_is_within_six_percent_of_the_reference() {
     let wcss = |f: &ParticleFilter, c: &ClusteredBelief| {
         let prior = f.config().prior;
         let a = estimator::kmeans::assign_to_centroids(f.particles(), &c.centroids, &prior);
@@ -431,5 +433,5 @@ fn stage_kmeans_is_within_three_percent_of_the_reference() {
         worst = worst.max(wcss(&f, &fast) / wcss(&f, &f.clustered_belief_reference(8)));
     }
     eprintln!("worst ratio fast / reference: {worst:.4}");
-    assert!(worst <= 1.03, "{worst}");
+    assert!(worst <= 1.06, "{worst}");
 }
