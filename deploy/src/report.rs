@@ -136,13 +136,10 @@ impl Recorder {
     /// FNV-1a over every robot's estimate series (agent, stamp, mean, std bits), in agent and
     /// stamp order: equal digests mean bit-identical estimate time series.
     pub fn digest(&self) -> String {
-        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-        let mut mix = |v: u64| {
-            for b in v.to_le_bytes() {
-                h ^= u64::from(b);
-                h = h.wrapping_mul(0x0000_0100_0000_01b3);
-            }
-        };
+        use std::hash::Hasher;
+        let mut hasher = fnv::FnvHasher::default();
+        // little-endian bytes, so a digest is the same on every host
+        let mut mix = |v: u64| hasher.write(&v.to_le_bytes());
         for (agent, series) in &self.estimates {
             for p in series {
                 mix(u64::from(*agent));
@@ -153,7 +150,7 @@ impl Recorder {
                 }
             }
         }
-        format!("{h:016x}")
+        format!("{:016x}", hasher.finish())
     }
 }
 

@@ -513,7 +513,9 @@ pub fn wake_slot(agent: u32, stage_code: u32) -> Option<usize> {
 
 /// A stable 64-bit id of a service name (FNV-1a), as tick acknowledgements list services.
 pub fn service_id(name: &str) -> u64 {
-    name.bytes().fold(0xcbf2_9ce4_8422_2325_u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3))
+    let mut hasher = fnv::FnvHasher::default();
+    std::hash::Hasher::write(&mut hasher, name.as_bytes());
+    std::hash::Hasher::finish(&hasher)
 }
 
 /// The simulator's lockstep clock tick: "handle everything sent before `now_ns`, then ack", for
