@@ -87,6 +87,9 @@ pub struct RunArgs {
     /// Particles per robot (default: the estimator's, 10,000).
     #[arg(long)]
     pub particles: Option<usize>,
+    /// As `demait mission --estimator-update-interval-s`.
+    #[arg(long, value_name = "SECONDS")]
+    pub estimator_update_interval_s: Option<f64>,
     /// rate | filament (default: the scenario's).
     #[arg(long)]
     pub plume: Option<String>,
@@ -141,6 +144,9 @@ pub struct CampaignInfo {
     pub std_bound_m: f64,
     /// Particles per robot (`null`: the estimator's default).
     pub particles: Option<usize>,
+    /// The estimator's update interval (s), when overridden (absent: the estimator's default).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estimator_update_interval_s: Option<f64>,
     /// Source terms drawn per trial over Table 2(e)'s ranges.
     pub random_source: bool,
     /// Step of the curves (s).
@@ -299,6 +305,7 @@ fn mission_args(a: &RunArgs, planner: &str, seed: u64) -> Result<MissionArgs> {
     m.duration_s = a.duration_s;
     m.confirm_s = a.confirm_s;
     m.particles = a.particles;
+    m.estimator_update_interval_s = a.estimator_update_interval_s;
     m.quiet = true;
     Ok(m)
 }
@@ -412,6 +419,7 @@ fn run_trials(a: &RunArgs) -> Result<()> {
         error_bound_m: criterion.error_bound_m,
         std_bound_m: criterion.std_bound_m,
         particles: a.particles,
+        estimator_update_interval_s: a.estimator_update_interval_s,
         random_source,
         curve_step_s: summary::CURVE_STEP_S,
     };
@@ -692,6 +700,7 @@ mod tests {
             shard: None,
             out: "x".into(),
             particles: Some(300),
+            estimator_update_interval_s: Some(1.5),
             plume: None,
             agents: Some(2),
             random_source: false,
@@ -702,5 +711,6 @@ mod tests {
         let m = mission_args(&a, "raster", 9).unwrap();
         assert!(m.in_process && m.full && m.quiet);
         assert_eq!((m.scenario.as_str(), m.planner.as_str(), m.seed, m.particles, m.agents), ("b", "raster", 9, Some(300), Some(2)));
+        assert_eq!(m.estimator_overrides().update_min_interval_s, Some(1.5));
     }
 }

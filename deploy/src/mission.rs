@@ -54,6 +54,10 @@ pub struct MissionArgs {
     /// Particles per robot (default: the estimator's, 10,000).
     #[arg(long)]
     pub particles: Option<usize>,
+    /// Fold each robot's measurements at most once per this many seconds, as one batch
+    /// (the estimator's `update_min_interval_s`; default: its own, 0 = on every arrival).
+    #[arg(long, value_name = "SECONDS")]
+    pub estimator_update_interval_s: Option<f64>,
     /// Write the stage-step tracing spans as Chrome-trace / Perfetto JSON to this file (each
     /// stage process writes DIR/trace/<process>.json; they are merged onto one time axis here).
     #[arg(long, value_name = "FILE")]
@@ -111,6 +115,22 @@ pub fn load_scenario(args: &MissionArgs) -> Result<sim::world::Scenario> {
     Ok(scenario)
 }
 
+/// The estimator settings a mission or campaign may override (`None`: the stage's default).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct EstimatorOverrides {
+    /// Particles per robot.
+    pub particles: Option<usize>,
+    /// The estimator's `update_min_interval_s` (s).
+    pub update_min_interval_s: Option<f64>,
+}
+
+impl MissionArgs {
+    /// The estimator settings given on the command line.
+    pub fn estimator_overrides(&self) -> EstimatorOverrides {
+        EstimatorOverrides { particles: self.particles, update_min_interval_s: self.estimator_update_interval_s }
+    }
+}
+
 /// Every stage's config for one robot, derived from the scenario.
 #[derive(Debug, Clone)]
 pub struct RobotConfigs {
@@ -150,15 +170,18 @@ impl Ports {
 }
 
 /// The configs of robot `agent` for `scenario`.
-pub fn robot_configs(scenario: &sim::world::Scenario, agent: u32, ports: Ports, particles: Option<usize>) -> RobotConfigs {
+pub fn robot_configs(scenario: &sim::world::Scenario, agent: u32, ports: Ports, overrides: EstimatorOverrides) -> RobotConfigs {
     let (lo, hi) = (scenario.area_min_m, scenario.area_max_m);
     let mut estimator = estimator::stage::StageConfig::default();
     estimator.filter.prior.lower[0] = lo[0];
     estimator.filter.prior.lower[1] = lo[1];
     estimator.filter.prior.upper[0] = hi[0];
     estimator.filter.prior.upper[1] = hi[1];
-    if let Some(n) = particles {
+    if let Some(n) = overrides.particles {
         estimator.filter.particle_count = n;
+    }
+    if let Some(s) = overrides.update_min_interval_s {
+        estimator.update_min_interval_s = s;
     }
     let mut waypoints = waypoint_optimizer::stage::StageConfig::default();
     waypoints.optimizer.area_min_m = lo;
@@ -298,7 +321,7 @@ fn write_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs,
     let mut processes = Vec::new();
     let env: BTreeMap<String, String> = [("RUST_LOG".to_string(), std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()))].into();
     for agent in 0..scenario.agents.len() as u32 {
-        let c = robot_configs(scenario, agent, ports, args.particles);
+        let c = robot_configs(scenario, agent, ports, args.estimator_overrides());
         let files: [(StageKind, Box<dyn Fn(&Path) -> Result<()>>); 6] = [
             (StageKind::SensorIngest, Box::new({ let v = c.ingest.clone(); move |p: &Path| write_toml(p, &v) })),
             (StageKind::Estimator, Box::new({ let v = c.estimator.clone(); move |p: &Path| write_toml(p, &v) })),
@@ -594,7 +617,7 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
     let sim_stage = sim::stage::SimStage::new(scenario.clone(), args.seed, &mut ports_decl, sim_mavlink, sim_radio)?;
     host.add(Box::new(sim_stage), ports_decl, 0);
     for (agent, (mavlink, radio)) in (0..agents).zip(robot_mavlink.into_iter().zip(robot_radio)) {
-        let c = robot_configs(scenario, agent, ports, args.particles);
+        let c = robot_configs(scenario, agent, ports, args.estimator_overrides());
         let mut p = PortDeclarations::new();
         let s = sensor_ingest::stage::SensorIngestStage::new(c.ingest, agent, true, &mut p)?;
         host.add(Box::new(s), p, 0);

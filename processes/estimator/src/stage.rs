@@ -3,7 +3,8 @@
 //!
 //! One activation: take the robot's own and the team's measurements and the teammates' MLE
 //! shares; apply the shares (eq 14: they replace the LLEs chosen at the end of the last update),
-//! queue the observations and fold them as **one batch** (eq 12), publish the `Estimate`, an
+//! queue the observations and fold them as **one batch** (eq 12) — at once, or at most once per
+//! `update_min_interval_s` (the paper's constant step Δ, section 2) — publish the `Estimate`, an
 //! outgoing `MleShare` when the filter's rate limit allows, and the `Belief` and
 //! `ClusteredBelief` when their rate limits allow (else a timer publishes them later).
 //!
@@ -39,6 +40,15 @@ pub struct StageConfig {
     /// The particle filter (see [`Config`]); `agent_id` is overridden by `--agent`, the seed by
     /// `--seed` when given.
     pub filter: Config,
+    /// Minimum interval between two updates (s). 0 = fold whatever arrived at every activation
+    /// (with a team's data that is 6–7 updates/s per robot of 1.3–1.4 observations each, measured
+    /// in the 900 s mission). > 0 = observations queue in the filter and are folded as one batch
+    /// when the interval has passed since the last update (the paper's constant Δ between steps,
+    /// section 2), which divides the per-update work over all particles by the ratio of rates.
+    /// The eq 7 random walk is applied per update, so a longer interval also diffuses the
+    /// particles less per second. Default 0 until a campaign shows the success rates hold with
+    /// batching (BENCHMARKS.md, "batched updates").
+    pub update_min_interval_s: f64,
     /// Minimum interval between two `ClusteredBelief` publications (s). 1 s: the waypoint
     /// optimizer replans at f_p = 1 Hz (ARCHITECTURE.md, paper 4.3) and reads only the newest
     /// clustered belief, while k-means is the costly part of the stage: 10k → 100 measured about
@@ -65,6 +75,7 @@ impl Default for StageConfig {
     fn default() -> Self {
         Self {
             filter: Config::default(),
+            update_min_interval_s: 0.0,
             clustered_belief_min_interval_s: 1.0,
             belief_min_interval_s: 0.0,
             restore_window_s: 0.5,
@@ -174,6 +185,7 @@ impl EstimatorStage {
             return Err(StageBuildError::Agent(agent));
         }
         for (name, v) in [
+            ("update_min_interval_s", config.update_min_interval_s),
             ("clustered_belief_min_interval_s", config.clustered_belief_min_interval_s),
             ("belief_min_interval_s", config.belief_min_interval_s),
             ("restore_window_s", config.restore_window_s),
@@ -331,8 +343,8 @@ impl Stage for EstimatorStage {
         StageKind::Estimator
     }
 
-    /// Folds when measurements or shares arrive; the restore window and the rate-limited
-    /// publications are timers (`next_wakeup_ns`).
+    /// Folds when measurements or shares arrive; the restore window, a batched update and the
+    /// rate-limited publications are timers (`next_wakeup_ns`).
     fn needs_every_tick(&self) -> bool {
         false
     }
@@ -395,7 +407,9 @@ impl Stage for EstimatorStage {
         if let Some(origin) = newest_origin {
             self.newest_origin_ns = self.newest_origin_ns.max(origin);
         }
-        update = self.filter.update(now).or(update);
+        if Self::due(self.filter.last_update_stamp_ns(), self.config.update_min_interval_s, now) {
+            update = self.filter.update(now).or(update);
+        }
         if let Some(out) = update {
             self.publish_estimate(ctx, &out)?;
             self.last_update = Some(out);
@@ -422,8 +436,14 @@ impl Stage for EstimatorStage {
         let at = |pending: bool, last: Option<u64>, interval_s: f64| {
             pending.then(|| last.map_or(0, |l| l.saturating_add(interval_ns(interval_s))))
         };
+        let update_due = (self.filter.queued() > 0).then(|| {
+            self.filter
+                .last_update_stamp_ns()
+                .map_or(0, |l| l.saturating_add(interval_ns(self.config.update_min_interval_s)))
+        });
         [
             self.restore_window_end_ns(),
+            update_due,
             at(self.belief_pending, self.last_belief_ns, self.config.belief_min_interval_s),
             at(self.clustered_pending, self.last_clustered_ns, self.config.clustered_belief_min_interval_s),
         ]

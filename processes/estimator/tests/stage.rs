@@ -111,6 +111,9 @@ struct Outputs {
     beliefs: Vec<Header>,
     last_belief: Option<Box<Belief>>,
     shares: Vec<MleShare>,
+    /// The stage's `observations_accepted` and `observations_folded` counters at the end.
+    accepted: u64,
+    folded: u64,
 }
 
 fn run(config: StageConfig, seed: u64, steps: usize) -> Outputs {
@@ -142,6 +145,13 @@ fn run(config: StageConfig, seed: u64, steps: usize) -> Outputs {
         shares.drain(|s| out.shares.push(*s));
         // the next tick: the next sample or the stage's own timer, whichever first
         now = outcome.next_wakeup_ns.map_or(now + PERIOD_NS, |w| w.max(now + 1)).min(now + PERIOD_NS);
+    }
+    if let Some(stage) = host.stages().nth(1) {
+        stage.counters(&mut |name, v| match name {
+            "observations_accepted" => out.accepted = v,
+            "observations_folded" => out.folded = v,
+            _ => {}
+        });
     }
     out
 }
@@ -211,6 +221,31 @@ fn stage_converges_on_the_paper_ground_truth() {
     assert_eq!(b.particle_count, 10_000);
     let total: f64 = b.weights[..10_000].iter().sum();
     assert!((total - 1.0).abs() < 1e-9);
+}
+
+/// Batched updates (`update_min_interval_s` = 2 s against a batch every 0.5 s): at most one update
+/// per 2 s of simulated time, four batches in each, every accepted observation folded by the end,
+/// and the same convergence as folding every batch at once. With 0 the stage folds each batch.
+#[test]
+fn batched_updates_fold_everything_at_the_interval() {
+    let every = run(stage_config(10_000), 3, STEPS);
+    let config = StageConfig { update_min_interval_s: 2.0, ..stage_config(10_000) };
+    let batched = run(config, 3, STEPS);
+    let distinct: usize = batches()[..STEPS].iter().map(Vec::len).sum();
+    for out in [&every, &batched] {
+        assert_eq!(out.accepted as usize, distinct);
+        assert_eq!(out.folded as usize, distinct, "every observation folded once");
+    }
+    assert_eq!(every.estimates.len(), STEPS);
+    // 60 s of batches (the first waits out the 0.5 s restore window): one update per 2 s
+    let n = batched.estimates.len();
+    assert!((STEPS / 4..=STEPS / 4 + 1).contains(&n), "{n} updates");
+    for pair in batched.estimates.windows(2) {
+        assert!(pair[1].header.stamp_ns >= pair[0].header.stamp_ns + 2_000_000_000, "updates closer than 2 s");
+    }
+    let (e_every, e_batched) = (horizontal_error(every.estimates.last().unwrap()), horizontal_error(batched.estimates.last().unwrap()));
+    eprintln!("final horizontal error: every batch {e_every:.3} m, batched {e_batched:.3} m");
+    assert!(e_batched < 2.0, "batched posterior mean {e_batched} m from the truth");
 }
 
 fn estimate_bits(out: &Outputs) -> Vec<Vec<u64>> {
