@@ -1,11 +1,19 @@
 //! Restart without loss: a multi-process mission whose stages are SIGKILLed on a seeded schedule
-//! (`--chaos-kill-every`) must still localize the leak, lose no measurement and report every
-//! kill's recovery.
+//! (`--chaos-kill-every`) must lose no measurement, report every kill's recovery, and resume
+//! every killed estimator from its kept belief instead of the prior.
+//!
+//! Whether one such mission also *localizes* is not asserted here: a chaos run is not
+//! deterministic (a kill lands on whichever lockstep tick the wall clock gives it, 20.02 s in one
+//! run and 20.026 s in the next), and from there the search varies as a new seed would. Measured
+//! (BENCHMARKS.md, Chaos): scenario (b), 3 robots, 200 s, seed 3 was found in 2 of 3 runs with a
+//! kill every 2.5 s and 2 of 3 with one every 5 s, as often as seeds 1-6 without kills (3 of 6).
+//! The assertion this test used to make, final error < 10 m in scenario (a), was met by the prior
+//! mean (the source is at the centre of the area) and failed at 11.05 m once under load.
 
 mod common;
 
 #[test]
-fn chaos_mission_kills_every_stage_kind_localizes_and_loses_nothing() {
+fn chaos_mission_kills_every_stage_kind_loses_nothing_and_restores_beliefs() {
     let out = std::env::temp_dir().join(format!("demait_chaos_test_{}", std::process::id()));
     let result = common::run_mission(
         &out,
@@ -22,10 +30,27 @@ fn chaos_mission_kills_every_stage_kind_localizes_and_loses_nothing() {
     let counters = &result["counters"];
     assert!(counters["restarts"].as_u64().unwrap() + 2 >= kills, "{counters}");
     assert_eq!(counters["measurements_lost"], 0, "{counters}");
-    // Still localizes: the team's error ends within 10 m of the leak in a 50 x 50 m area (this
-    // seed ends at 3.4 m; whether eq 34-35 also held for the 30 s confirmation window within
-    // 150 s depends on the seed: the 100-kill mission of BENCHMARKS.md is found at 47 s).
-    let error = result["final_error_m"].as_f64().expect("final error");
-    assert!(error < 10.0, "the team must still localize the leak: final error {error} m");
+    // Every killed estimator resumed from the belief the supervisor kept: the last incarnation
+    // of each reports `restored` = 1 (a kill within the last 10 s may not have come back yet).
+    let duration_s = 150.0;
+    let mut last_estimator_kill_s = std::collections::BTreeMap::new();
+    for k in chaos["schedule"].as_array().expect("schedule") {
+        if k[2].as_str() == Some("estimator") {
+            last_estimator_kill_s.insert(k[1].as_u64().expect("robot"), k[0].as_f64().expect("kill time"));
+        }
+    }
+    assert!(!last_estimator_kill_s.is_empty(), "seed 3 kills an estimator: {chaos}");
+    for (robot, t_s) in &last_estimator_kill_s {
+        if *t_s < duration_s - 10.0 {
+            let key = format!("a{robot}.estimator.restored");
+            assert_eq!(result["stage_counters"][&key], 1, "{key} after the kill at {t_s} s");
+        }
+    }
+    // The estimates stay finite through every kill and restore.
+    for point in result["timeline"].as_array().expect("timeline") {
+        for field in ["error_m", "std_m"] {
+            assert!(point[field].as_f64().is_some_and(f64::is_finite), "{point}");
+        }
+    }
     let _ = std::fs::remove_dir_all(&out);
 }
