@@ -32,7 +32,7 @@ fn chaos_mission_kills_every_stage_kind_loses_nothing_and_restores_beliefs() {
     assert_eq!(counters["measurements_lost"], 0, "{counters}");
     // Every killed estimator resumed from the belief the supervisor kept: the last incarnation
     // of each reports `restored` = 1 (a kill within the last 10 s may not have come back yet).
-    let duration_s = 150.0;
+    let duration_s = result["sim_time_s"].as_f64().expect("sim_time_s");
     let mut last_estimator_kill_s = std::collections::BTreeMap::new();
     for k in chaos["schedule"].as_array().expect("schedule") {
         if k[2].as_str() == Some("estimator") {
