@@ -31,6 +31,14 @@ pub const NAME_BYTES: usize = 24;
 /// `next_wakeup_ns` value meaning "no timer pending".
 pub const NO_WAKEUP: u64 = u64::MAX;
 
+/// [`TickAck::every_tick`]: run the stage only for input or its timer.
+pub const EVERY_TICK_NO: u32 = 0;
+/// [`TickAck::every_tick`]: run the stage at every tick.
+pub const EVERY_TICK_YES: u32 = 1;
+/// [`TickAck::every_tick`]: at every tick, unless the master reports its writes to the stage's
+/// external link (then as [`EVERY_TICK_NO`], plus the ticks where the master wrote to it).
+pub const EVERY_TICK_UNLESS_LINK_REPORTED: u32 = 2;
+
 /// Marker for every message type: plain old data, zero-copy, with a [`Header`] first.
 pub trait Message: PlainOldDataWithoutPadding + core::fmt::Debug + Send + 'static {
     /// The common header.
@@ -550,7 +558,7 @@ pub const JOIN_SEQ: u64 = u64::MAX;
 /// next one: the stage's timer, what it published, and what wakes it.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend, Zeroable, PlainOldDataWithoutPadding)]
 #[repr(C)]
-#[type_name("demait::TickAck::v2")]
+#[type_name("demait::TickAck::v3")]
 pub struct TickAck {
     /// Common header; `agent` and `seq` = the acknowledged tick number.
     pub header: Header,
@@ -560,8 +568,9 @@ pub struct TickAck {
     pub published: u32,
     /// The stage's next timer (ns), or [`NO_WAKEUP`].
     pub next_wakeup_ns: u64,
-    /// 1: run this stage at every tick (it polls links the bus cannot see, or it is not
-    /// event-driven, or its inputs did not fit `input_services`).
+    /// [`EVERY_TICK_NO`], [`EVERY_TICK_YES`] (it is not event-driven, or its inputs did not fit
+    /// `input_services`) or [`EVERY_TICK_UNLESS_LINK_REPORTED`] (it polls a link the bus cannot
+    /// see: every tick, unless the master reports its writes to that link).
     pub every_tick: u32,
     /// 1: a waking input still holds messages (e.g. sent at this very tick): run it next tick.
     pub pending_input: u32,

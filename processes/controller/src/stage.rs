@@ -426,6 +426,16 @@ impl Stage for ControllerStage {
         Ok(())
     }
 
+    /// Event-driven: a step with nothing to read and no control instant due changes nothing.
+    fn needs_every_tick(&self) -> bool {
+        false
+    }
+
+    /// Telemetry on the MAVLink link wakes it (the simulator reports its writes in lockstep).
+    fn polls_links(&self) -> bool {
+        true
+    }
+
     fn next_wakeup_ns(&self) -> Option<u64> {
         Some(self.next_control_ns)
     }

@@ -551,7 +551,7 @@ impl IpcHost {
                 a.header.seq = ipc_types::JOIN_SEQ;
                 a.stage = code;
                 a.next_wakeup_ns = NO_WAKEUP;
-                a.every_tick = u32::from(always || self.stage.needs_every_tick());
+                a.every_tick = every_tick_code(always, self.stage.as_ref());
             }
         });
         if let Err(e) = join {
@@ -579,7 +579,7 @@ impl IpcHost {
                 self.publish_health(now, if tick.shutdown != 0 { health_state::STOPPING } else { health_state::READY });
                 let next_wakeup_ns = self.stage.next_wakeup_ns().unwrap_or(NO_WAKEUP);
                 let pending_input = self.inputs.iter().zip(&self.input_wakes).any(|(i, &wakes)| wakes && i.has_waiting());
-                let every_tick = always || self.stage.needs_every_tick();
+                let every_tick = every_tick_code(always, self.stage.as_ref());
                 let published_ids = self.published_service_ids(published_outputs);
                 let inputs = &self.waking_input_ids;
                 let seq = tick.header.seq;
@@ -591,7 +591,7 @@ impl IpcHost {
                         a.stage = code;
                         a.published = published;
                         a.next_wakeup_ns = next_wakeup_ns;
-                        a.every_tick = u32::from(every_tick);
+                        a.every_tick = every_tick;
                         a.pending_input = u32::from(pending_input);
                         a.published_service_count = published_ids.len() as u32;
                         for (slot, id) in a.published_services.iter_mut().zip(&published_ids) {
@@ -623,6 +623,17 @@ impl IpcHost {
     }
 }
 
+/// What a participant's ack says of running at every tick ([`TickAck::every_tick`]).
+fn every_tick_code(always: bool, stage: &dyn Stage) -> u32 {
+    if always || stage.needs_every_tick() {
+        ipc_types::EVERY_TICK_YES
+    } else if stage.polls_links() {
+        ipc_types::EVERY_TICK_UNLESS_LINK_REPORTED
+    } else {
+        ipc_types::EVERY_TICK_NO
+    }
+}
+
 /// Options of a lockstep master run (the simulator process).
 #[derive(Debug, Clone)]
 pub struct MasterOptions {
@@ -644,11 +655,13 @@ impl IpcHost {
     pub fn run_master(mut self, options: MasterOptions) -> Result<crate::lockstep::MasterReport, crate::lockstep::LockstepError> {
         use crate::lockstep::{next_tick_ns, LockstepError, LockstepMaster, MasterReport};
         let mut master = LockstepMaster::new(&self.node, options.participants.iter().copied(), options.stall_timeout)?;
+        self.stage.link_peers(&mut |agent, kind| master.report_links_of(agent, kind));
         master.tick(&self.node, 0, false, &[])?; // start barrier: everyone attached
         let mut now = 0u64;
         let mut terminated = false;
         loop {
             let (_, own_published) = self.activate(now, Some(now))?;
+            self.stage.link_writes(&mut |agent, kind| master.wake_for_link(agent, kind));
             self.publish_health(now, health_state::READY);
             let own_published = self.published_service_ids(own_published);
             let outcome = match master.tick(&self.node, now, false, &own_published) {

@@ -23,9 +23,13 @@
 //! and acknowledge without running, so no early message can miss a late subscriber.
 //!
 //! A tick runs only the stages with something to do (ARCHITECTURE.md 4): every stage at its
-//! first tick; a stage whose [`Stage::needs_every_tick`] is true (link pollers such as the
-//! controller, and any stage not written for event-driven running) at every tick; the others only
-//! when a *waking* input holds a message sent before the tick or their timer is due. Inputs
+//! first tick; a stage whose [`Stage::needs_every_tick`] is true (any stage not written for
+//! event-driven running) at every tick; the others only when a *waking* input holds a message
+//! sent before the tick or their timer is due. A stage that polls an external link
+//! ([`Stage::polls_links`]: the controller's MAVLink, the radio gateway's radio) also runs at
+//! every tick, unless the master's own stage writes that link and reports it
+//! ([`Stage::link_peers`]); it then runs, in addition, at the ticks where the master wrote to it
+//! ([`Stage::link_writes`]: the simulator's telemetry wakes the controller). Inputs
 //! declared with [`PortDeclarations::sampled_input`] (50 Hz telemetry in a 1 Hz planner) never
 //! wake a stage; they are read when it runs. The process host's master learns from each
 //! acknowledgement what the stage published, what it subscribes to and its timer, and wakes

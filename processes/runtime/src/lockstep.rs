@@ -5,7 +5,7 @@ use crate::ipc::{HostError, TopicPublisher, TopicSubscriber};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use ipc_types::{
-    open_stage_wake, stage_wake_service_name, wake_slot, ClockTickTopic, StageKind, TickAckTopic, ACK_SERVICES, JOIN_SEQ, NO_WAKEUP,
+    open_stage_wake, stage_wake_service_name, wake_slot, ClockTickTopic, StageKind, TickAckTopic, ACK_SERVICES, EVERY_TICK_NO, EVERY_TICK_UNLESS_LINK_REPORTED, JOIN_SEQ, NO_WAKEUP,
     WAKE_WORDS,
 };
 use std::collections::{BTreeMap, BTreeSet};
@@ -58,6 +58,8 @@ struct Participant {
     has_input: bool,
     /// Service ids of its waking inputs.
     inputs: Vec<u64>,
+    /// The master's own stage reports its writes to this participant's link.
+    link_reported: bool,
 }
 
 impl Participant {
@@ -103,7 +105,8 @@ impl LockstepMaster {
                 .notifier_builder()
                 .create()
                 .map_err(|e| HostError::Port { service: stage_wake_service_name(agent, stage), reason: format!("{e:?}") })?;
-            let participant = Participant { wake, every_tick: true, next_wakeup_ns: 0, has_input: true, inputs: Vec::new() };
+            let participant =
+                Participant { wake, every_tick: true, next_wakeup_ns: 0, has_input: true, inputs: Vec::new(), link_reported: false };
             table.insert((agent, stage.code()), participant);
         }
         Ok(Self {
@@ -115,6 +118,23 @@ impl LockstepMaster {
             slow_ticks: 0,
             activations: 0,
         })
+    }
+
+    /// The master's own stage reports its writes to the external link of `(agent, stage)`
+    /// ([`crate::Stage::link_peers`]): a participant that polls links then runs only at those
+    /// ticks, its timer's and its inputs'.
+    pub fn report_links_of(&mut self, agent: u32, stage: StageKind) {
+        if let Some(p) = self.participants.get_mut(&(agent, stage.code())) {
+            p.link_reported = true;
+        }
+    }
+
+    /// Runs the participant `(agent, stage)` at the next tick, as if a waking input had arrived:
+    /// the master's own stage wrote to its external link ([`crate::Stage::link_writes`]).
+    pub fn wake_for_link(&mut self, agent: u32, stage: StageKind) {
+        if let Some(p) = self.participants.get_mut(&(agent, stage.code())) {
+            p.has_input = true;
+        }
     }
 
     /// The number of the next tick.
@@ -178,7 +198,11 @@ impl LockstepMaster {
                 let Some(p) = participants.get_mut(&key) else { return };
                 outcome.published += ack.published;
                 p.next_wakeup_ns = ack.next_wakeup_ns;
-                p.every_tick = ack.every_tick != 0;
+                p.every_tick = match ack.every_tick {
+                    EVERY_TICK_NO => false,
+                    EVERY_TICK_UNLESS_LINK_REPORTED => !p.link_reported,
+                    _ => true,
+                };
                 // the barrier is no run: everyone runs at the first tick
                 p.has_input = ack.pending_input != 0 || seq == 0;
                 let inputs = ack.input_service_count as usize;

@@ -4,7 +4,7 @@
 use crate::health::HealthRecorder;
 use crate::lockstep::TickOutcome;
 use crate::stage::{order_key, AnyMessage, Context, PortDeclarations, PublishError, Stage, StageError};
-use ipc_types::{Topic, NO_WAKEUP};
+use ipc_types::{StageKind, Topic, NO_WAKEUP};
 use std::any::Any;
 use std::cell::RefCell;
 use std::collections::{BTreeMap, VecDeque};
@@ -140,6 +140,10 @@ struct Hosted {
     agent: i64,
     /// Activated at least once (every stage runs at the first tick).
     activated: bool,
+    /// Another stage writes this stage's external link and reports it ([`Stage::link_peers`]).
+    link_reported: bool,
+    /// That stage wrote to the link since this one last ran ([`Stage::link_writes`]).
+    link_written: bool,
 }
 
 impl Hosted {
@@ -147,7 +151,9 @@ impl Hosted {
     /// while it needs every tick, and when a waking input has a due message or its timer is due.
     fn runs_at(&self, now_ns: u64) -> bool {
         !self.activated
+            || self.link_written
             || self.stage.needs_every_tick()
+            || (self.stage.polls_links() && !self.link_reported)
             || self.stage.next_wakeup_ns().is_some_and(|w| w <= now_ns)
             || self.inputs.iter().any(|i| i.wakes && i.has_due(now_ns))
     }
@@ -239,6 +245,8 @@ pub struct InProcess {
     bus: RefCell<Bus>,
     stages: Vec<Hosted>,
     activations: u64,
+    /// The stages' [`Stage::link_peers`] were read (at the first tick).
+    link_peers_read: bool,
 }
 
 impl core::fmt::Debug for InProcess {
@@ -283,14 +291,26 @@ impl InProcess {
         let recorder = HealthRecorder::new(ipc_types::latency_clock::SIMULATED);
         let agent = ports.outputs.iter().chain(ports.inputs.iter()).find_map(|p| service_agent(&p.service_name));
         let agent = agent.map_or(-1, i64::from);
-        self.stages.push(Hosted { stage, inputs, outputs, recorder, epoch, agent, activated: false });
+        self.stages.push(Hosted { stage, inputs, outputs, recorder, epoch, agent, activated: false, link_reported: false, link_written: false });
     }
 
     /// Activates the stages due at `now_ns` (each sees what was sent before `now_ns`): those
     /// that need every tick, and the others when they have a due input or timer.
     pub fn tick(&mut self, now_ns: u64) -> Result<TickOutcome, StageError> {
         let mut outcome = TickOutcome { next_wakeup_ns: None, published: 0 };
-        for hosted in &mut self.stages {
+        let mut link_writes: Vec<(u32, StageKind)> = Vec::new();
+        if !self.link_peers_read {
+            self.link_peers_read = true;
+            let mut peers = Vec::new();
+            for hosted in &self.stages {
+                hosted.stage.link_peers(&mut |agent, kind| peers.push((agent, kind)));
+            }
+            for hosted in &mut self.stages {
+                hosted.link_reported = peers.iter().any(|&(agent, kind)| hosted.agent == i64::from(agent) && hosted.stage.kind() == kind);
+            }
+        }
+        for index in 0..self.stages.len() {
+            let hosted = &mut self.stages[index];
             if !hosted.runs_at(now_ns) {
                 if let Some(w) = hosted.stage.next_wakeup_ns().filter(|&w| w != NO_WAKEUP) {
                     outcome.next_wakeup_ns = Some(outcome.next_wakeup_ns.map_or(w, |o| o.min(w)));
@@ -298,6 +318,7 @@ impl InProcess {
                 continue;
             }
             hosted.activated = true;
+            hosted.link_written = false;
             self.activations += 1;
             let mut published = 0;
             let _span = tracing::debug_span!("step", stage = %hosted.stage.kind().name(), agent = hosted.agent, now_ns).entered();
@@ -324,8 +345,25 @@ impl InProcess {
             if let Some(w) = hosted.stage.next_wakeup_ns().filter(|&w| w != NO_WAKEUP) {
                 outcome.next_wakeup_ns = Some(outcome.next_wakeup_ns.map_or(w, |o| o.min(w)));
             }
+            // Stages after this one read its link writes in this tick, as the process master's
+            // participants do after its own step.
+            link_writes.clear();
+            hosted.stage.link_writes(&mut |agent, kind| link_writes.push((agent, kind)));
+            for &(agent, kind) in &link_writes {
+                self.mark_link_written(agent, kind);
+            }
         }
         Ok(outcome)
+    }
+
+    /// Runs the stage `kind` of robot `agent` when it is next due to be considered in this tick
+    /// or the next, as if a waking input had arrived (its link was written).
+    fn mark_link_written(&mut self, agent: u32, kind: StageKind) {
+        for hosted in &mut self.stages {
+            if hosted.agent == i64::from(agent) && hosted.stage.kind() == kind {
+                hosted.link_written = true;
+            }
+        }
     }
 
     /// Stage activations so far, summed over stages (each stage once per tick it ran).
@@ -494,6 +532,83 @@ mod tests {
         // a few live copies per port, not one per tick
         let live: Vec<usize> = host.stages[0].outputs.iter().map(|o| o.recycled.len()).collect();
         assert!(live.iter().all(|&n| n <= 8), "{live:?}");
+    }
+
+    /// A link writer (the simulator's role): writes robot 1's controller link at the ticks in
+    /// `write_at`, and reports that link as its peer when `reports`.
+    struct LinkWriter {
+        write_at: Vec<u64>,
+        written_now: bool,
+        reports: bool,
+    }
+
+    impl Stage for LinkWriter {
+        fn kind(&self) -> StageKind {
+            StageKind::Simulator
+        }
+        fn step(&mut self, ctx: &mut dyn Context) -> Result<(), StageError> {
+            self.written_now = self.write_at.contains(&ctx.now_ns());
+            Ok(())
+        }
+        fn link_peers(&self, out: &mut dyn FnMut(u32, StageKind)) {
+            if self.reports {
+                out(1, StageKind::Controller);
+            }
+        }
+        fn link_writes(&self, out: &mut dyn FnMut(u32, StageKind)) {
+            if self.written_now {
+                out(1, StageKind::Controller);
+            }
+        }
+    }
+
+    /// A stage of robot 1 that polls a link and has a timer every 10 ticks; logs when it ran.
+    struct LinkReader {
+        _estimate_in: Input<EstimateTopic>,
+        ran_at: Log<u64>,
+    }
+
+    impl Stage for LinkReader {
+        fn kind(&self) -> StageKind {
+            StageKind::Controller
+        }
+        fn step(&mut self, ctx: &mut dyn Context) -> Result<(), StageError> {
+            self.ran_at.borrow_mut().push(ctx.now_ns());
+            Ok(())
+        }
+        fn needs_every_tick(&self) -> bool {
+            false
+        }
+        fn polls_links(&self) -> bool {
+            true
+        }
+        fn next_wakeup_ns(&self) -> Option<u64> {
+            let last = self.ran_at.borrow().last().copied().unwrap_or(0);
+            Some((last / 10 + 1) * 10)
+        }
+    }
+
+    fn link_host(reports: bool) -> Vec<u64> {
+        let mut host = InProcess::new();
+        let writer = LinkWriter { write_at: vec![3, 4, 17], written_now: false, reports };
+        host.add(Box::new(writer), PortDeclarations::new(), 0);
+        let ran_at = Log::default();
+        let mut ports = PortDeclarations::new();
+        let reader = LinkReader { _estimate_in: ports.input(1), ran_at: ran_at.clone() };
+        host.add(Box::new(reader), ports, 0);
+        for now in 1..=25u64 {
+            host.tick(now).expect("tick");
+        }
+        let ran = ran_at.borrow().clone();
+        ran
+    }
+
+    #[test]
+    fn a_link_polling_stage_runs_at_its_peers_writes_only_when_they_are_reported() {
+        // reported: the first tick, the writes (in the same tick, after the writer), the timer
+        assert_eq!(link_host(true), vec![1, 3, 4, 10, 17, 20]);
+        // not reported (a harness that writes the link itself): every tick, as a poller must
+        assert_eq!(link_host(false), (1..=25).collect::<Vec<u64>>());
     }
 
     #[test]

@@ -282,6 +282,22 @@ pub trait Stage {
     }
     /// Counters for the health message: call `out(name, value)` for each.
     fn counters(&self, _out: &mut dyn FnMut(&'static str, u64)) {}
+    /// Whether the stage reads an external link (MAVLink, radio) the message bus cannot see. In
+    /// flight its [`wake_descriptors`](Self::wake_descriptors) wake it. In lockstep it runs at
+    /// every tick, as if [`needs_every_tick`](Self::needs_every_tick), unless the lockstep
+    /// master's own stage writes that link and reports it ([`link_peers`](Self::link_peers)):
+    /// it then runs at the ticks where the master wrote to it ([`link_writes`](Self::link_writes)).
+    /// A stage answering true must otherwise satisfy the contract of an event-driven stage.
+    fn polls_links(&self) -> bool {
+        false
+    }
+    /// For the lockstep master's own stage (the simulator): calls `out(agent, stage)` for each
+    /// participant whose external link it alone writes and reports through
+    /// [`link_writes`](Self::link_writes). Asked once, before the first tick.
+    fn link_peers(&self, _out: &mut dyn FnMut(u32, StageKind)) {}
+    /// For the lockstep master's own stage: calls `out(agent, stage)` for each link peer its
+    /// last `step` wrote to. Lockstep runs them at this tick as if a waking input had arrived.
+    fn link_writes(&self, _out: &mut dyn FnMut(u32, StageKind)) {}
     /// For the lockstep master's own stage (the simulator): true when the simulation is over.
     fn finished(&self) -> bool {
         false

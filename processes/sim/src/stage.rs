@@ -157,6 +157,8 @@ pub struct SimStage {
     duration_ns: u64,
     last_now_ns: Option<u64>,
     counters: SimCounters,
+    /// Participants whose link the last step wrote to (see `Stage::link_writes`).
+    links_written: Vec<(u32, StageKind)>,
 }
 
 impl core::fmt::Debug for SimStage {
@@ -256,6 +258,7 @@ impl SimStage {
             duration_ns,
             last_now_ns: None,
             counters: SimCounters::default(),
+            links_written: Vec::new(),
         })
     }
 
@@ -315,8 +318,13 @@ impl SimStage {
     }
 
     fn write_links(&mut self, now: u64) {
+        self.links_written.clear();
         for agent in 0..self.mavlink.len() {
             let bytes = self.world.poll_mavlink(agent, now);
+            if !bytes.is_empty() {
+                // agent < MAX_AGENTS (validated), so the cast is exact
+                self.links_written.push((agent as u32, StageKind::Controller));
+            }
             for frame in mavlink_frames(&bytes) {
                 match self.mavlink[agent].send(frame) {
                     Ok(()) => self.counters.mavlink_datagrams_out += 1,
@@ -329,6 +337,10 @@ impl SimStage {
         }
         for frame in self.world.radio_deliver(now) {
             let Some(link) = self.radio.get_mut(frame.to) else { continue };
+            let written = (frame.to as u32, StageKind::RadioGateway);
+            if !self.links_written.contains(&written) {
+                self.links_written.push(written);
+            }
             match link.send(&frame.bytes) {
                 Ok(()) => self.counters.radio_frames_out += 1,
                 Err(error) => {
@@ -417,6 +429,20 @@ impl Stage for SimStage {
 
     fn wake_descriptors(&self) -> Vec<i32> {
         self.mavlink.iter().chain(self.radio.iter()).filter_map(|l| l.raw_fd()).collect()
+    }
+
+    fn link_peers(&self, out: &mut dyn FnMut(u32, StageKind)) {
+        for agent in 0..self.mavlink.len() {
+            // agent < MAX_AGENTS (validated), so the cast is exact
+            out(agent as u32, StageKind::Controller);
+            out(agent as u32, StageKind::RadioGateway);
+        }
+    }
+
+    fn link_writes(&self, out: &mut dyn FnMut(u32, StageKind)) {
+        for &(agent, kind) in &self.links_written {
+            out(agent, kind);
+        }
     }
 
     fn counters(&self, out: &mut dyn FnMut(&'static str, u64)) {
