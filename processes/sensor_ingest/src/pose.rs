@@ -69,13 +69,21 @@ impl PoseHistory {
         self.samples.is_empty()
     }
 
-    /// Store a state (must be finite and newer than the newest).
+    /// Store a state (must be finite and newer than the newest; a repeat of the newest is
+    /// accepted and stored once).
     pub fn push(&mut self, sample: VehicleSample) -> Result<(), PushError> {
         if !sample.position_m.iter().chain(&sample.velocity_m_s).all(|v| v.is_finite()) {
             return Err(PushError::NonFinite);
         }
-        if self.samples.back().is_some_and(|last| sample.stamp_ns <= last.stamp_ns) {
-            return Err(PushError::OutOfOrder);
+        if let Some(last) = self.samples.back() {
+            // VehicleState repeats its position at the attitude rate (50 Hz) between GPS fixes
+            // (10 Hz), stamped with the fix: nothing new, not an error.
+            if *last == sample {
+                return Ok(());
+            }
+            if sample.stamp_ns <= last.stamp_ns {
+                return Err(PushError::OutOfOrder);
+            }
         }
         if self.samples.len() == self.capacity {
             self.samples.pop_front();
@@ -176,6 +184,13 @@ mod tests {
         let v = ballistic(5.0);
         assert_relative_eq!(p[0], v.position_m[0] + 0.5 * v.velocity_m_s[0]);
         assert_eq!(h.push(ballistic(4.0)), Err(PushError::OutOfOrder));
+        // the newest state again (a repeat between fixes) is accepted and stored once
+        let newest = *h.samples.back().unwrap();
+        let stored = h.len();
+        assert_eq!(h.push(newest), Ok(()));
+        assert_eq!(h.len(), stored);
+        // the same stamp with another position is still out of order
+        assert_eq!(h.push(VehicleSample { position_m: [9.0; 3], ..newest }), Err(PushError::OutOfOrder));
         let mut bad = ballistic(9.0);
         bad.velocity_m_s[1] = f64::NAN;
         assert_eq!(h.push(bad), Err(PushError::NonFinite));

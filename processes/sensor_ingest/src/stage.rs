@@ -190,7 +190,7 @@ impl Stage for SensorIngestStage {
         ctx.take(self.vehicle_state, |s| states.push((s.header.stamp_ns, s.position_m, s.velocity_m_s)));
         for (stamp_ns, position_m, velocity_m_s) in states {
             if let Err(error) = self.ingest.push_vehicle_state(stamp_ns, position_m, velocity_m_s) {
-                tracing::debug!(%error, "vehicle state rejected");
+                tracing::debug!(%error, stamp_ns, now_ns = now, "vehicle state rejected");
             }
         }
         let mut accepted = Vec::new();
