@@ -5,8 +5,8 @@ use crate::ipc::{HostError, TopicPublisher, TopicSubscriber};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use ipc_types::{
-    open_stage_wake, stage_wake_service_name, wake_slot, ClockTickTopic, StageKind, TickAckTopic, ACK_SERVICES, EVERY_TICK_NO, EVERY_TICK_UNLESS_LINK_REPORTED, JOIN_SEQ, NO_WAKEUP,
-    WAKE_WORDS,
+    open_stage_wake, stage_wake_service_name, wake_slot, ClockTickTopic, StageKind, TickAckTopic, ACK_SERVICES, EVERY_TICK_NO,
+    EVERY_TICK_UNLESS_LINK_REPORTED, JOIN_SEQ, NO_WAKEUP, WAKE_WORDS,
 };
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::{Duration, Instant};
