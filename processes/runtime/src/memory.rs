@@ -147,8 +147,14 @@ struct Hosted {
 }
 
 impl Hosted {
+    /// Whether this is the stage `kind` of robot `agent`.
+    fn is(&self, agent: u32, kind: StageKind) -> bool {
+        self.agent == i64::from(agent) && self.stage.kind() == kind
+    }
+
     /// The process host's rule (`lockstep::LockstepMaster`): a stage runs at its first tick,
-    /// while it needs every tick, and when a waking input has a due message or its timer is due.
+    /// while it needs every tick (or polls a link no stage reports), when its link was written,
+    /// and when a waking input has a due message or its timer is due.
     fn runs_at(&self, now_ns: u64) -> bool {
         !self.activated
             || self.link_written
@@ -306,7 +312,7 @@ impl InProcess {
                 hosted.stage.link_peers(&mut |agent, kind| peers.push((agent, kind)));
             }
             for hosted in &mut self.stages {
-                hosted.link_reported = peers.iter().any(|&(agent, kind)| hosted.agent == i64::from(agent) && hosted.stage.kind() == kind);
+                hosted.link_reported = peers.iter().any(|&(agent, kind)| hosted.is(agent, kind));
             }
         }
         for index in 0..self.stages.len() {
@@ -360,7 +366,7 @@ impl InProcess {
     /// or the next, as if a waking input had arrived (its link was written).
     fn mark_link_written(&mut self, agent: u32, kind: StageKind) {
         for hosted in &mut self.stages {
-            if hosted.agent == i64::from(agent) && hosted.stage.kind() == kind {
+            if hosted.is(agent, kind) {
                 hosted.link_written = true;
             }
         }
