@@ -8,7 +8,7 @@
 //! estimator only reads its `belief` input during its restore window after start, so the copies
 //! change nothing while no estimator restarts.
 
-use ipc_types::{Belief, BeliefTopic};
+use ipc_types::BeliefTopic;
 use runtime::ipc::{HostError, TopicPublisher, TopicSubscriber};
 
 /// One robot's belief relay.
@@ -45,44 +45,34 @@ impl BeliefKeeper {
         Ok(Self { robots, republished: 0, failures: 0 })
     }
 
-    /// Takes the newest belief of each robot, republishes it if it is newer than the kept one,
-    /// and hands the kept one to subscribers that attached since the last call.
+    /// Republishes every belief newer than the kept one, straight from the received sample into
+    /// the keeper's own (one 1.4 MB copy each, no intermediate buffer), and hands the kept one to
+    /// subscribers that attached since the last call.
     pub fn poll(&mut self) {
         for kept in &mut self.robots {
-            let mut newest: Option<Box<Belief>> = None;
-            let known = kept.newest;
+            let (output, newest) = (&mut kept.output, &mut kept.newest);
+            let (mut republished, mut failures) = (0, 0);
             kept.input.drain(|belief| {
                 let key = (belief.header.epoch, belief.header.seq);
-                let is_newer = newest.as_ref().map_or(known.is_none_or(|k| key > k), |n| key > (n.header.epoch, n.header.seq));
-                if is_newer {
-                    match newest.as_mut() {
-                        Some(slot) => slot.as_mut().clone_from(belief),
-                        None => newest = Some(boxed_copy(belief)),
-                    }
+                if newest.is_some_and(|k| key <= k) {
+                    return;
                 }
-            });
-            if let Some(belief) = newest {
-                let (sent_ns, epoch) = (belief.header.sent_ns, belief.header.epoch);
-                match kept.output.publish(sent_ns, epoch, |out| out.clone_from(&belief)) {
+                match output.publish(belief.header.sent_ns, belief.header.epoch, |out| out.clone_from(belief)) {
                     Ok(()) => {
-                        kept.newest = Some((belief.header.epoch, belief.header.seq));
-                        self.republished += 1;
+                        *newest = Some(key);
+                        republished += 1;
                     }
                     Err(e) => {
-                        self.failures += 1;
+                        failures += 1;
                         tracing::warn!(agent = belief.header.agent, error = %e, "belief keeper cannot republish");
                     }
                 }
-            } else {
+            });
+            self.republished += republished;
+            self.failures += failures;
+            if republished == 0 {
                 kept.output.update_connections();
             }
         }
     }
-}
-
-/// A heap copy of a 1.4 MB message without building it on the stack first.
-fn boxed_copy(belief: &Belief) -> Box<Belief> {
-    let mut boxed: Box<Belief> = ipc_types::boxed_zeroed();
-    boxed.as_mut().clone_from(belief);
-    boxed
 }
