@@ -558,7 +558,7 @@ pub const JOIN_SEQ: u64 = u64::MAX;
 /// next one: the stage's timer, what it published, and what wakes it.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend, Zeroable, PlainOldDataWithoutPadding)]
 #[repr(C)]
-#[type_name("demait::TickAck::v3")]
+#[type_name("demait::TickAck::v4")]
 pub struct TickAck {
     /// Common header; `agent` and `seq` = the acknowledged tick number.
     pub header: Header,
@@ -568,6 +568,10 @@ pub struct TickAck {
     pub published: u32,
     /// The stage's next timer (ns), or [`NO_WAKEUP`].
     pub next_wakeup_ns: u64,
+    /// From this time (ns) on, the stage runs at the next tick that happens anyway; it creates
+    /// no tick of its own ([`NO_WAKEUP`]: none). For work that may wait for the next tick, such
+    /// as a radio frame the token bucket allows from then on.
+    pub soft_wakeup_ns: u64,
     /// [`EVERY_TICK_NO`], [`EVERY_TICK_YES`] (it is not event-driven, or its inputs did not fit
     /// `input_services`) or [`EVERY_TICK_UNLESS_LINK_REPORTED`] (it polls a link the bus cannot
     /// see: every tick, unless the master reports its writes to that link).

@@ -498,10 +498,10 @@ impl IpcHost {
         self.publish_health(clock.now_ns(), health_state::READY);
         loop {
             let now = clock.now_ns();
-            let timeout = self
-                .stage
-                .next_wakeup_ns()
-                .map_or(Duration::from_secs(3600), |t| Duration::from_nanos(t.saturating_sub(now)));
+            // in flight a soft timer is a timer at least 1 ms ahead (one already past cannot spin)
+            let soft = self.stage.soft_wakeup_ns().map(|t| t.max(now.saturating_add(SOFT_TIMER_MIN_DELAY_NS)));
+            let timer = [self.stage.next_wakeup_ns(), soft].into_iter().flatten().min();
+            let timeout = timer.map_or(Duration::from_secs(3600), |t| Duration::from_nanos(t.saturating_sub(now)));
             let result = waitset
                 .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
                 .map_err(|e| HostError::WaitSet(format!("{e:?}")))?;
@@ -551,6 +551,7 @@ impl IpcHost {
                 a.header.seq = ipc_types::JOIN_SEQ;
                 a.stage = code;
                 a.next_wakeup_ns = NO_WAKEUP;
+                a.soft_wakeup_ns = NO_WAKEUP;
                 a.every_tick = every_tick_code(always, self.stage.as_ref());
             }
         });
@@ -578,6 +579,7 @@ impl IpcHost {
                 // The last health carries the final counters (a mission's accounting reads them).
                 self.publish_health(now, if tick.shutdown != 0 { health_state::STOPPING } else { health_state::READY });
                 let next_wakeup_ns = self.stage.next_wakeup_ns().unwrap_or(NO_WAKEUP);
+                let soft_wakeup_ns = self.stage.soft_wakeup_ns().unwrap_or(NO_WAKEUP);
                 let pending_input = self.inputs.iter().zip(&self.input_wakes).any(|(i, &wakes)| wakes && i.has_waiting());
                 let every_tick = every_tick_code(always, self.stage.as_ref());
                 let published_ids = self.published_service_ids(published_outputs);
@@ -591,6 +593,7 @@ impl IpcHost {
                         a.stage = code;
                         a.published = published;
                         a.next_wakeup_ns = next_wakeup_ns;
+                        a.soft_wakeup_ns = soft_wakeup_ns;
                         a.every_tick = every_tick;
                         a.pending_input = u32::from(pending_input);
                         a.published_service_count = published_ids.len() as u32;
@@ -622,6 +625,10 @@ impl IpcHost {
         }
     }
 }
+
+/// In flight, a soft timer ([`Stage::soft_wakeup_ns`]) fires no sooner than this after the
+/// activation that set it: a soft time already past (the stage may run late) must not spin.
+const SOFT_TIMER_MIN_DELAY_NS: u64 = 1_000_000;
 
 /// What a participant's ack says of running at every tick ([`TickAck::every_tick`]).
 fn every_tick_code(always: bool, stage: &dyn Stage) -> u32 {

@@ -54,6 +54,8 @@ struct Participant {
     every_tick: bool,
     /// Its timer, as of its last acknowledgement.
     next_wakeup_ns: u64,
+    /// Its soft timer (runs at the first tick from then on, makes none), as of its last acknowledgement.
+    soft_wakeup_ns: u64,
     /// A message for it was published (or left waiting) since it last ran.
     has_input: bool,
     /// Service ids of its waking inputs.
@@ -64,14 +66,15 @@ struct Participant {
 
 impl Participant {
     fn runs_at(&self, now_ns: u64) -> bool {
-        self.every_tick || self.has_input || self.next_wakeup_ns <= now_ns
+        self.every_tick || self.has_input || self.next_wakeup_ns <= now_ns || self.soft_wakeup_ns <= now_ns
     }
 }
 
 /// Publishes ticks and collects acknowledgements. A tick runs only the participants with
-/// something to do (ARCHITECTURE.md 4): those that run at every tick, those with a timer due,
-/// and those subscribed to a service published on since they last ran. The others are not
-/// woken, which is what lets a 31-process mission run far faster than real time.
+/// something to do (ARCHITECTURE.md 4): those that run at every tick, those with a timer or a
+/// soft timer due (only the timers make ticks), and those subscribed to a service published on
+/// since they last ran. The others are not woken, which is what lets a 31-process mission run
+/// far faster than real time.
 pub struct LockstepMaster {
     tick_out: TopicPublisher<ClockTickTopic>,
     ack_in: TopicSubscriber<TickAckTopic>,
@@ -106,7 +109,15 @@ impl LockstepMaster {
                 .create()
                 .map_err(|e| HostError::Port { service: stage_wake_service_name(agent, stage), reason: format!("{e:?}") })?;
             let participant =
-                Participant { wake, every_tick: true, next_wakeup_ns: 0, has_input: true, inputs: Vec::new(), link_reported: false };
+                Participant {
+                wake,
+                every_tick: true,
+                next_wakeup_ns: 0,
+                soft_wakeup_ns: NO_WAKEUP,
+                has_input: true,
+                inputs: Vec::new(),
+                link_reported: false,
+            };
             table.insert((agent, stage.code()), participant);
         }
         Ok(Self {
@@ -198,6 +209,7 @@ impl LockstepMaster {
                 let Some(p) = participants.get_mut(&key) else { return };
                 outcome.published += ack.published;
                 p.next_wakeup_ns = ack.next_wakeup_ns;
+                p.soft_wakeup_ns = ack.soft_wakeup_ns;
                 p.every_tick = match ack.every_tick {
                     EVERY_TICK_NO => false,
                     EVERY_TICK_UNLESS_LINK_REPORTED => !p.link_reported,

@@ -154,13 +154,14 @@ impl Hosted {
 
     /// The process host's rule (`lockstep::LockstepMaster`): a stage runs at its first tick,
     /// while it needs every tick (or polls a link no stage reports), when its link was written,
-    /// and when a waking input has a due message or its timer is due.
+    /// and when a waking input has a due message or its timer or soft timer is due.
     fn runs_at(&self, now_ns: u64) -> bool {
         !self.activated
             || self.link_written
             || self.stage.needs_every_tick()
             || (self.stage.polls_links() && !self.link_reported)
             || self.stage.next_wakeup_ns().is_some_and(|w| w <= now_ns)
+            || self.stage.soft_wakeup_ns().is_some_and(|w| w <= now_ns)
             || self.inputs.iter().any(|i| i.wakes && i.has_due(now_ns))
     }
 }
@@ -615,6 +616,40 @@ mod tests {
         assert_eq!(link_host(true), vec![1, 3, 4, 10, 17, 20]);
         // not reported (a harness that writes the link itself): every tick, as a poller must
         assert_eq!(link_host(false), (1..=25).collect::<Vec<u64>>());
+    }
+
+    /// An event-driven stage with a soft timer 7 ns after each of its runs; logs when it ran.
+    struct SoftSleeper {
+        ran_at: Log<u64>,
+    }
+
+    impl Stage for SoftSleeper {
+        fn kind(&self) -> StageKind {
+            StageKind::RadioGateway
+        }
+        fn step(&mut self, ctx: &mut dyn Context) -> Result<(), StageError> {
+            self.ran_at.borrow_mut().push(ctx.now_ns());
+            Ok(())
+        }
+        fn needs_every_tick(&self) -> bool {
+            false
+        }
+        fn soft_wakeup_ns(&self) -> Option<u64> {
+            self.ran_at.borrow().last().map(|t| t + 7)
+        }
+    }
+
+    #[test]
+    fn a_soft_timer_runs_the_stage_at_the_next_tick_and_makes_none() {
+        let mut host = InProcess::new();
+        let ran_at = Log::default();
+        host.add(Box::new(SoftSleeper { ran_at: ran_at.clone() }), PortDeclarations::new(), 0);
+        for now in (5..=50u64).step_by(5) {
+            let outcome = host.tick(now).expect("tick");
+            assert_eq!(outcome.next_wakeup_ns, None, "a soft timer makes no tick");
+        }
+        // first tick 5; soft 12 → tick 15; 22 → 25; 32 → 35; 42 → 45
+        assert_eq!(*ran_at.borrow(), vec![5, 15, 25, 35, 45]);
     }
 
     #[test]

@@ -276,6 +276,13 @@ pub trait Stage {
     fn next_wakeup_ns(&self) -> Option<u64> {
         None
     }
+    /// A timer that need not be met exactly, and may already be past: in flight it is a timer
+    /// like [`next_wakeup_ns`](Self::next_wakeup_ns) but at least 1 ms ahead; in lockstep the
+    /// stage runs at the first tick at or after it, and no tick is made for it. For work that may as well wait for the next tick
+    /// (the simulator ticks at its physics rate anyway), so that the stage adds no ticks.
+    fn soft_wakeup_ns(&self) -> Option<u64> {
+        None
+    }
     /// Raw descriptors (sockets, serial ports) whose readability should wake the stage in flight.
     fn wake_descriptors(&self) -> Vec<i32> {
         Vec::new()
