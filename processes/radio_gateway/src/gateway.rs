@@ -376,6 +376,16 @@ impl Gateway {
     /// pending (or it can never fit). Never earlier than `now_ns + 1 ms`, so that a frame held
     /// back by a rule this estimate simplifies does not make the caller spin.
     pub fn next_transmit_ns(&self, now_ns: u64) -> Option<u64> {
+        self.earliest_transmit_ns(now_ns, false).map(|t| t.max(now_ns.saturating_add(1_000_000)))
+    }
+
+    /// The earliest time (ns) at which `poll_transmit` can send something, counting a state as
+    /// pending when `state_expected` even if none was pushed yet (for a caller that reads the
+    /// newest state only when it runs). Never later than the first time `poll_transmit` would
+    /// send, but it may be earlier (a rule it simplifies holds the frame back) or already past:
+    /// unlike [`Self::next_transmit_ns`] it is not moved to `now_ns + 1 ms`, so it suits a timer
+    /// that cannot spin (a lockstep soft timer, see the stage).
+    pub fn earliest_transmit_ns(&self, now_ns: u64, state_expected: bool) -> Option<u64> {
         let overhead = self.config.link_overhead_bytes;
         let base = self.bucket.last_refill_ns().unwrap_or(now_ns);
         let at_bits = |bytes: usize| self.bucket.time_until_ns((bytes * 8) as f64).map(|dt| base.saturating_add(dt));
@@ -386,7 +396,7 @@ impl Gateway {
             }
         };
         let state_frame = MIN_FRAME_LEN + crate::wire::STATE_RECORD_LEN + overhead;
-        if self.pending_state.is_some() {
+        if self.pending_state.is_some() || state_expected {
             let min_interval_ns = (self.config.state_min_interval_s.max(0.0) * 1e9) as u64;
             let due = self.last_state_sent_ns.map_or(now_ns, |t| t.saturating_add(min_interval_ns));
             consider(at_bits(state_frame).map(|t| t.max(due)));
@@ -398,7 +408,7 @@ impl Gateway {
             let reserve = if self.pending_state.is_some() || self.last_state_sent_ns.is_some() { state_frame } else { 0 };
             consider(at_bits(MIN_FRAME_LEN + crate::wire::MEASUREMENT_RECORD_LEN + overhead + reserve));
         }
-        earliest.map(|t| t.max(now_ns.saturating_add(1_000_000)))
+        earliest
     }
 
     /// A frame from the link at `now_ns`: authenticated, replay-checked and decoded, or

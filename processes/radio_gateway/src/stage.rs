@@ -11,9 +11,18 @@
 //!    queued in the gateway;
 //! 3. [`Gateway::poll_transmit`] at `now` → each frame is sent on the link.
 //!
-//! The next wake-up is the gateway's next transmit opportunity
-//! ([`Gateway::next_transmit_ns`]: state interval, token bucket); received datagrams wake the
-//! stage through the link's descriptor in flight, and through the simulator's ticks in lockstep.
+//! # Activation
+//! The stage is event-driven. Its own measurements and MLE shares wake it; the vehicle state
+//! (50 Hz) does not: the newest one is read when the stage runs, which is all a state frame
+//! needs. Until the state streams (none read within `STATE_EXPECTED_WITHIN_NS`), the stage
+//! runs at every tick in lockstep, as a stage waiting for a sampled input does. Its timer is the gateway's next transmit opportunity
+//! ([`Gateway::earliest_transmit_ns`]: state interval, token bucket), a *soft*
+//! one ([`Stage::soft_wakeup_ns`]): in lockstep the frame goes out at the first simulator tick
+//! from then on (the simulator ticks at its 50 Hz telemetry rate at least), and the gateway
+//! adds no ticks of its own. Received datagrams wake the stage through the link's descriptor
+//! in flight, and in lockstep at the ticks where the simulator wrote to its link
+//! ([`Stage::polls_links`]). The token bucket's state changes only when bits are spent
+//! ([`crate::budget`]), so the frames are the ones a gateway polled at every tick would send.
 //!
 //! # One transport abstraction
 //! The stage holds a `Box<dyn DatagramLink>` (the runtime's trait, so the in-process host can
@@ -45,6 +54,11 @@ pub const DEVELOPMENT_TEAM_KEY_HEX: &str = "64656d6169742d646576656c6f706d656e74
 /// Most datagrams handled per activation: bounds one activation's work when a hostile sender
 /// floods the link (the rest wait for the next one). 256 ≈ 1 s of a saturated 900HP.
 pub const MAX_DATAGRAMS_PER_STEP: usize = 256;
+
+/// A vehicle state this recent means the autopilot is streaming: the next one is expected
+/// (and waited for, when a state frame is due). 1 s: 10 GPS periods; beyond it the gateway
+/// stops waking for a state that does not come.
+const STATE_EXPECTED_WITHIN_NS: u64 = 1_000_000_000;
 
 /// The transport.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -257,7 +271,14 @@ pub struct RadioGatewayStage {
     team_measurement: Output<TeamMeasurementTopic>,
     neighbor_state: Output<NeighborStateTopic>,
     mle_in: Output<MleInTopic>,
-    next_wakeup_ns: Option<u64>,
+    /// The next transmit opportunity (a soft timer, see the module docs).
+    next_transmit_ns: Option<u64>,
+    /// Stamp of the newest vehicle state read: while it is recent, another is expected.
+    last_state_stamp_ns: Option<u64>,
+    /// As of the last step: the vehicle state streams (a recent one was read).
+    state_expected: bool,
+    /// The last step left datagrams on the link (at most `MAX_DATAGRAMS_PER_STEP` per step).
+    link_backlog: bool,
     /// Time of the first step (a restarted gateway's start).
     first_step_ns: Option<u64>,
     counters: AdapterCounters,
@@ -332,12 +353,15 @@ impl RadioGatewayStage {
             gateway: Gateway::new(config, team_key),
             link,
             own_measurement: ports.input::<MeasurementTopic>(agent),
-            own_state: ports.input::<VehicleStateTopic>(agent),
+            own_state: ports.sampled_input::<VehicleStateTopic>(agent),
             mle_out: ports.input::<MleOutTopic>(agent),
             team_measurement: ports.output::<TeamMeasurementTopic>(agent),
             neighbor_state: ports.output::<NeighborStateTopic>(agent),
             mle_in: ports.output::<MleInTopic>(agent),
-            next_wakeup_ns: None,
+            next_transmit_ns: None,
+            last_state_stamp_ns: None,
+            state_expected: false,
+            link_backlog: false,
             first_step_ns: None,
             counters: AdapterCounters::default(),
         })
@@ -400,13 +424,18 @@ impl Stage for RadioGatewayStage {
     fn step(&mut self, ctx: &mut dyn Context) -> Result<(), StageError> {
         let now = ctx.now_ns();
         let mut publish_result = Ok(());
+        self.link_backlog = true;
         for _ in 0..MAX_DATAGRAMS_PER_STEP {
             let datagram = match self.link.try_recv() {
                 Ok(Some(d)) => d,
-                Ok(None) => break,
+                Ok(None) => {
+                    self.link_backlog = false;
+                    break;
+                }
                 Err(error) => {
                     self.counters.link_receive_errors += 1;
                     tracing::warn!(%error, "radio link receive failed");
+                    self.link_backlog = false;
                     break;
                 }
             };
@@ -439,6 +468,7 @@ impl Stage for RadioGatewayStage {
             }
         }
         if let Some(s) = ctx.take_latest(self.own_state) {
+            self.last_state_stamp_ns = Some(s.header.stamp_ns);
             let state = StateRecord { stamp_ns: s.header.stamp_ns, position_m: s.position_m, velocity_m_s: s.velocity_m_s };
             if self.gateway.push_own_state(state).is_err() {
                 self.counters.own_rejected += 1;
@@ -455,12 +485,24 @@ impl Stage for RadioGatewayStage {
                 tracing::debug!(%error, "radio link send failed");
             }
         }
-        self.next_wakeup_ns = self.gateway.next_transmit_ns(now);
+        self.state_expected = self.last_state_stamp_ns.is_some_and(|t| now.saturating_sub(t) <= STATE_EXPECTED_WITHIN_NS);
+        let transmit = self.gateway.earliest_transmit_ns(now, self.state_expected);
+        // datagrams left on the link: run again at the next tick
+        self.next_transmit_ns = if self.link_backlog { Some(now) } else { transmit };
         publish_result
     }
 
-    fn next_wakeup_ns(&self) -> Option<u64> {
-        self.next_wakeup_ns
+    fn needs_every_tick(&self) -> bool {
+        // until the vehicle state streams, each tick may bring the first one (sampled input)
+        !self.state_expected
+    }
+
+    fn polls_links(&self) -> bool {
+        true
+    }
+
+    fn soft_wakeup_ns(&self) -> Option<u64> {
+        self.next_transmit_ns
     }
 
     fn wake_descriptors(&self) -> Vec<i32> {
