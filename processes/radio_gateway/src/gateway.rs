@@ -371,20 +371,13 @@ impl Gateway {
         frames
     }
 
-    /// The earliest time (ns) at which `poll_transmit` can send something that is pending now,
-    /// given the state interval and the bits the bucket will have; `None` when nothing is
-    /// pending (or it can never fit). Never earlier than `now_ns + 1 ms`, so that a frame held
-    /// back by a rule this estimate simplifies does not make the caller spin.
-    pub fn next_transmit_ns(&self, now_ns: u64) -> Option<u64> {
-        self.earliest_transmit_ns(now_ns, false).map(|t| t.max(now_ns.saturating_add(1_000_000)))
-    }
-
-    /// The earliest time (ns) at which `poll_transmit` can send something, counting a state as
-    /// pending when `state_expected` even if none was pushed yet (for a caller that reads the
-    /// newest state only when it runs). Never later than the first time `poll_transmit` would
-    /// send, but it may be earlier (a rule it simplifies holds the frame back) or already past:
-    /// unlike [`Self::next_transmit_ns`] it is not moved to `now_ns + 1 ms`, so it suits a timer
-    /// that cannot spin (a lockstep soft timer, see the stage).
+    /// The earliest time (ns) at which `poll_transmit` can send something, given the state
+    /// interval and the bits the bucket will have, counting a state as pending when
+    /// `state_expected` even if none was pushed yet (for a caller that reads the newest state
+    /// only when it runs); `None` when nothing is pending (or it can never fit). Never later
+    /// than the first time `poll_transmit` would send, but it may be earlier (a rule it
+    /// simplifies holds the frame back) or already past, so a caller's timer must not spin on
+    /// it: the stage uses it as a soft timer, which in flight the host keeps ≥ 1 ms ahead.
     pub fn earliest_transmit_ns(&self, now_ns: u64, state_expected: bool) -> Option<u64> {
         let overhead = self.config.link_overhead_bytes;
         let base = self.bucket.last_refill_ns().unwrap_or(now_ns);

@@ -14,10 +14,10 @@
 //! # Activation
 //! The stage is event-driven. Its own measurements and MLE shares wake it; the vehicle state
 //! (50 Hz) does not: the newest one is read when the stage runs, which is all a state frame
-//! needs. Until the state streams (none read within `STATE_EXPECTED_WITHIN_NS`), the stage
-//! runs at every tick in lockstep, as a stage waiting for a sampled input does. Its timer is the gateway's next transmit opportunity
-//! ([`Gateway::earliest_transmit_ns`]: state interval, token bucket), a *soft*
-//! one ([`Stage::soft_wakeup_ns`]): in lockstep the frame goes out at the first simulator tick
+//! needs. Until the state streams (none read within [`STATE_EXPECTED_WITHIN_NS`]), the stage
+//! runs at every tick in lockstep, as a stage waiting for a sampled input does. Its timer is
+//! the gateway's next transmit opportunity ([`Gateway::earliest_transmit_ns`]: state interval,
+//! token bucket), a *soft* one ([`Stage::soft_wakeup_ns`]): in lockstep the frame goes out at the first simulator tick
 //! from then on (the simulator ticks at its 50 Hz telemetry rate at least), and the gateway
 //! adds no ticks of its own. Received datagrams wake the stage through the link's descriptor
 //! in flight, and in lockstep at the ticks where the simulator wrote to its link
@@ -58,7 +58,7 @@ pub const MAX_DATAGRAMS_PER_STEP: usize = 256;
 /// A vehicle state this recent means the autopilot is streaming: the next one is expected
 /// (and waited for, when a state frame is due). 1 s: 10 GPS periods; beyond it the gateway
 /// stops waking for a state that does not come.
-const STATE_EXPECTED_WITHIN_NS: u64 = 1_000_000_000;
+pub const STATE_EXPECTED_WITHIN_NS: u64 = 1_000_000_000;
 
 /// The transport.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -277,8 +277,6 @@ pub struct RadioGatewayStage {
     last_state_stamp_ns: Option<u64>,
     /// As of the last step: the vehicle state streams (a recent one was read).
     state_expected: bool,
-    /// The last step left datagrams on the link (at most `MAX_DATAGRAMS_PER_STEP` per step).
-    link_backlog: bool,
     /// Time of the first step (a restarted gateway's start).
     first_step_ns: Option<u64>,
     counters: AdapterCounters,
@@ -361,7 +359,6 @@ impl RadioGatewayStage {
             next_transmit_ns: None,
             last_state_stamp_ns: None,
             state_expected: false,
-            link_backlog: false,
             first_step_ns: None,
             counters: AdapterCounters::default(),
         })
@@ -424,21 +421,18 @@ impl Stage for RadioGatewayStage {
     fn step(&mut self, ctx: &mut dyn Context) -> Result<(), StageError> {
         let now = ctx.now_ns();
         let mut publish_result = Ok(());
-        self.link_backlog = true;
-        for _ in 0..MAX_DATAGRAMS_PER_STEP {
+        let mut received = 0;
+        while received < MAX_DATAGRAMS_PER_STEP {
             let datagram = match self.link.try_recv() {
                 Ok(Some(d)) => d,
-                Ok(None) => {
-                    self.link_backlog = false;
-                    break;
-                }
+                Ok(None) => break,
                 Err(error) => {
                     self.counters.link_receive_errors += 1;
                     tracing::warn!(%error, "radio link receive failed");
-                    self.link_backlog = false;
                     break;
                 }
             };
+            received += 1;
             if let Ok(rx) = self.gateway.on_frame(&datagram, now) {
                 // keep receiving after a failed publish: the frame's counter is spent
                 if let Err(e) = self.publish_received(ctx, &rx) {
@@ -487,8 +481,8 @@ impl Stage for RadioGatewayStage {
         }
         self.state_expected = self.last_state_stamp_ns.is_some_and(|t| now.saturating_sub(t) <= STATE_EXPECTED_WITHIN_NS);
         let transmit = self.gateway.earliest_transmit_ns(now, self.state_expected);
-        // datagrams left on the link: run again at the next tick
-        self.next_transmit_ns = if self.link_backlog { Some(now) } else { transmit };
+        // the datagram cap reached: more may wait on the link, run again at the next tick
+        self.next_transmit_ns = if received == MAX_DATAGRAMS_PER_STEP { Some(now) } else { transmit };
         publish_result
     }
 

@@ -7,14 +7,13 @@
 //! tick and one by those rules, and require the same frames at the same ticks, byte for byte.
 
 use proptest::prelude::*;
+use radio_gateway::stage::STATE_EXPECTED_WITHIN_NS;
 use radio_gateway::wire::{MeasurementRecord, MleRecord, StateRecord};
 use radio_gateway::{Config, Gateway};
 use sensor_ingest::SensorKind;
 
 const KEY: &[u8] = b"shared team key, 32 bytes long!!";
 const MS: u64 = 1_000_000;
-/// The stage's rule: a state read within this long means another is coming.
-const STATE_EXPECTED_WITHIN_NS: u64 = 1_000 * MS;
 
 /// What arrives, with the time it was sent (seen at the first tick strictly after).
 struct Schedule {
