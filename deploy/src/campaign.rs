@@ -90,6 +90,9 @@ pub struct RunArgs {
     /// As `demait mission --estimator-update-interval-s`.
     #[arg(long, value_name = "SECONDS")]
     pub estimator_update_interval_s: Option<f64>,
+    /// As `demait mission --estimator-walk-interval-s`.
+    #[arg(long, value_name = "SECONDS")]
+    pub estimator_walk_interval_s: Option<f64>,
     /// rate | filament (default: the scenario's).
     #[arg(long)]
     pub plume: Option<String>,
@@ -147,6 +150,9 @@ pub struct CampaignInfo {
     /// The estimator's update interval (s), when overridden (absent: the estimator's default).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub estimator_update_interval_s: Option<f64>,
+    /// The interval the estimator's walk σ are per (s), when overridden.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estimator_walk_interval_s: Option<f64>,
     /// Source terms drawn per trial over Table 2(e)'s ranges.
     pub random_source: bool,
     /// Step of the curves (s).
@@ -306,6 +312,7 @@ fn mission_args(a: &RunArgs, planner: &str, seed: u64) -> Result<MissionArgs> {
     m.confirm_s = a.confirm_s;
     m.particles = a.particles;
     m.estimator_update_interval_s = a.estimator_update_interval_s;
+    m.estimator_walk_interval_s = a.estimator_walk_interval_s;
     m.quiet = true;
     Ok(m)
 }
@@ -420,6 +427,7 @@ fn run_trials(a: &RunArgs) -> Result<()> {
         std_bound_m: criterion.std_bound_m,
         particles: a.particles,
         estimator_update_interval_s: a.estimator_update_interval_s,
+        estimator_walk_interval_s: a.estimator_walk_interval_s,
         random_source,
         curve_step_s: summary::CURVE_STEP_S,
     };
@@ -701,6 +709,7 @@ mod tests {
             out: "x".into(),
             particles: Some(300),
             estimator_update_interval_s: Some(1.5),
+            estimator_walk_interval_s: Some(0.25),
             plume: None,
             agents: Some(2),
             random_source: false,
@@ -712,5 +721,6 @@ mod tests {
         assert!(m.in_process && m.full && m.quiet);
         assert_eq!((m.scenario.as_str(), m.planner.as_str(), m.seed, m.particles, m.agents), ("b", "raster", 9, Some(300), Some(2)));
         assert_eq!(m.estimator_overrides().update_min_interval_s, Some(1.5));
+        assert_eq!(m.estimator_overrides().walk_per_interval_s, Some(0.25));
     }
 }

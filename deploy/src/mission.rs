@@ -58,6 +58,10 @@ pub struct MissionArgs {
     /// (the estimator's `update_min_interval_s`; default: its own, 0 = on every arrival).
     #[arg(long, value_name = "SECONDS")]
     pub estimator_update_interval_s: Option<f64>,
+    /// The interval the estimator's eq 7 walk σ are per: each update steps by σ·√(Δt / this),
+    /// Δt since its previous update (its `random_walk.per_interval_s`; 0 = per update).
+    #[arg(long, value_name = "SECONDS")]
+    pub estimator_walk_interval_s: Option<f64>,
     /// Write the stage-step tracing spans as Chrome-trace / Perfetto JSON to this file (each
     /// stage process writes DIR/trace/<process>.json; they are merged onto one time axis here).
     #[arg(long, value_name = "FILE")]
@@ -122,12 +126,18 @@ pub struct EstimatorOverrides {
     pub particles: Option<usize>,
     /// The estimator's `update_min_interval_s` (s).
     pub update_min_interval_s: Option<f64>,
+    /// The estimator's `random_walk.per_interval_s` (s).
+    pub walk_per_interval_s: Option<f64>,
 }
 
 impl MissionArgs {
     /// The estimator settings given on the command line.
     pub fn estimator_overrides(&self) -> EstimatorOverrides {
-        EstimatorOverrides { particles: self.particles, update_min_interval_s: self.estimator_update_interval_s }
+        EstimatorOverrides {
+            particles: self.particles,
+            update_min_interval_s: self.estimator_update_interval_s,
+            walk_per_interval_s: self.estimator_walk_interval_s,
+        }
     }
 }
 
@@ -182,6 +192,9 @@ pub fn robot_configs(scenario: &sim::world::Scenario, agent: u32, ports: Ports, 
     }
     if let Some(s) = overrides.update_min_interval_s {
         estimator.update_min_interval_s = s;
+    }
+    if let Some(s) = overrides.walk_per_interval_s {
+        estimator.filter.random_walk.per_interval_s = s;
     }
     let mut waypoints = waypoint_optimizer::stage::StageConfig::default();
     waypoints.optimizer.area_min_m = lo;

@@ -74,6 +74,37 @@ pub struct RandomWalk {
     pub diffusivity_m2_s: f64,
     /// σ_τ: lifetime step (s), under 1 % of the default range.
     pub lifetime_s: f64,
+    /// The interval (s) the σ above are per. 0: per update, whatever its interval (eq 7 as
+    /// written). Above 0: an update Δt after the previous one steps by σ·√(Δt / this), a
+    /// Brownian walk whose spread per second does not depend on how often the filter updates,
+    /// so batched updates diffuse the particles as much per second as updates at every arrival.
+    pub per_interval_s: f64,
+}
+
+impl RandomWalk {
+    /// Every σ multiplied by `factor` (`per_interval_s` kept).
+    pub fn scaled(self, factor: f64) -> Self {
+        Self {
+            along_wind_m: self.along_wind_m * factor,
+            cross_wind_m: self.cross_wind_m * factor,
+            height_m: self.height_m * factor,
+            rate: self.rate * factor,
+            wind_speed_m_s: self.wind_speed_m_s * factor,
+            wind_direction_rad: self.wind_direction_rad * factor,
+            diffusivity_m2_s: self.diffusivity_m2_s * factor,
+            lifetime_s: self.lifetime_s * factor,
+            per_interval_s: self.per_interval_s,
+        }
+    }
+
+    /// The σ factor for an update `elapsed_s` after the previous one (`None`: the first update):
+    /// exactly 1 for a walk per update or a first update, else √(elapsed / `per_interval_s`).
+    pub fn factor_for(&self, elapsed_s: Option<f64>) -> f64 {
+        match elapsed_s {
+            Some(dt) if self.per_interval_s > 0.0 && dt.is_finite() && dt >= 0.0 => (dt / self.per_interval_s).sqrt(),
+            _ => 1.0,
+        }
+    }
 }
 
 impl Default for RandomWalk {
@@ -87,6 +118,7 @@ impl Default for RandomWalk {
             wind_direction_rad: 0.02,
             diffusivity_m2_s: 0.01,
             lifetime_s: 0.01,
+            per_interval_s: 0.0,
         }
     }
 }
@@ -285,6 +317,7 @@ impl Config {
             ("random_walk.wind_direction_rad", rw.wind_direction_rad),
             ("random_walk.diffusivity_m2_s", rw.diffusivity_m2_s),
             ("random_walk.lifetime_s", rw.lifetime_s),
+            ("random_walk.per_interval_s", rw.per_interval_s),
             ("mle_share_min_interval_s", self.mle_share_min_interval_s),
             ("mox.sample_rate_hz", self.mox.sample_rate_hz),
             ("mps.sample_rate_hz", self.mps.sample_rate_hz),

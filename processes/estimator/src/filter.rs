@@ -506,7 +506,7 @@ impl ParticleFilter {
         if resampled {
             self.resample(&mut trig);
         }
-        self.predict(&mut trig);
+        self.predict(&mut trig, now_ns);
         self.trig = trig;
         self.select_lles();
         self.last_update_stamp_ns = Some(now_ns);
@@ -724,9 +724,12 @@ impl ParticleFilter {
     /// Runs in parallel over fixed chunks of `PREDICT_CHUNK` particles, each drawing from its own
     /// ChaCha8 stream of the filter's key ([`prediction_stream`]: the update count and the chunk
     /// index), so the draws do not depend on the number of threads, and a restored filter (same
-    /// key, same update count) draws the same numbers.
-    fn predict(&mut self, trig: &mut [[f64; 2]]) {
-        let rw = self.config.random_walk;
+    /// key, same update count) draws the same numbers. With a walk per interval the σ scale
+    /// with the time since the previous update ([`crate::config::RandomWalk::factor_for`]).
+    fn predict(&mut self, trig: &mut [[f64; 2]], now_ns: u64) {
+        let elapsed_s = self.last_update_stamp_ns.map(|last| now_ns.saturating_sub(last) as f64 * 1e-9);
+        let walk = self.config.random_walk;
+        let rw = walk.scaled(walk.factor_for(elapsed_s));
         let prior = self.config.prior;
         let key = self.rng.get_seed();
         let update = self.counters.updates;
@@ -983,10 +986,32 @@ mod tests {
     /// every entry within 5 sampling standard errors √((Σ_ii Σ_jj + Σ_ij²)/N).
     #[test]
     fn prediction_covariance_is_the_rotated_covariance_of_eq7() {
+        check_prediction_covariance(0.0, Some(7.0), 1.0);
+    }
+
+    /// A walk per interval: an update 4 intervals after the previous one has 4× eq 7's
+    /// covariance; the first update (no previous one) has eq 7's.
+    #[test]
+    fn a_walk_per_interval_grows_its_covariance_with_the_time_since_the_last_update() {
+        check_prediction_covariance(0.25, Some(1.0), 4.0);
+        check_prediction_covariance(0.25, None, 1.0);
+        let walk = crate::config::RandomWalk { per_interval_s: 0.25, ..Default::default() };
+        assert_eq!(walk.factor_for(Some(0.25)), 1.0);
+        assert_eq!(walk.factor_for(Some(0.0)), 0.0);
+        assert_eq!(walk.factor_for(Some(f64::NAN)), 1.0);
+        assert_eq!(crate::config::RandomWalk::default().factor_for(Some(9.0)), 1.0);
+    }
+
+    /// The prediction of particles started far from every bound, `elapsed_s` after the previous
+    /// update, against eq 7's covariance times `variance_factor`.
+    fn check_prediction_covariance(per_interval_s: f64, elapsed_s: Option<f64>, variance_factor: f64) {
         let n = crate::MAX_PARTICLES;
-        let config = Config { particle_count: n, ..Config::default() };
-        let rw = config.random_walk;
+        let mut config = Config { particle_count: n, ..Config::default() };
+        config.random_walk.per_interval_s = per_interval_s;
+        let rw = config.random_walk.scaled(variance_factor.sqrt());
         let mut filter = ParticleFilter::new(config, 3).expect("valid config");
+        let now_ns = 100_000_000_000u64;
+        filter.last_update_stamp_ns = elapsed_s.map(|dt| now_ns - (dt * 1e9) as u64);
         let theta = 1.0f64;
         let start = [25.0, 25.0, 1.5, 500.0, 5.0, theta, 1.2, 1.2];
         let (s, c) = theta.sin_cos();
@@ -1006,7 +1031,7 @@ mod tests {
             filter.particles = vec![start; n];
             let mut trig = vec![[s, c]; n];
             filter.counters.updates = rep;
-            filter.predict(&mut trig);
+            filter.predict(&mut trig, now_ns);
             for (a, sc) in filter.particles.iter().zip(&trig) {
                 let (s_new, c_new) = a[5].sin_cos();
                 assert!((sc[0] - s_new).abs() < 1e-15 && (sc[1] - c_new).abs() < 1e-15, "trig follows θ");

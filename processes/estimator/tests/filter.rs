@@ -47,6 +47,7 @@ fn first_update_weights_match_direct_eq12() {
             wind_direction_rad: 0.0,
             diffusivity_m2_s: 0.0,
             lifetime_s: 0.0,
+            per_interval_s: 0.0,
         },
         location_term_mode: LocationTermMode::EveryUpdate,
         ..Config::default()
