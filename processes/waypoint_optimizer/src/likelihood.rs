@@ -254,8 +254,9 @@ impl PoissonChemical {
 
 /// `gas_model::PlumeModel::encounter_rate_and_gradient` with the per-cluster constants (λ via
 /// `gas_model::plume_length_m`, sin θ, cos θ, v/2D, Q) computed once per cluster instead of
-/// once per position: the same operations in the same order, so the results are bit-identical
-/// to gas_model's (tested), at about a third of the cost per position (no sin_cos, no λ).
+/// once per position: the same operations in the same order, inside the sensor radius too, so
+/// the results are bit-identical to gas_model's (tested), at about a third of the cost per
+/// position (no sin_cos, no λ).
 #[derive(Debug, Clone, Copy)]
 struct PreparedPlume {
     source: [f64; 3],
@@ -298,8 +299,24 @@ impl PreparedPlume {
             let radial = -(1.0 / r_true + 1.0 / lambda) / r_true;
             (rate, [rate * (radial * dx + k * c), rate * (radial * dy + k * s), rate * (radial * dz)])
         } else {
-            // inside the sensor radius (or a NaN distance): the caller asks gas_model
-            (f64::NAN, [f64::NAN; 3])
+            // gas_model's clamp of r to a (inside the sensor radius, or a NaN distance), the
+            // same operations in the same order: once the robots close in on the source,
+            // waypoints within a of a cluster are common, and each went through gas_model's
+            // sin_cos and λ (about 4 % of the optimizer's samples in the 900 s mission)
+            if r_true == 0.0 {
+                return (q * (-a / lambda).exp(), [0.0; 3]);
+            }
+            let scale = a / r_true;
+            let downwind = (dx * c + dy * s) * scale;
+            let rate = q * (-a / lambda + downwind * k).exp();
+            let u = [dx / r_true, dy / r_true, dz / r_true];
+            let ue = u[0] * c + u[1] * s;
+            let e = [c, s, 0.0];
+            let mut grad = [0.0; 3];
+            for i in 0..3 {
+                grad[i] = rate * k * scale * (e[i] - ue * u[i]);
+            }
+            (rate, grad)
         }
     }
 }
@@ -319,9 +336,6 @@ impl Likelihood for PoissonChemical {
         let (period, floor) = (self.period_s(), self.floor());
         for (o, &p) in out.iter_mut().zip(positions) {
             let (rate, gradient) = prepared.rate_and_gradient(p);
-            // the rare clamped case (within the sensor radius of the source, or a non-finite
-            // distance) goes through gas_model itself
-            let (rate, gradient) = if rate.is_nan() { self.plume.encounter_rate_and_gradient(p, alpha) } else { (rate, gradient) };
             *o = self.prediction(rate, gradient, period, floor);
         }
     }
@@ -345,7 +359,8 @@ impl Likelihood for PoissonChemical {
             let check = row[db + k];
             row[db + k] = 1.0;
             if !(check >= 0.0 && check < f64::INFINITY) {
-                let pred = self.predict(columns.positions[k], alpha);
+                let (rate, gradient) = prepared.rate_and_gradient(columns.positions[k]);
+                let pred = self.prediction(rate, gradient, self.period_s(), floor);
                 write_column(self, pred.mean[0], pred.gradient[0], k, k_cols, row);
             }
         }
