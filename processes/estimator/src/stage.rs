@@ -46,8 +46,10 @@ pub struct StageConfig {
     /// when the interval has passed since the last update (the paper's constant Δ between steps,
     /// section 2), which divides the per-update work over all particles by the ratio of rates.
     /// The eq 7 random walk is applied per update, so a longer interval also diffuses the
-    /// particles less per second. Default 0: in a 50-trial paired A/B of scenario (a), 1 s batches
-    /// found 45 leaks of 50 against 50, for 12 % less CPU (BENCHMARKS.md, "batched updates").
+    /// particles less per second unless `random_walk.per_interval_s` scales it to the interval.
+    /// Default 0: in paired A/Bs of scenario (a), 1 s batches found 45 leaks of 50 against 50
+    /// with the per-update walk, and 95 of 100 against 99 with the walk per 0.15 s (BENCHMARKS.md,
+    /// "Session 12").
     pub update_min_interval_s: f64,
     /// Minimum interval between two `ClusteredBelief` publications (s). 1 s: the waypoint
     /// optimizer replans at f_p = 1 Hz (ARCHITECTURE.md, paper 4.3) and reads only the newest
