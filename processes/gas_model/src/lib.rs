@@ -84,23 +84,66 @@ impl PlumeModel {
     ///
     /// Inside the sensor radius (r < a) the rate is held at its value on the sphere r = a along
     /// the same direction, so the gradient there is taken of that clamped expression.
+    #[inline]
     pub fn encounter_rate_and_gradient(
         &self,
         position: [f64; 3],
         alpha: &[f64; SOURCE_TERM_COUNT],
     ) -> (f64, [f64; 3]) {
-        let a = self.sensor_radius_m;
-        let dx = position[0] - alpha[term::X];
-        let dy = position[1] - alpha[term::Y];
-        let dz = position[2] - alpha[term::Z];
-        let r_true = (dx * dx + dy * dy + dz * dz).sqrt();
-        let q = alpha[term::RATE].max(0.0);
+        self.prepare(alpha).rate_and_gradient(position)
+    }
+
+    /// Eq 8's constants for one source (see [`PreparedPlume`]).
+    #[inline]
+    pub fn prepare(&self, alpha: &[f64; SOURCE_TERM_COUNT]) -> PreparedPlume {
         let v = alpha[term::WIND_SPEED];
-        let theta = alpha[term::WIND_DIRECTION];
         let diff = alpha[term::DIFFUSIVITY].max(MIN_POSITIVE_TERM);
-        let lambda = plume_length_m(v, diff, alpha[term::LIFETIME]);
-        let (s, c) = theta.sin_cos();
-        let k = v / (2.0 * diff);
+        let (wind_sin, wind_cos) = alpha[term::WIND_DIRECTION].sin_cos();
+        PreparedPlume {
+            source_m: [alpha[term::X], alpha[term::Y], alpha[term::Z]],
+            sensor_radius_m: self.sensor_radius_m,
+            release_rate: alpha[term::RATE].max(0.0),
+            plume_length_m: plume_length_m(v, diff, alpha[term::LIFETIME]),
+            wind_sin,
+            wind_cos,
+            downwind_gain_per_m: v / (2.0 * diff),
+        }
+    }
+}
+
+/// Eq 8's per-source constants, computed once so that many positions can be evaluated against
+/// one source without a sin_cos and a λ each (the MI optimizer evaluates every cluster at
+/// every waypoint). [`PlumeModel::encounter_rate_and_gradient`] is `prepare` then
+/// [`PreparedPlume::rate_and_gradient`], so both give the same bits.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PreparedPlume {
+    /// Source position [x_s, y_s, z_s] (m).
+    pub source_m: [f64; 3],
+    /// Sensor radius a of eq 8 (m).
+    pub sensor_radius_m: f64,
+    /// Emission rate Q, clamped to ≥ 0.
+    pub release_rate: f64,
+    /// λ of eq 9 (m), with D and τ floored at [`MIN_POSITIVE_TERM`].
+    pub plume_length_m: f64,
+    /// sin θ of the wind direction.
+    pub wind_sin: f64,
+    /// cos θ of the wind direction.
+    pub wind_cos: f64,
+    /// v / 2D (1/m): the exponent's growth per metre downwind.
+    pub downwind_gain_per_m: f64,
+}
+
+impl PreparedPlume {
+    /// Eq 8 and its gradient with respect to the sensor position, as
+    /// [`PlumeModel::encounter_rate_and_gradient`] (with its clamp inside the sensor radius).
+    #[inline]
+    pub fn rate_and_gradient(&self, position: [f64; 3]) -> (f64, [f64; 3]) {
+        let a = self.sensor_radius_m;
+        let dx = position[0] - self.source_m[0];
+        let dy = position[1] - self.source_m[1];
+        let dz = position[2] - self.source_m[2];
+        let r_true = (dx * dx + dy * dy + dz * dz).sqrt();
+        let (q, lambda, s, c, k) = (self.release_rate, self.plume_length_m, self.wind_sin, self.wind_cos, self.downwind_gain_per_m);
         if r_true >= a {
             let downwind = dx * c + dy * s;
             let rate = a * q / r_true * (-r_true / lambda + downwind * k).exp();

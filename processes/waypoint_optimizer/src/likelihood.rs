@@ -252,75 +252,6 @@ impl PoissonChemical {
     }
 }
 
-/// `gas_model::PlumeModel::encounter_rate_and_gradient` with the per-cluster constants (λ via
-/// `gas_model::plume_length_m`, sin θ, cos θ, v/2D, Q) computed once per cluster instead of
-/// once per position: the same operations in the same order, inside the sensor radius too, so
-/// the results are bit-identical to gas_model's (tested), at about a third of the cost per
-/// position (no sin_cos, no λ).
-#[derive(Debug, Clone, Copy)]
-struct PreparedPlume {
-    source: [f64; 3],
-    sensor_radius_m: f64,
-    rate: f64,
-    lambda: f64,
-    sin: f64,
-    cos: f64,
-    k: f64,
-}
-
-impl PreparedPlume {
-    fn new(plume: &PlumeModel, alpha: &SourceTerms) -> Self {
-        use gas_model::term;
-        let diff = alpha[term::DIFFUSIVITY].max(gas_model::MIN_POSITIVE_TERM);
-        let v = alpha[term::WIND_SPEED];
-        let (sin, cos) = alpha[term::WIND_DIRECTION].sin_cos();
-        Self {
-            source: [alpha[term::X], alpha[term::Y], alpha[term::Z]],
-            sensor_radius_m: plume.sensor_radius_m,
-            rate: alpha[term::RATE].max(0.0),
-            lambda: gas_model::plume_length_m(v, diff, alpha[term::LIFETIME]),
-            sin,
-            cos,
-            k: v / (2.0 * diff),
-        }
-    }
-
-    #[inline]
-    fn rate_and_gradient(&self, position: [f64; 3]) -> (f64, [f64; 3]) {
-        let a = self.sensor_radius_m;
-        let dx = position[0] - self.source[0];
-        let dy = position[1] - self.source[1];
-        let dz = position[2] - self.source[2];
-        let r_true = (dx * dx + dy * dy + dz * dz).sqrt();
-        let (q, lambda, s, c, k) = (self.rate, self.lambda, self.sin, self.cos, self.k);
-        if r_true >= a {
-            let downwind = dx * c + dy * s;
-            let rate = a * q / r_true * (-r_true / lambda + downwind * k).exp();
-            let radial = -(1.0 / r_true + 1.0 / lambda) / r_true;
-            (rate, [rate * (radial * dx + k * c), rate * (radial * dy + k * s), rate * (radial * dz)])
-        } else {
-            // gas_model's clamp of r to a (inside the sensor radius, or a NaN distance), the
-            // same operations in the same order: once the robots close in on the source,
-            // waypoints within a of a cluster are common, and each went through gas_model's
-            // sin_cos and λ (about 4 % of the optimizer's samples in the 900 s mission)
-            if r_true == 0.0 {
-                return (q * (-a / lambda).exp(), [0.0; 3]);
-            }
-            let scale = a / r_true;
-            let downwind = (dx * c + dy * s) * scale;
-            let rate = q * (-a / lambda + downwind * k).exp();
-            let u = [dx / r_true, dy / r_true, dz / r_true];
-            let ue = u[0] * c + u[1] * s;
-            let e = [c, s, 0.0];
-            let mut grad = [0.0; 3];
-            for i in 0..3 {
-                grad[i] = rate * k * scale * (e[i] - ue * u[i]);
-            }
-            (rate, grad)
-        }
-    }
-}
-
 impl Likelihood for PoissonChemical {
     fn channel_count(&self) -> usize {
         1
@@ -332,7 +263,7 @@ impl Likelihood for PoissonChemical {
     }
 
     fn predict_row(&self, positions: &[[f64; 3]], alpha: &SourceTerms, out: &mut [Prediction]) {
-        let prepared = PreparedPlume::new(&self.plume, alpha);
+        let prepared = self.plume.prepare(alpha);
         let (period, floor) = (self.period_s(), self.floor());
         for (o, &p) in out.iter_mut().zip(positions) {
             let (rate, gradient) = prepared.rate_and_gradient(p);
@@ -349,7 +280,7 @@ impl Likelihood for PoissonChemical {
             default_column_terms(self, columns, alpha, row);
             return;
         }
-        let prepared = PreparedPlume::new(&self.plume, alpha);
+        let prepared = self.plume.prepare(alpha);
         let row = &mut row[..TERM_BLOCKS * k_cols];
         chemical_kernel::run(&prepared, self.period_s(), floor, columns, row);
         // columns the kernel flagged (inside the sensor radius, non-finite values) go the
@@ -389,7 +320,8 @@ impl Likelihood for PoissonChemical {
 /// over the columns (auto-vectorized; an AVX2 copy is chosen at run time, which gives the same
 /// bits as the SSE2 one because no operation is contracted or reordered).
 mod chemical_kernel {
-    use super::{term_block, Columns, PreparedPlume};
+    use super::{term_block, Columns};
+    use gas_model::PreparedPlume;
     use gas_model::fastmath;
 
     #[inline(always)]
@@ -408,15 +340,15 @@ mod chemical_kernel {
         let (gy, gz) = rest.split_at_mut(k_cols);
         let gz = &mut gz[..k_cols];
         debug_assert_eq!(term_block::GRADIENT, 8);
-        let (radius, q, inv_lambda, s, c, kk) = (p.sensor_radius_m, p.rate, 1.0 / p.lambda, p.sin, p.cos, p.k);
+        let (radius, q, inv_lambda, s, c, kk) = (p.sensor_radius_m, p.release_rate, 1.0 / p.plume_length_m, p.wind_sin, p.wind_cos, p.downwind_gain_per_m);
         let aq = radius * q;
         let flush = |v: f64| if v.abs() < 1e-200 { 0.0 } else { v };
         // two loops (eq 8 and its gradient, then the logarithmic terms): each has half the
         // dependency chain of one fused loop, so more iterations overlap (−20 % measured)
         for k in 0..k_cols {
-            let dx = xs[k] - p.source[0];
-            let dy = ys[k] - p.source[1];
-            let dz = zs[k] - p.source[2];
+            let dx = xs[k] - p.source_m[0];
+            let dy = ys[k] - p.source_m[1];
+            let dz = zs[k] - p.source_m[2];
             let r = (dx * dx + dy * dy + dz * dz).sqrt();
             let inv_r = 1.0 / r;
             let downwind = dx * c + dy * s;
