@@ -77,6 +77,14 @@ pub struct MissionArgs {
     /// Print no progress lines while running (campaign trials run many missions at once).
     #[arg(long)]
     pub quiet: bool,
+    /// Threads per stage process for its parallel kernels (each stage's `--threads`; 0 = rayon's
+    /// default, one per core). 1: the simulated team's 31 processes already share the host's
+    /// cores, and the heavy stages run several at a tick, so a second thread per stage mostly
+    /// adds hand-offs and spinning workers: with 0 the 900 s mission spends 9 % more CPU and 65 %
+    /// more system time for the same wall time (BENCHMARKS.md, "Session 13"). Results do not
+    /// depend on it.
+    #[arg(long, default_value_t = 1)]
+    pub stage_threads: usize,
 }
 
 const SCENARIOS: &[(&str, &str)] = &[
@@ -365,6 +373,8 @@ fn write_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs,
                     prefix.into(),
                     "--seed".into(),
                     stage_seed(args.seed, agent, stage).to_string(),
+                    "--threads".into(),
+                    args.stage_threads.to_string(),
                 ]
                 .into_iter()
                 .chain(crate::latency::trace_args(args.trace.is_some(), out, &format!("a{agent}_{}", stage.name()))?)

@@ -38,6 +38,21 @@ pub struct StageArgs {
     /// Write the tracing spans (one per stage step) to this file as Chrome-trace / Perfetto JSON.
     #[arg(long)]
     pub trace: Option<PathBuf>,
+    /// Threads for the stage's parallel kernels (rayon), the stage's own thread counted as the
+    /// first: with 1 they run inline, with no hand-off to a worker and no worker spinning after.
+    /// 0: rayon's default (`RAYON_NUM_THREADS`, else one per core). Results do not depend on it.
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+}
+
+/// Sizes the process's rayon pool: `threads` (≥ 1) threads with the calling thread as the first
+/// worker, so kernels called from it run there; 0 leaves rayon's default. Call it once, from the
+/// thread that runs the stage, before any parallel kernel.
+pub fn configure_threads(threads: usize) -> Result<(), rayon::ThreadPoolBuildError> {
+    if threads == 0 {
+        return Ok(());
+    }
+    rayon::ThreadPoolBuilder::new().num_threads(threads).use_current_thread().build_global()
 }
 
 /// Keeps the Chrome-trace writer alive; dropping it writes the end of the JSON and closes the
@@ -100,6 +115,10 @@ where
             return ExitCode::from(CONFIG_EXIT_CODE as u8);
         }
     };
+    if let Err(e) = configure_threads(args.threads) {
+        eprintln!("{process_name}: cannot start {} threads: {e}", args.threads);
+        return ExitCode::from(CONFIG_EXIT_CODE as u8);
+    }
     let config: C = match &args.config {
         Some(path) => match load_config(path) {
             Ok(c) => c,
