@@ -412,6 +412,63 @@ pub fn merge_trace_dir(dir: &Path, out: &Path) -> Result<usize> {
     Ok(files.len())
 }
 
+/// Sums a lockstep tick trace (`runtime::lockstep::TickTrace`, `demait mission --tick-trace`)
+/// by the set of stage kinds each tick woke: for each set its ticks, wall time and share of the
+/// traced wall time, heaviest first; and the master's own activation, wake-up and wait totals.
+/// Lines that do not parse are counted, not fatal (a run killed mid-line leaves one).
+pub fn summarize_tick_trace(path: &Path) -> Result<Value> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading the tick trace {}", path.display()))?;
+    Ok(summarize_tick_lines(&text))
+}
+
+fn summarize_tick_lines(text: &str) -> Value {
+    #[derive(Default)]
+    struct Sums {
+        ticks: u64,
+        step_ns: u64,
+        wait_ns: u64,
+    }
+    let mut by_set: BTreeMap<String, Sums> = BTreeMap::new();
+    let (mut activate_ns, mut notify_ns, mut unparsed) = (0u64, 0u64, 0u64);
+    for line in text.lines().filter(|l| !l.starts_with('#') && !l.trim().is_empty()) {
+        let fields: Vec<&str> = line.split(' ').collect();
+        let numbers: Option<Vec<u64>> = fields.iter().take(6).map(|f| f.parse().ok()).collect();
+        let (Some(n), Some(woken)) = (numbers.filter(|n| n.len() == 6), fields.get(6)) else {
+            unparsed += 1;
+            continue;
+        };
+        let mut kinds: Vec<&str> = woken.split(',').filter(|w| *w != "-").filter_map(|w| w.split_once(':').map(|(_, k)| k)).collect();
+        kinds.sort_unstable();
+        kinds.dedup();
+        let set = if kinds.is_empty() { "(none)".to_string() } else { kinds.join("+") };
+        let sums = by_set.entry(set).or_default();
+        sums.ticks += 1;
+        sums.step_ns += n[2];
+        sums.wait_ns += n[5];
+        activate_ns += n[3];
+        notify_ns += n[4];
+    }
+    let total_ns: u64 = by_set.values().map(|s| s.step_ns).sum();
+    let mut rows: Vec<(String, Sums)> = by_set.into_iter().collect();
+    rows.sort_by(|a, b| b.1.step_ns.cmp(&a.1.step_ns).then_with(|| a.0.cmp(&b.0)));
+    let s = |ns: u64| ns as f64 * 1e-9;
+    json!({
+        "ticks": rows.iter().map(|(_, r)| r.ticks).sum::<u64>(),
+        "wall_s": s(total_ns),
+        "master_activate_s": s(activate_ns),
+        "master_notify_s": s(notify_ns),
+        "unparsed_lines": unparsed,
+        "by_woken_stages": rows.iter().map(|(set, r)| json!({
+            "stages": set,
+            "ticks": r.ticks,
+            "wall_s": s(r.step_ns),
+            "share": if total_ns > 0 { r.step_ns as f64 / total_ns as f64 } else { 0.0 },
+            "mean_ms": r.step_ns as f64 * 1e-6 / r.ticks.max(1) as f64,
+            "wait_s": s(r.wait_ns),
+        })).collect::<Vec<_>>(),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -471,5 +528,25 @@ mod tests {
         assert_eq!(events[2]["ts"], 10.0);
         let b_step = events.iter().find(|e| e["pid"] == 1 && e["ph"] == "B").unwrap();
         assert_eq!(b_step["ts"], 1005.0);
+    }
+
+    #[test]
+    fn a_tick_trace_sums_by_the_set_of_stages_woken() {
+        let text = "# seq sim_ns step_ns activate_ns notify_ns wait_ns woken\n\
+            1 100 1000 10 20 900 0:estimator,1:estimator,0:controller\n\
+            2 200 3000 10 20 2900 1:controller,0:estimator\n\
+            3 300 500 10 20 400 -\n\
+            4 400 2000 10 20 1900 0:controller\n\
+            5 500 12 garbage\n";
+        let v = summarize_tick_lines(text);
+        assert_eq!(v["ticks"], 4);
+        assert_eq!(v["unparsed_lines"], 1);
+        let rows = v["by_woken_stages"].as_array().expect("rows");
+        let names: Vec<&str> = rows.iter().filter_map(|r| r["stages"].as_str()).collect();
+        assert_eq!(names, ["controller+estimator", "controller", "(none)"]);
+        assert_eq!(rows[0]["ticks"], 2);
+        assert!((rows[0]["wall_s"].as_f64().unwrap_or(0.0) - 4e-6).abs() < 1e-15);
+        assert!((rows[0]["share"].as_f64().unwrap_or(0.0) - 4000.0 / 6500.0).abs() < 1e-12);
+        assert!((v["master_activate_s"].as_f64().unwrap_or(0.0) - 40e-9).abs() < 1e-18);
     }
 }

@@ -66,6 +66,12 @@ pub struct MissionArgs {
     /// stage process writes DIR/trace/<process>.json; they are merged onto one time axis here).
     #[arg(long, value_name = "FILE")]
     pub trace: Option<PathBuf>,
+    /// Profile the lockstep clock (multi-process only): the simulator writes DIR/ticks.txt, one
+    /// line per tick with its wall time and the participants it woke
+    /// (`runtime::lockstep::TickTrace`), and DIR/tick-summary.json sums the wall time by the set
+    /// of stage kinds woken.
+    #[arg(long)]
+    pub tick_trace: bool,
     /// Chaos: SIGKILL a random stage of a random robot every this many simulated seconds
     /// (seeded by --seed; multi-process only). `result.json` gains `chaos`.
     #[arg(long, value_name = "SECONDS")]
@@ -86,6 +92,9 @@ pub struct MissionArgs {
     #[arg(long, default_value_t = 1)]
     pub stage_threads: usize,
 }
+
+/// The simulator's tick trace in the output directory (`--tick-trace`).
+const TICK_TRACE_FILE: &str = "ticks.txt";
 
 const SCENARIOS: &[(&str, &str)] = &[
     ("a", include_str!("../scenarios/a.toml")),
@@ -413,7 +422,10 @@ fn write_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs,
             ports.mavlink.to_string(),
             "--radio-base-port".into(),
             ports.radio.to_string(),
-        ],
+        ]
+        .into_iter()
+        .chain(args.tick_trace.then(|| ["--tick-trace".to_string(), out.join(TICK_TRACE_FILE).display().to_string()]).into_iter().flatten())
+        .collect(),
         config: None,
         restart: RestartPolicy::Never,
         backoff_ms: 100,
@@ -806,6 +818,10 @@ pub fn run(args: MissionArgs) -> Result<()> {
     crate::latency::write_json(&args.out, &outcome.latency)?;
     if let (Some(trace), false) = (&args.trace, args.in_process) {
         crate::latency::merge_trace_dir(&args.out.join("trace"), trace)?;
+    }
+    if args.tick_trace && !args.in_process {
+        let summary = crate::latency::summarize_tick_trace(&args.out.join(TICK_TRACE_FILE))?;
+        std::fs::write(args.out.join("tick-summary.json"), serde_json::to_string_pretty(&summary)?)?;
     }
     let path = args.out.join("result.json");
     std::fs::write(&path, serde_json::to_string_pretty(&result)?)?;

@@ -19,7 +19,8 @@ fn run_mission(out: &Path, extra: &[&str]) -> serde_json::Value {
 fn mission_multi_process_and_in_process_agree() {
     let base = std::env::temp_dir().join(format!("demait_mission_test_{}", std::process::id()));
     let first = run_mission(&base.join("p1"), &[]);
-    let second = run_mission(&base.join("p2"), &[]);
+    // two threads per stage and a tick trace must change nothing but the wall time
+    let second = run_mission(&base.join("p2"), &["--stage-threads", "2", "--tick-trace"]);
     let in_process = run_mission(&base.join("ip"), &["--in-process"]);
     assert_eq!(first["host"], "processes");
     assert_eq!(in_process["host"], "in-process");
@@ -30,6 +31,14 @@ fn mission_multi_process_and_in_process_agree() {
     assert_eq!(counters["measurements_lost"], 0, "{counters}");
     assert_eq!(counters["frames_rejected"], 0, "{counters}");
     assert!(first["timeline"].as_array().unwrap().len() >= 3);
+    let ticks: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(base.join("p2/tick-summary.json")).unwrap()).unwrap();
+    assert_eq!(ticks["unparsed_lines"], 0, "{ticks}");
+    assert!(ticks["ticks"].as_u64().unwrap() > 400, "{ticks}");
+    let sets = ticks["by_woken_stages"].as_array().unwrap();
+    let share: f64 = sets.iter().map(|s| s["share"].as_f64().unwrap()).sum();
+    assert!((share - 1.0).abs() < 1e-9, "{ticks}");
+    assert!(sets.iter().any(|s| s["stages"].as_str().unwrap().contains("estimator")), "{ticks}");
     assert!((first["sim_time_s"].as_f64().unwrap() - 40.0).abs() < 0.5);
     // kernel accounting: one entry per process (sim + 6 stages × 3 robots + the mission itself),
     // each with its own peak memory, not the forked parent's (see Supervisor::sample_memory)

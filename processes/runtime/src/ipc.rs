@@ -652,6 +652,8 @@ pub struct MasterOptions {
     pub max_step_ns: u64,
     /// How long to wait for a missing acknowledgement before giving up.
     pub stall_timeout: Duration,
+    /// Write a [`crate::lockstep::TickTrace`] of every tick to this file.
+    pub tick_trace: Option<std::path::PathBuf>,
 }
 
 impl IpcHost {
@@ -660,14 +662,17 @@ impl IpcHost {
     /// acknowledges; time advances to the earliest wake-up. A termination request (SIGTERM) ends
     /// the run early with a shutdown tick, so every participant exits cleanly.
     pub fn run_master(mut self, options: MasterOptions) -> Result<crate::lockstep::MasterReport, crate::lockstep::LockstepError> {
-        use crate::lockstep::{next_tick_ns, LockstepError, LockstepMaster, MasterReport};
+        use crate::lockstep::{next_tick_ns, LockstepError, LockstepMaster, MasterReport, TickTrace};
+        let mut trace = options.tick_trace.as_deref().map(TickTrace::create).transpose()?;
         let mut master = LockstepMaster::new(&self.node, options.participants.iter().copied(), options.stall_timeout)?;
         self.stage.link_peers(&mut |agent, kind| master.report_links_of(agent, kind));
         master.tick(&self.node, 0, false, &[])?; // start barrier: everyone attached
         let mut now = 0u64;
         let mut terminated = false;
         loop {
+            let activate_started = std::time::Instant::now();
             let (_, own_published) = self.activate(now, Some(now))?;
+            let activate_ns = activate_started.elapsed().as_nanos() as u64;
             self.stage.link_writes(&mut |agent, kind| master.wake_for_link(agent, kind));
             self.publish_health(now, health_state::READY);
             let own_published = self.published_service_ids(own_published);
@@ -679,6 +684,9 @@ impl IpcHost {
                 }
                 Err(e) => return Err(e),
             };
+            if let Some(trace) = trace.as_mut() {
+                trace.record(&master, now, activate_ns, &outcome);
+            }
             if self.node.wait(Duration::ZERO).is_err() {
                 terminated = true;
                 break;
@@ -691,6 +699,9 @@ impl IpcHost {
         let shutdown_at = now + 1;
         // Participants may already be gone after a termination request; do not wait long for them.
         let _ = master.tick(&self.node, shutdown_at, true, &[]);
+        if let Some(trace) = trace.as_mut() {
+            trace.finish();
+        }
         Ok(MasterReport { ticks: master.next_seq(), end_ns: now, slow_ticks: master.slow_ticks, terminated })
     }
 }

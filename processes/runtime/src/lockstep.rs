@@ -35,6 +35,14 @@ pub enum LockstepError {
     /// The process was asked to terminate.
     #[error("terminated while waiting for acknowledgements")]
     Terminated,
+    /// The tick trace file could not be created.
+    #[error("cannot create the tick trace {path:?}: {source}")]
+    TickTrace {
+        /// The file asked for.
+        path: std::path::PathBuf,
+        /// Why it failed.
+        source: std::io::Error,
+    },
 }
 
 /// What the participants reported for one tick.
@@ -44,6 +52,11 @@ pub struct TickOutcome {
     pub next_wakeup_ns: Option<u64>,
     /// Messages published while handling the tick.
     pub published: u32,
+    /// Wall time spent waking the participants (ns): on a busy host a woken participant may run
+    /// before the master wakes the next one, so this includes some of their work.
+    pub notify_ns: u64,
+    /// Wall time from the last wake-up to the last acknowledgement (ns).
+    pub wait_ns: u64,
 }
 
 /// What the master knows of one participant between ticks.
@@ -85,6 +98,8 @@ pub struct LockstepMaster {
     pub slow_ticks: u64,
     /// Participant activations, summed over ticks (each participant once per tick it ran).
     pub activations: u64,
+    /// The participants woken at the last tick, as (agent, stage code).
+    last_woken: BTreeSet<(u32, u32)>,
 }
 
 impl core::fmt::Debug for LockstepMaster {
@@ -128,6 +143,7 @@ impl LockstepMaster {
             stall_timeout,
             slow_ticks: 0,
             activations: 0,
+            last_woken: BTreeSet::new(),
         })
     }
 
@@ -146,6 +162,11 @@ impl LockstepMaster {
         if let Some(p) = self.participants.get_mut(&(agent, stage.code())) {
             p.has_input = true;
         }
+    }
+
+    /// The participants woken at the last tick, in (agent, stage) order.
+    pub fn last_woken(&self) -> impl Iterator<Item = (u32, StageKind)> + '_ {
+        self.last_woken.iter().map(|&(agent, code)| (agent, StageKind::from_code(code).unwrap_or(StageKind::Test)))
     }
 
     /// The number of the next tick.
@@ -185,12 +206,14 @@ impl LockstepMaster {
                 t.wake = wake;
             })
             .map_err(|e| LockstepError::Publish(e.to_string()))?;
+        let notify_started = Instant::now();
         self.notify(&expected);
         let mut acked: BTreeSet<(u32, u32)> = BTreeSet::new();
-        let mut outcome = TickOutcome { next_wakeup_ns: None, published: 0 };
+        let mut outcome = TickOutcome { next_wakeup_ns: None, published: 0, notify_ns: 0, wait_ns: 0 };
         let mut published_services: BTreeSet<u64> = own_published.iter().copied().collect();
         let mut everything_published = false;
         let started = Instant::now();
+        outcome.notify_ns = started.duration_since(notify_started).as_nanos() as u64;
         let mut last_progress = started;
         loop {
             let participants = &mut self.participants;
@@ -253,9 +276,11 @@ impl LockstepMaster {
                 outcome.next_wakeup_ns = Some(outcome.next_wakeup_ns.map_or(p.next_wakeup_ns, |w| w.min(p.next_wakeup_ns)));
             }
         }
-        if started.elapsed() > Duration::from_millis(10) {
+        outcome.wait_ns = started.elapsed().as_nanos() as u64;
+        if outcome.wait_ns > 10_000_000 {
             self.slow_ticks += 1;
         }
+        self.last_woken = expected;
         Ok(outcome)
     }
 
@@ -279,6 +304,73 @@ pub fn next_tick_ns(now_ns: u64, own_wakeup_ns: Option<u64>, participants_wakeup
         .filter(|&w| w != NO_WAKEUP)
         .map(|w| w.max(now_ns + 1))
         .fold(limit, u64::min)
+}
+
+/// One line per tick of where the wall time went, for profiling a lockstep run
+/// (`demait-sim --tick-trace FILE`; `demait mission --tick-trace` summarizes it). Columns,
+/// space-separated: tick number, simulated time (ns), the tick's wall time from the previous
+/// tick's end (ns; the master's own activation, the wake-ups and the wait), the master's own
+/// activation (ns), [`TickOutcome::notify_ns`], [`TickOutcome::wait_ns`], and the participants
+/// woken as `agent:stage` separated by commas (`-` for none). Wall times are not reproducible;
+/// the simulated columns and the woken sets are.
+pub struct TickTrace {
+    out: Option<std::io::BufWriter<std::fs::File>>,
+    last_end: Instant,
+}
+
+impl core::fmt::Debug for TickTrace {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("TickTrace").field("writing", &self.out.is_some()).finish()
+    }
+}
+
+/// The first line of a tick trace.
+pub const TICK_TRACE_HEADER: &str = "# seq sim_ns step_ns activate_ns notify_ns wait_ns woken";
+
+impl TickTrace {
+    /// Creates `path` and writes the header.
+    pub fn create(path: &std::path::Path) -> Result<Self, LockstepError> {
+        use std::io::Write;
+        let error = |source| LockstepError::TickTrace { path: path.to_path_buf(), source };
+        let mut out = std::io::BufWriter::new(std::fs::File::create(path).map_err(error)?);
+        writeln!(out, "{TICK_TRACE_HEADER}").map_err(error)?;
+        Ok(Self { out: Some(out), last_end: Instant::now() })
+    }
+
+    /// Appends the tick `master` just ran. A write error ends the trace (logged once), not the run.
+    pub fn record(&mut self, master: &LockstepMaster, now_ns: u64, activate_ns: u64, outcome: &TickOutcome) {
+        use std::io::Write;
+        let end = Instant::now();
+        let step_ns = end.duration_since(self.last_end).as_nanos() as u64;
+        self.last_end = end;
+        let Some(out) = self.out.as_mut() else { return };
+        let mut woken = String::new();
+        for (agent, stage) in master.last_woken() {
+            if !woken.is_empty() {
+                woken.push(',');
+            }
+            woken.push_str(&format!("{agent}:{}", stage.name()));
+        }
+        if woken.is_empty() {
+            woken.push('-');
+        }
+        let seq = master.next_seq().saturating_sub(1);
+        let line = writeln!(out, "{seq} {now_ns} {step_ns} {activate_ns} {} {} {woken}", outcome.notify_ns, outcome.wait_ns);
+        if let Err(e) = line {
+            tracing::warn!(error = %e, "tick trace write failed: trace ends here");
+            self.out = None;
+        }
+    }
+
+    /// Flushes what is buffered (also done on drop, without the error).
+    pub fn finish(&mut self) {
+        use std::io::Write;
+        if let Some(out) = self.out.as_mut() {
+            if let Err(e) = out.flush() {
+                tracing::warn!(error = %e, "tick trace flush failed");
+            }
+        }
+    }
 }
 
 /// How a lockstep master run ended.

@@ -304,7 +304,7 @@ impl InProcess {
     /// Activates the stages due at `now_ns` (each sees what was sent before `now_ns`): those
     /// that need every tick, and the others when they have a due input or timer.
     pub fn tick(&mut self, now_ns: u64) -> Result<TickOutcome, StageError> {
-        let mut outcome = TickOutcome { next_wakeup_ns: None, published: 0 };
+        let mut outcome = TickOutcome { next_wakeup_ns: None, published: 0, notify_ns: 0, wait_ns: 0 };
         let mut link_writes: Vec<(u32, StageKind)> = Vec::new();
         if !self.link_peers_read {
             self.link_peers_read = true;

@@ -82,6 +82,10 @@ struct Args {
     /// How long to wait for a participant's acknowledgement before giving up (s).
     #[arg(long, default_value_t = 30.0)]
     stall_timeout_s: f64,
+    /// Write one line per tick of where the wall time went to this file
+    /// (`runtime::lockstep::TickTrace`; `demait mission --tick-trace` summarizes it).
+    #[arg(long)]
+    tick_trace: Option<PathBuf>,
 }
 
 fn loopback(port: u16) -> SocketAddr {
@@ -177,7 +181,8 @@ fn main() -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
-    let master = MasterOptions { participants, end_ns, max_step_ns: max_step.as_nanos() as u64, stall_timeout };
+    let master =
+        MasterOptions { participants, end_ns, max_step_ns: max_step.as_nanos() as u64, stall_timeout, tick_trace: args.tick_trace.clone() };
     match host.run_master(master) {
         Ok(report) => {
             tracing::info!(
