@@ -667,6 +667,9 @@ impl IpcHost {
         let mut master = LockstepMaster::new(&self.node, options.participants.iter().copied(), options.stall_timeout)?;
         self.stage.link_peers(&mut |agent, kind| master.report_links_of(agent, kind));
         master.tick(&self.node, 0, false, &[])?; // start barrier: everyone attached
+        if let Some(trace) = trace.as_mut() {
+            trace.start();
+        }
         let mut now = 0u64;
         let mut terminated = false;
         loop {

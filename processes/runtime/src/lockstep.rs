@@ -337,6 +337,12 @@ impl TickTrace {
         Ok(Self { out: Some(out), last_end: Instant::now() })
     }
 
+    /// Starts the first tick's wall time now: call it after the start barrier, whose wait is
+    /// the processes' start-up, not a tick's work.
+    pub fn start(&mut self) {
+        self.last_end = Instant::now();
+    }
+
     /// Appends the tick `master` just ran. A write error ends the trace (logged once), not the run.
     pub fn record(&mut self, master: &LockstepMaster, now_ns: u64, activate_ns: u64, outcome: &TickOutcome) {
         use std::io::Write;
@@ -344,18 +350,14 @@ impl TickTrace {
         let step_ns = end.duration_since(self.last_end).as_nanos() as u64;
         self.last_end = end;
         let Some(out) = self.out.as_mut() else { return };
-        let mut woken = String::new();
-        for (agent, stage) in master.last_woken() {
-            if !woken.is_empty() {
-                woken.push(',');
-            }
-            woken.push_str(&format!("{agent}:{}", stage.name()));
-        }
-        if woken.is_empty() {
-            woken.push('-');
-        }
         let seq = master.next_seq().saturating_sub(1);
-        let line = writeln!(out, "{seq} {now_ns} {step_ns} {activate_ns} {} {} {woken}", outcome.notify_ns, outcome.wait_ns);
+        let mut line = write!(out, "{seq} {now_ns} {step_ns} {activate_ns} {} {} ", outcome.notify_ns, outcome.wait_ns);
+        let mut separator = "";
+        for (agent, stage) in master.last_woken() {
+            line = line.and_then(|()| write!(out, "{separator}{agent}:{}", stage.name()));
+            separator = ",";
+        }
+        line = line.and_then(|()| writeln!(out, "{}", if separator.is_empty() { "-" } else { "" }));
         if let Err(e) = line {
             tracing::warn!(error = %e, "tick trace write failed: trace ends here");
             self.out = None;
