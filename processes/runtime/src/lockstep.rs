@@ -5,8 +5,8 @@ use crate::ipc::{HostError, TopicPublisher, TopicSubscriber};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use ipc_types::{
-    open_stage_wake, stage_wake_service_name, wake_slot, ClockTickTopic, StageKind, TickAckTopic, ACK_SERVICES, EVERY_TICK_NO,
-    EVERY_TICK_UNLESS_LINK_REPORTED, JOIN_SEQ, NO_WAKEUP, WAKE_WORDS,
+    open_stage_wake, stage_wake_service_name, wake_slot, ClockTickTopic, StageKind, TickAck, TickAckTopic, ACK_SERVICES,
+    EVERY_TICK_NO, EVERY_TICK_UNLESS_LINK_REPORTED, JOIN_SEQ, NO_WAKEUP, WAKE_WORDS,
 };
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::{Duration, Instant};
@@ -63,6 +63,14 @@ pub struct TickOutcome {
 struct Participant {
     /// Its notifier on the participant's wake-up event.
     wake: Notifier<ipc::Service>,
+    /// When it runs next.
+    schedule: Schedule,
+}
+
+/// When a participant runs next, as its acknowledgements told (the master's bookkeeping,
+/// apart from the iceoryx2 ports so that it can be tested alone).
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct Schedule {
     /// Runs at every tick (not event-driven, polls links, or not heard from yet).
     every_tick: bool,
     /// Its timer, as of its last acknowledgement.
@@ -77,9 +85,61 @@ struct Participant {
     link_reported: bool,
 }
 
-impl Participant {
+impl Schedule {
+    /// Not heard from yet: it runs at the first tick.
+    fn new() -> Self {
+        Self {
+            every_tick: true,
+            next_wakeup_ns: 0,
+            soft_wakeup_ns: NO_WAKEUP,
+            has_input: true,
+            inputs: Vec::new(),
+            link_reported: false,
+        }
+    }
+
     fn runs_at(&self, now_ns: u64) -> bool {
         self.every_tick || self.has_input || self.next_wakeup_ns <= now_ns || self.soft_wakeup_ns <= now_ns
+    }
+
+    fn every_tick_of(&self, ack: &TickAck) -> bool {
+        match ack.every_tick {
+            EVERY_TICK_NO => false,
+            EVERY_TICK_UNLESS_LINK_REPORTED => !self.link_reported,
+            _ => true,
+        }
+    }
+
+    fn inputs_of(ack: &TickAck) -> &[u64] {
+        &ack.input_services[..(ack.input_service_count as usize).min(ACK_SERVICES)]
+    }
+
+    /// The first acknowledgement of tick `seq` under this key: it replaces what the previous
+    /// run reported.
+    fn record(&mut self, ack: &TickAck, seq: u64) {
+        self.next_wakeup_ns = ack.next_wakeup_ns;
+        self.soft_wakeup_ns = ack.soft_wakeup_ns;
+        self.every_tick = self.every_tick_of(ack);
+        // the barrier is no run: everyone runs at the first tick
+        self.has_input = ack.pending_input != 0 || seq == 0;
+        self.inputs = Self::inputs_of(ack).to_vec();
+    }
+
+    /// Another acknowledgement under a key already recorded: a second instance of the stage
+    /// (a hot swap's make-before-break overlap, or a restart that read an older tick from
+    /// history). Both instances listen to the key's wake-ups, so the key runs whenever either
+    /// needs it: the earlier timers, either's inputs. Keeping only the first (as before) let
+    /// the new instance's idle timer hide the old one's replanning timer mid-swap.
+    fn merge(&mut self, ack: &TickAck) {
+        self.next_wakeup_ns = self.next_wakeup_ns.min(ack.next_wakeup_ns);
+        self.soft_wakeup_ns = self.soft_wakeup_ns.min(ack.soft_wakeup_ns);
+        self.every_tick |= self.every_tick_of(ack);
+        self.has_input |= ack.pending_input != 0;
+        for id in Self::inputs_of(ack) {
+            if !self.inputs.contains(id) {
+                self.inputs.push(*id);
+            }
+        }
     }
 }
 
@@ -123,17 +183,7 @@ impl LockstepMaster {
                 .notifier_builder()
                 .create()
                 .map_err(|e| HostError::Port { service: stage_wake_service_name(agent, stage), reason: format!("{e:?}") })?;
-            let participant =
-                Participant {
-                wake,
-                every_tick: true,
-                next_wakeup_ns: 0,
-                soft_wakeup_ns: NO_WAKEUP,
-                has_input: true,
-                inputs: Vec::new(),
-                link_reported: false,
-            };
-            table.insert((agent, stage.code()), participant);
+            table.insert((agent, stage.code()), Participant { wake, schedule: Schedule::new() });
         }
         Ok(Self {
             tick_out: TopicPublisher::new(node, 0)?,
@@ -152,7 +202,7 @@ impl LockstepMaster {
     /// ticks, its timer's and its inputs'.
     pub fn report_links_of(&mut self, agent: u32, stage: StageKind) {
         if let Some(p) = self.participants.get_mut(&(agent, stage.code())) {
-            p.link_reported = true;
+            p.schedule.link_reported = true;
         }
     }
 
@@ -160,7 +210,7 @@ impl LockstepMaster {
     /// the master's own stage wrote to its external link ([`crate::Stage::link_writes`]).
     pub fn wake_for_link(&mut self, agent: u32, stage: StageKind) {
         if let Some(p) = self.participants.get_mut(&(agent, stage.code())) {
-            p.has_input = true;
+            p.schedule.has_input = true;
         }
     }
 
@@ -189,7 +239,7 @@ impl LockstepMaster {
         self.seq += 1;
         let wake_all = seq == 0 || shutdown;
         let expected: BTreeSet<(u32, u32)> =
-            self.participants.iter().filter(|(_, p)| wake_all || p.runs_at(now_ns)).map(|(&key, _)| key).collect();
+            self.participants.iter().filter(|(_, p)| wake_all || p.schedule.runs_at(now_ns)).map(|(&key, _)| key).collect();
         self.activations += expected.len() as u64;
         let mut wake = [0u64; WAKE_WORDS];
         for &(agent, code) in &expected {
@@ -222,26 +272,21 @@ impl LockstepMaster {
                 if ack.header.seq == JOIN_SEQ {
                     // a restarted participant: its first run is at the next tick
                     if let Some(p) = participants.get_mut(&key) {
-                        p.has_input = true;
+                        p.schedule.has_input = true;
                     }
                     return;
                 }
-                if ack.header.seq != seq || !expected.contains(&key) || !acked.insert(key) {
+                let Some(p) = participants.get_mut(&key) else { return };
+                let first = ack.header.seq == seq && expected.contains(&key) && acked.insert(key);
+                if first {
+                    p.schedule.record(ack, seq);
+                } else if ack.header.seq <= seq {
+                    // a second instance under this key, this tick or a late one
+                    p.schedule.merge(ack);
+                } else {
                     return;
                 }
-                let Some(p) = participants.get_mut(&key) else { return };
                 outcome.published += ack.published;
-                p.next_wakeup_ns = ack.next_wakeup_ns;
-                p.soft_wakeup_ns = ack.soft_wakeup_ns;
-                p.every_tick = match ack.every_tick {
-                    EVERY_TICK_NO => false,
-                    EVERY_TICK_UNLESS_LINK_REPORTED => !p.link_reported,
-                    _ => true,
-                };
-                // the barrier is no run: everyone runs at the first tick
-                p.has_input = ack.pending_input != 0 || seq == 0;
-                let inputs = ack.input_service_count as usize;
-                p.inputs = ack.input_services[..inputs.min(ACK_SERVICES)].to_vec();
                 let published = ack.published_service_count as usize;
                 everything_published |= published > ACK_SERVICES;
                 published_services.extend(&ack.published_services[..published.min(ACK_SERVICES)]);
@@ -268,6 +313,7 @@ impl LockstepMaster {
             }
         }
         for p in self.participants.values_mut() {
+            let p = &mut p.schedule;
             if everything_published || p.inputs.iter().any(|id| published_services.contains(id)) {
                 p.has_input = true;
             }
@@ -400,5 +446,52 @@ mod tests {
         // a wake-up in the past or now still moves time forward
         assert_eq!(next_tick_ns(100, Some(50), None, 1000), 101);
         assert_eq!(next_tick_ns(100, Some(NO_WAKEUP), None, 1000), 1100);
+    }
+
+    fn ack(next_wakeup_ns: u64, pending_input: u32, inputs: &[u64]) -> TickAck {
+        let mut a = TickAck { next_wakeup_ns, soft_wakeup_ns: NO_WAKEUP, every_tick: EVERY_TICK_NO, pending_input, ..Default::default() };
+        a.input_service_count = inputs.len() as u32;
+        a.input_services[..inputs.len()].copy_from_slice(inputs);
+        a
+    }
+
+    #[test]
+    fn a_second_instance_keeps_its_timer_and_inputs_under_a_shared_key() {
+        // mid-swap: the new planner waits for input, the old one replans at 7 s
+        let (new_instance, old_instance) = (ack(NO_WAKEUP, 0, &[11]), ack(7_000, 0, &[11, 12]));
+        for (first, second) in [(new_instance, old_instance), (old_instance, new_instance)] {
+            let mut s = Schedule::new();
+            s.record(&first, 5);
+            s.merge(&second);
+            assert_eq!(s.next_wakeup_ns, 7_000, "the earlier timer wins, whichever instance acked first");
+            assert!(!s.every_tick && !s.has_input);
+            assert_eq!(s.inputs.len(), 2);
+            assert!(s.inputs.contains(&11) && s.inputs.contains(&12));
+            assert!(!s.runs_at(6_999) && s.runs_at(7_000));
+        }
+    }
+
+    #[test]
+    fn the_first_ack_of_a_tick_replaces_the_last_run_and_merges_only_add() {
+        let mut s = Schedule::new();
+        assert!(s.runs_at(0), "not heard from yet: runs at the first tick");
+        s.record(&ack(9_000, 0, &[3]), 1);
+        assert_eq!((s.next_wakeup_ns, s.has_input, s.every_tick), (9_000, false, false));
+        // a later run's first ack may move the timer later: it is the stage's own word
+        s.record(&ack(20_000, 0, &[3]), 2);
+        assert_eq!(s.next_wakeup_ns, 20_000);
+        // a merge never makes it run less
+        s.merge(&ack(NO_WAKEUP, 1, &[]));
+        assert_eq!(s.next_wakeup_ns, 20_000);
+        assert!(s.has_input && s.inputs == vec![3]);
+        let mut linked = Schedule::new();
+        linked.link_reported = true;
+        let mut polling = ack(NO_WAKEUP, 0, &[]);
+        polling.every_tick = EVERY_TICK_UNLESS_LINK_REPORTED;
+        linked.record(&polling, 1);
+        assert!(!linked.every_tick, "the master reports its link writes");
+        polling.every_tick = ipc_types::EVERY_TICK_YES;
+        linked.merge(&polling);
+        assert!(linked.every_tick);
     }
 }
