@@ -72,6 +72,11 @@ pub struct MissionArgs {
     /// of stage kinds woken.
     #[arg(long)]
     pub tick_trace: bool,
+    /// Study the planner's input (in-process only): every this many simulated seconds write
+    /// each robot's newest clustered belief to DIR/clusters/a<N>-<T>s.json, in the form
+    /// `demait tool infomap --belief` and `demait tool mi --belief` read.
+    #[arg(long, value_name = "SECONDS")]
+    pub dump_clusters_every_s: Option<f64>,
     /// Chaos: SIGKILL a random stage of a random robot every this many simulated seconds
     /// (seeded by --seed; multi-process only). `result.json` gains `chaos`.
     #[arg(long, value_name = "SECONDS")]
@@ -681,6 +686,7 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
     let mut truth = host.probe::<GroundTruthTopic>(0);
     let mut own: Vec<_> = (0..agents).map(|a| host.probe::<ipc_types::MeasurementTopic>(a)).collect();
     let mut team: Vec<_> = (0..agents).map(|a| host.probe::<ipc_types::TeamMeasurementTopic>(a)).collect();
+    let mut clusters = ClusterDump::new(args, agents, &host)?;
     let mut outcome = Outcome::default();
     let started = Instant::now();
     let mut last_progress = Instant::now();
@@ -696,6 +702,9 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
             t.drain(|m| outcome.deliveries.record(agent, m));
         }
         outcome.last_active_tick_ns = Some(now);
+        if let Some(dump) = clusters.as_mut() {
+            dump.poll(now);
+        }
         truth.drain(|t| record_truth(&mut outcome, t));
         outcome.sim_end_ns = outcome.sim_end_ns.max(now);
         if !args.quiet {
@@ -724,6 +733,51 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
     Ok(outcome)
 }
 
+/// `--dump-clusters-every-s`: each robot's newest clustered belief, written at a fixed period.
+struct ClusterDump {
+    probes: Vec<runtime::memory::Probe<ipc_types::ClusteredBeliefTopic>>,
+    newest: Vec<Option<Box<ipc_types::ClusteredBelief>>>,
+    dir: PathBuf,
+    period_ns: u64,
+    next_ns: u64,
+}
+
+impl ClusterDump {
+    fn new(args: &MissionArgs, agents: u32, host: &runtime::memory::InProcess) -> Result<Option<Self>> {
+        let Some(period_s) = args.dump_clusters_every_s else { return Ok(None) };
+        if !(period_s.is_finite() && period_s > 0.0) {
+            bail!("--dump-clusters-every-s {period_s}: a positive number of seconds");
+        }
+        let dir = args.out.join("clusters");
+        std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let period_ns = (period_s * 1e9) as u64;
+        let probes = (0..agents).map(|a| host.probe::<ipc_types::ClusteredBeliefTopic>(a)).collect();
+        Ok(Some(Self { probes, newest: vec![None; agents as usize], dir, period_ns, next_ns: period_ns }))
+    }
+
+    fn poll(&mut self, now_ns: u64) {
+        for (probe, newest) in self.probes.iter_mut().zip(self.newest.iter_mut()) {
+            probe.drain(|b| *newest = Some(Box::new(*b)));
+        }
+        while now_ns >= self.next_ns {
+            let t_s = self.next_ns / 1_000_000_000;
+            for (agent, belief) in self.newest.iter().enumerate() {
+                let Some(b) = belief else { continue };
+                let k = (b.cluster_count as usize).min(ipc_types::MAX_CLUSTERS);
+                let json = serde_json::json!({
+                    "centroids": b.centroids[..k].to_vec(),
+                    "weights": b.weights[..k].to_vec(),
+                });
+                let path = self.dir.join(format!("a{agent}-{t_s}s.json"));
+                if let Err(e) = std::fs::write(&path, json.to_string()) {
+                    eprintln!("cannot write {}: {e}", path.display());
+                }
+            }
+            self.next_ns += self.period_ns;
+        }
+    }
+}
+
 fn counter_sum(counters: &BTreeMap<String, u64>, stage: &str, name: &str) -> u64 {
     counters.iter().filter(|(k, _)| k.split('.').nth(1) == Some(stage) && k.ends_with(&format!(".{name}"))).map(|(_, v)| v).sum()
 }
@@ -739,6 +793,9 @@ pub fn check_planner(planner: &str) -> Result<()> {
 /// Runs a mission.
 pub fn run(args: MissionArgs) -> Result<()> {
     check_planner(&args.planner)?;
+    if !args.in_process && args.dump_clusters_every_s.is_some() {
+        bail!("--dump-clusters-every-s reads the beliefs in-process: add --in-process");
+    }
     if args.in_process && (args.chaos_kill_every.is_some() || !args.swap_at.is_empty()) {
         bail!("--chaos-kill-every and --swap-at act on processes: they need the multi-process mission (drop --in-process)");
     }

@@ -21,7 +21,8 @@ fn mission_multi_process_and_in_process_agree() {
     let first = run_mission(&base.join("p1"), &[]);
     // two threads per stage and a tick trace must change nothing but the wall time
     let second = run_mission(&base.join("p2"), &["--stage-threads", "2", "--tick-trace"]);
-    let in_process = run_mission(&base.join("ip"), &["--in-process"]);
+    // dumping the clustered beliefs only reads them
+    let in_process = run_mission(&base.join("ip"), &["--in-process", "--dump-clusters-every-s", "10"]);
     assert_eq!(first["host"], "processes");
     assert_eq!(in_process["host"], "in-process");
     assert_eq!(first["digest"], second["digest"], "two multi-process runs differ");
@@ -40,6 +41,15 @@ fn mission_multi_process_and_in_process_agree() {
     assert!((share - 1.0).abs() < 1e-9, "{ticks}");
     assert!(sets.iter().any(|s| s["stages"].as_str().unwrap().contains("estimator")), "{ticks}");
     assert!((first["sim_time_s"].as_f64().unwrap() - 40.0).abs() < 0.5);
+    for agent in 0..3 {
+        for t in [10, 20, 30] {
+            let path = base.join(format!("ip/clusters/a{agent}-{t}s.json"));
+            let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            let belief: waypoint_optimizer::mutual_information::ClusterBelief = serde_json::from_str(&text).unwrap();
+            assert_eq!(belief.len(), 100, "{}", path.display());
+            assert!((belief.weights.iter().sum::<f64>() - 1.0).abs() < 1e-9);
+        }
+    }
     // kernel accounting: one entry per process (sim + 6 stages × 3 robots + the mission itself),
     // each with its own peak memory, not the forked parent's (see Supervisor::sample_memory)
     let processes = first["processes"].as_array().unwrap();
