@@ -597,9 +597,6 @@ mod tests {
         }
     }
 
-    /// The prepared per-cluster plume gives bit-identical predictions to gas_model's
-    /// per-position eq 8 (including the clamped case inside the sensor radius, the source
-    /// itself, underflow far away and degenerate D, τ, Q).
     /// Source terms drawn over (a little beyond) the prior ranges of a 50 × 50 m search.
     fn random_source_terms(rng: &mut impl rand::Rng) -> SourceTerms {
         [
@@ -614,6 +611,9 @@ mod tests {
         ]
     }
 
+    /// The prepared per-cluster plume gives bit-identical predictions to gas_model's
+    /// per-position eq 8 (including the clamped case inside the sensor radius, the source
+    /// itself, underflow far away and degenerate D, τ, Q).
     #[test]
     fn predict_row_is_bit_identical_to_predict() {
         use rand::{Rng, SeedableRng};
