@@ -36,3 +36,12 @@ def hold_end(x):
     return any(e is None or e >= int(x['sim_time_s'] * 1e9) - 1 for s, e in iv)
 print(f'holding at the end: {la} {sum(hold_end(a[i]) for i in idx)}/{n}, {lb} {sum(hold_end(b[i]) for i in idx)}/{n}')
 print(f'median trial CPU: {la} {st.median(ca):.1f} s, {lb} {st.median(cb):.1f} s (as measured on the machine of each arm)')
+# A miss whose final σ is still near the prior's (~20 m) never localized anything: the team did not
+# meet the plume (session 14: the robots patrol the area's edges, chasing hypotheses whose plumes
+# leave the area). The others localized but did not hold the criterion for the window.
+def misses(r):
+    m = [i for i in idx if not r[i]['found']]
+    return [i for i in m if r[i]['final_std_m'] > 10.0], [i for i in m if r[i]['final_std_m'] <= 10.0]
+for label, r in ((la, a), (lb, b)):
+    never, lapsed = misses(r)
+    print(f'misses of {label}: never converged (final σ > 10 m) {never}, converged but not held {lapsed}')
