@@ -764,12 +764,14 @@ impl ClusterDump {
             for (agent, belief) in self.newest.iter().enumerate() {
                 let Some(b) = belief else { continue };
                 let k = (b.cluster_count as usize).min(ipc_types::MAX_CLUSTERS);
-                let json = serde_json::json!({
-                    "centroids": b.centroids[..k].to_vec(),
-                    "weights": b.weights[..k].to_vec(),
-                });
+                // the tools' own type, so the file format cannot drift from what they read
+                let belief = waypoint_optimizer::mutual_information::ClusterBelief {
+                    centroids: b.centroids[..k].to_vec(),
+                    weights: b.weights[..k].to_vec(),
+                };
                 let path = self.dir.join(format!("a{agent}-{t_s}s.json"));
-                if let Err(e) = std::fs::write(&path, json.to_string()) {
+                let written = serde_json::to_string(&belief).map_err(std::io::Error::other).and_then(|j| std::fs::write(&path, j));
+                if let Err(e) = written {
                     eprintln!("cannot write {}: {e}", path.display());
                 }
             }
