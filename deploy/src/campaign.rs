@@ -93,6 +93,9 @@ pub struct RunArgs {
     /// As `demait mission --estimator-walk-interval-s`.
     #[arg(long, value_name = "SECONDS")]
     pub estimator_walk_interval_s: Option<f64>,
+    /// As `demait mission --replanning-rate-hz`.
+    #[arg(long, value_name = "HZ")]
+    pub replanning_rate_hz: Option<f64>,
     /// rate | filament (default: the scenario's).
     #[arg(long)]
     pub plume: Option<String>,
@@ -153,6 +156,9 @@ pub struct CampaignInfo {
     /// The interval the estimator's walk σ are per (s), when overridden.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub estimator_walk_interval_s: Option<f64>,
+    /// f_p (Hz), when overridden.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replanning_rate_hz: Option<f64>,
     /// Source terms drawn per trial over Table 2(e)'s ranges.
     pub random_source: bool,
     /// Step of the curves (s).
@@ -313,6 +319,7 @@ fn mission_args(a: &RunArgs, planner: &str, seed: u64) -> Result<MissionArgs> {
     m.particles = a.particles;
     m.estimator_update_interval_s = a.estimator_update_interval_s;
     m.estimator_walk_interval_s = a.estimator_walk_interval_s;
+    m.replanning_rate_hz = a.replanning_rate_hz;
     m.quiet = true;
     Ok(m)
 }
@@ -428,6 +435,7 @@ fn run_trials(a: &RunArgs) -> Result<()> {
         particles: a.particles,
         estimator_update_interval_s: a.estimator_update_interval_s,
         estimator_walk_interval_s: a.estimator_walk_interval_s,
+        replanning_rate_hz: a.replanning_rate_hz,
         random_source,
         curve_step_s: summary::CURVE_STEP_S,
     };
@@ -710,6 +718,7 @@ mod tests {
             particles: Some(300),
             estimator_update_interval_s: Some(1.5),
             estimator_walk_interval_s: Some(0.25),
+            replanning_rate_hz: Some(0.5),
             plume: None,
             agents: Some(2),
             random_source: false,
@@ -720,7 +729,8 @@ mod tests {
         let m = mission_args(&a, "raster", 9).unwrap();
         assert!(m.in_process && m.full && m.quiet);
         assert_eq!((m.scenario.as_str(), m.planner.as_str(), m.seed, m.particles, m.agents), ("b", "raster", 9, Some(300), Some(2)));
-        assert_eq!(m.estimator_overrides().update_min_interval_s, Some(1.5));
-        assert_eq!(m.estimator_overrides().walk_per_interval_s, Some(0.25));
+        assert_eq!(m.stage_overrides().update_min_interval_s, Some(1.5));
+        assert_eq!(m.stage_overrides().walk_per_interval_s, Some(0.25));
+        assert_eq!(m.stage_overrides().replanning_rate_hz, Some(0.5));
     }
 }

@@ -62,6 +62,12 @@ pub struct MissionArgs {
     /// Δt since its previous update (its `random_walk.per_interval_s`; 0 = per update).
     #[arg(long, value_name = "SECONDS")]
     pub estimator_walk_interval_s: Option<f64>,
+    /// f_p, the MI planner's replanning rate (Hz; the waypoint optimizer's `replanning_rate_hz`,
+    /// default its own). The estimator's clustered belief, which only the replanning reads, is
+    /// then published at most once per 1/f_p (its `clustered_belief_min_interval_s`), and the
+    /// controller holds position after three missed replans, 3/f_p (its `trajectory_max_age_s`).
+    #[arg(long, value_name = "HZ")]
+    pub replanning_rate_hz: Option<f64>,
     /// Write the stage-step tracing spans as Chrome-trace / Perfetto JSON to this file (each
     /// stage process writes DIR/trace/<process>.json; they are merged onto one time axis here).
     #[arg(long, value_name = "FILE")]
@@ -135,30 +141,39 @@ pub fn load_scenario(args: &MissionArgs) -> Result<sim::world::Scenario> {
             other => bail!("--plume {other:?}: rate or filament"),
         };
     }
+    if let Some(hz) = args.replanning_rate_hz {
+        if !(hz.is_finite() && hz > 0.0) {
+            bail!("--replanning-rate-hz {hz}: a positive rate");
+        }
+    }
     scenario.duration_s = args.duration_s;
     scenario.seed = args.seed;
     scenario.validate().map_err(|e| anyhow!("scenario: {e}"))?;
     Ok(scenario)
 }
 
-/// The estimator settings a mission or campaign may override (`None`: the stage's default).
+/// The stage settings a mission or campaign may override (`None`: the stage's default).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct EstimatorOverrides {
+pub struct StageOverrides {
     /// Particles per robot.
     pub particles: Option<usize>,
     /// The estimator's `update_min_interval_s` (s).
     pub update_min_interval_s: Option<f64>,
     /// The estimator's `random_walk.per_interval_s` (s).
     pub walk_per_interval_s: Option<f64>,
+    /// f_p (Hz): the waypoint optimizer's `replanning_rate_hz`, 1/f_p the estimator's
+    /// `clustered_belief_min_interval_s`, 3/f_p the controller's `trajectory_max_age_s`.
+    pub replanning_rate_hz: Option<f64>,
 }
 
 impl MissionArgs {
-    /// The estimator settings given on the command line.
-    pub fn estimator_overrides(&self) -> EstimatorOverrides {
-        EstimatorOverrides {
+    /// The stage settings given on the command line.
+    pub fn stage_overrides(&self) -> StageOverrides {
+        StageOverrides {
             particles: self.particles,
             update_min_interval_s: self.estimator_update_interval_s,
             walk_per_interval_s: self.estimator_walk_interval_s,
+            replanning_rate_hz: self.replanning_rate_hz,
         }
     }
 }
@@ -201,8 +216,12 @@ impl Ports {
     }
 }
 
+/// How many missed replans the controller waits before it holds position (its
+/// `trajectory_max_age_s` is this many replanning periods when f_p is overridden).
+const TRAJECTORY_MAX_AGE_REPLANS: f64 = 3.0;
+
 /// The configs of robot `agent` for `scenario`.
-pub fn robot_configs(scenario: &sim::world::Scenario, agent: u32, ports: Ports, overrides: EstimatorOverrides) -> RobotConfigs {
+pub fn robot_configs(scenario: &sim::world::Scenario, agent: u32, ports: Ports, overrides: StageOverrides) -> RobotConfigs {
     let (lo, hi) = (scenario.area_min_m, scenario.area_max_m);
     let mut estimator = estimator::stage::StageConfig::default();
     estimator.filter.prior.lower[0] = lo[0];
@@ -239,6 +258,11 @@ pub fn robot_configs(scenario: &sim::world::Scenario, agent: u32, ports: Ports, 
         longitude_deg: scenario.origin.longitude_deg,
         height_m: scenario.origin.height_m,
     };
+    if let Some(hz) = overrides.replanning_rate_hz {
+        waypoints.optimizer.replanning_rate_hz = hz;
+        estimator.clustered_belief_min_interval_s = 1.0 / hz;
+        controller.control.trajectory_max_age_s = TRAJECTORY_MAX_AGE_REPLANS / hz;
+    }
     let mut radio = radio_gateway::stage::StageConfig::default();
     radio.link = radio_gateway::stage::LinkConfig::Simulator { base_port: ports.radio };
     RobotConfigs {
@@ -356,7 +380,7 @@ fn write_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs,
     let mut processes = Vec::new();
     let env: BTreeMap<String, String> = [("RUST_LOG".to_string(), std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()))].into();
     for agent in 0..scenario.agents.len() as u32 {
-        let c = robot_configs(scenario, agent, ports, args.estimator_overrides());
+        let c = robot_configs(scenario, agent, ports, args.stage_overrides());
         let files: [(StageKind, Box<dyn Fn(&Path) -> Result<()>>); 6] = [
             (StageKind::SensorIngest, Box::new({ let v = c.ingest.clone(); move |p: &Path| write_toml(p, &v) })),
             (StageKind::Estimator, Box::new({ let v = c.estimator.clone(); move |p: &Path| write_toml(p, &v) })),
@@ -657,7 +681,7 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
     let sim_stage = sim::stage::SimStage::new(scenario.clone(), args.seed, &mut ports_decl, sim_mavlink, sim_radio)?;
     host.add(Box::new(sim_stage), ports_decl, 0);
     for (agent, (mavlink, radio)) in (0..agents).zip(robot_mavlink.into_iter().zip(robot_radio)) {
-        let c = robot_configs(scenario, agent, ports, args.estimator_overrides());
+        let c = robot_configs(scenario, agent, ports, args.stage_overrides());
         let mut p = PortDeclarations::new();
         let s = sensor_ingest::stage::SensorIngestStage::new(c.ingest, agent, true, &mut p)?;
         host.add(Box::new(s), p, 0);
