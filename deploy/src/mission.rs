@@ -55,17 +55,19 @@ pub struct MissionArgs {
     #[arg(long)]
     pub particles: Option<usize>,
     /// Fold each robot's measurements at most once per this many seconds, as one batch
-    /// (the estimator's `update_min_interval_s`; default: its own, 0 = on every arrival).
+    /// (the estimator's `update_min_interval_s`; default its own, 0.5 s; 0 = on every arrival).
     #[arg(long, value_name = "SECONDS")]
     pub estimator_update_interval_s: Option<f64>,
     /// The interval the estimator's eq 7 walk σ are per: each update steps by σ·√(Δt / this),
-    /// Δt since its previous update (its `random_walk.per_interval_s`; 0 = per update).
+    /// Δt since its previous update (its `random_walk.per_interval_s`; default its own, 0.15 s;
+    /// 0 = per update).
     #[arg(long, value_name = "SECONDS")]
     pub estimator_walk_interval_s: Option<f64>,
     /// f_p, the MI planner's replanning rate (Hz; the waypoint optimizer's `replanning_rate_hz`,
-    /// default its own). The estimator's clustered belief, which only the replanning reads, is
-    /// then published at most once per 1/f_p (its `clustered_belief_min_interval_s`), and the
-    /// controller holds position after three missed replans, 3/f_p (its `trajectory_max_age_s`).
+    /// default its own, 0.5 Hz). The estimator's clustered belief, which only the replanning
+    /// reads, is then published at most once per 1/f_p (its `clustered_belief_min_interval_s`),
+    /// and the controller holds position after three missed replans, 3/f_p (its
+    /// `trajectory_max_age_s`).
     #[arg(long, value_name = "HZ")]
     pub replanning_rate_hz: Option<f64>,
     /// Write the stage-step tracing spans as Chrome-trace / Perfetto JSON to this file (each

@@ -24,9 +24,10 @@ fn swaps_complete_without_loss_and_report_their_gap() {
         assert_eq!(s["completed"], true, "{s}");
         assert_eq!(s["epoch"], 1, "{s}");
         let gap = s["gap_sim_ms"].as_f64().expect("a measured gap");
-        // the raster planner publishes at 1 Hz like the MI one: the gap is at most a period; 0
-        // when old and new instance both published in the same tick of the overlap
-        assert!((0.0..=1000.0 + 1e-6).contains(&gap), "{s}");
+        // the MI planner publishes at f_p = 0.5 Hz, the raster at 1 Hz, the other stages faster:
+        // the gap is at most the MI planner's 2 s period; 0 when old and new instance both
+        // published in the same tick of the overlap
+        assert!((0.0..=2000.0 + 1e-6).contains(&gap), "{s}");
     }
     assert_eq!(result["counters"]["measurements_lost"], 0, "{}", result["counters"]);
     assert_eq!(result["counters"]["restarts"], 0, "{}", result["counters"]);

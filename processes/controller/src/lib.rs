@@ -74,7 +74,7 @@ pub struct Config {
     /// Neighbour states older than this are ignored, s. 2.0: about four missed radio updates at
     /// the gateway's 2 Hz; older states extrapolated at constant velocity drift by metres.
     pub neighbour_max_age_s: f64,
-    /// Trajectory older than this → hold position, s. 3.0: three missed replans at f_p = 1 Hz.
+    /// Trajectory older than this → hold position, s. 6.0: three missed replans at f_p = 0.5 Hz.
     pub trajectory_max_age_s: f64,
     /// Own telemetry older than this → stop commanding, s. 0.5: PX4 streams attitude at ≥ 50 Hz,
     /// so this is > 25 lost messages; matches PX4's COM_OF_LOSS_T default.
@@ -111,7 +111,7 @@ impl Default for Config {
             max_speed_m_s: 3.5,
             orca_time_horizon_s: 5.0,
             neighbour_max_age_s: 2.0,
-            trajectory_max_age_s: 3.0,
+            trajectory_max_age_s: 6.0,
             telemetry_max_age_s: 0.5,
             rate_hz: 50.0,
             mode: SetpointMode::AttitudeRates,

@@ -87,7 +87,10 @@ impl Harness {
         let planner = Planner { out: ports.output::<TrajectoryTopic>(AGENT), next_ns: 0, stop_ns: planner_stop_ns, seq: 0 };
         host.add(Box::new(planner), ports, 0);
         let mut ports = PortDeclarations::new();
-        let config = StageConfig { control: controller::Config { mode, ..controller::Config::default() }, ..StageConfig::default() };
+        // The test planner publishes at 1 Hz, so its hold is three missed replans at that rate,
+        // 3 s (the default, 6 s, is three at the MI planner's f_p = 0.5 Hz).
+        let control = controller::Config { mode, trajectory_max_age_s: 3.0, ..controller::Config::default() };
+        let config = StageConfig { control, ..StageConfig::default() };
         let stage = ControllerStage::new_with_link(config, AGENT, &mut ports, Box::new(controller_end)).expect("stage");
         host.add(Box::new(stage), ports, 0);
         // Navigation error off so the tolerance is about control, not the emulated EKF.

@@ -78,6 +78,9 @@ pub struct RandomWalk {
     /// written). Above 0: an update Δt after the previous one steps by σ·√(Δt / this), a
     /// Brownian walk whose spread per second does not depend on how often the filter updates,
     /// so batched updates diffuse the particles as much per second as updates at every arrival.
+    /// 0.15 s: the mean interval of every-arrival updates with a team's data (6–7 a second, the
+    /// 900 s mission), at which the σ above were tuned; it holds with the stage's 0.5 s batches
+    /// (paired campaign A/Bs, BENCHMARKS.md "Session 14" and "Session 17").
     pub per_interval_s: f64,
 }
 
@@ -118,7 +121,7 @@ impl Default for RandomWalk {
             wind_direction_rad: 0.02,
             diffusivity_m2_s: 0.01,
             lifetime_s: 0.01,
-            per_interval_s: 0.0,
+            per_interval_s: 0.15,
         }
     }
 }

@@ -999,7 +999,8 @@ mod tests {
         assert_eq!(walk.factor_for(Some(0.25)), 1.0);
         assert_eq!(walk.factor_for(Some(0.0)), 0.0);
         assert_eq!(walk.factor_for(Some(f64::NAN)), 1.0);
-        assert_eq!(crate::config::RandomWalk::default().factor_for(Some(9.0)), 1.0);
+        let per_update = crate::config::RandomWalk { per_interval_s: 0.0, ..Default::default() };
+        assert_eq!(per_update.factor_for(Some(9.0)), 1.0);
     }
 
     /// The prediction of particles started far from every bound, `elapsed_s` after the previous

@@ -46,17 +46,19 @@ pub struct StageConfig {
     /// when the interval has passed since the last update (the paper's constant Δ between steps,
     /// section 2), which divides the per-update work over all particles by the ratio of rates.
     /// The eq 7 random walk is applied per update, so a longer interval also diffuses the
-    /// particles less per second unless `random_walk.per_interval_s` scales it to the interval.
-    /// Default 0: in paired A/Bs of scenario (a), 1 s batches found 45 leaks of 50 against 50
-    /// with the per-update walk, and 95 of 100 against 99 with the walk per 0.15 s (BENCHMARKS.md,
-    /// "Session 12").
+    /// particles less per second unless `random_walk.per_interval_s` scales it to the interval
+    /// (by default it does: the σ are per 0.15 s).
+    /// Default 0.5 s, the MOX sample period: each update folds one own sample and what the team
+    /// sent since (section 4.3). With f_p = 0.5 Hz it found as many leaks as every-arrival
+    /// updates at f_p = 1 Hz in paired campaign A/Bs (100 against 99 of 100 trials of (a),
+    /// 45 against 40 of 60 of (e)) for about half the CPU per trial (BENCHMARKS.md,
+    /// "Session 17"); 1 s batches lost 5 of 100 on (a) ("Session 12").
     pub update_min_interval_s: f64,
-    /// Minimum interval between two `ClusteredBelief` publications (s). 1 s: the waypoint
-    /// optimizer replans at f_p = 1 Hz (ARCHITECTURE.md, paper 4.3) and reads only the newest
-    /// clustered belief, while k-means is the costly part of the stage: 10k → 100 measured about
-    /// 2.5–3× one 10k × 10 update (`demait bench estimator`, `kmeans_10k_to_100` against
-    /// `update_10k_x10`, same sitting). Clustering at every update (≈ 4 Hz per robot with team
-    /// data) would be wasted work.
+    /// Minimum interval between two `ClusteredBelief` publications (s). 2 s: the waypoint
+    /// optimizer replans at f_p = 0.5 Hz and reads only the newest clustered belief, while
+    /// k-means is the costly part of the stage: 10k → 100 measured about 2.5–3× one 10k × 10
+    /// update (`demait bench estimator`, `kmeans_10k_to_100` against `update_10k_x10`, same
+    /// sitting). Clustering more often than the planner reads would be wasted work.
     pub clustered_belief_min_interval_s: f64,
     /// Minimum interval between two `Belief` publications (s). 0 = after every update: the
     /// belief is what a restarted estimator resumes from, and a belief older than the
@@ -77,8 +79,8 @@ impl Default for StageConfig {
     fn default() -> Self {
         Self {
             filter: Config::default(),
-            update_min_interval_s: 0.0,
-            clustered_belief_min_interval_s: 1.0,
+            update_min_interval_s: 0.5,
+            clustered_belief_min_interval_s: 2.0,
             belief_min_interval_s: 0.0,
             restore_window_s: 0.5,
         }

@@ -22,7 +22,8 @@ use crate::config::{Config, ConfigError};
 use crate::filter::{Estimate, ParticleFilter};
 use crate::observation::{Observation, RejectReason};
 
-/// Update period of the replay (1 s: the paper's replanning rate f_p = 1 Hz).
+/// Update period of the replay (1 s: fixed, so a replay does not depend on how its log was
+/// chunked; the value itself is a choice, the paper gives none).
 pub const TOOL_UPDATE_PERIOD_NS: u64 = 1_000_000_000;
 
 /// Why the tool failed.

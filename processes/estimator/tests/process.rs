@@ -203,7 +203,8 @@ fn sigkill_restart_continues_without_loss_or_double_counting() {
 
     assert_eq!(restored, Some(1), "the new instance did not restore");
     let belief_updates = last_belief.header.seq as u32;
-    assert!(belief_updates >= 10, "belief too early: {belief_updates}");
+    // 40 batches take over 4 s, and the default stage updates at most once per 0.5 s
+    assert!(belief_updates >= 5, "belief too early: {belief_updates}");
     let first_new = *new_counts.first().expect("no estimate after the restart");
     assert_eq!(first_new, belief_updates + 1, "update count continues from the belief");
     assert!(first_new <= old_counts.last().unwrap() + 1);

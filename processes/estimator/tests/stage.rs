@@ -166,6 +166,7 @@ fn horizontal_error(e: &Estimate) -> f64 {
 #[test]
 fn stage_converges_on_the_paper_ground_truth() {
     let config = stage_config(10_000);
+    let clustered_interval_s = config.clustered_belief_min_interval_s;
     let out = run(config, 3, STEPS);
     let first = out.estimates.first().unwrap();
     let last = out.estimates.last().unwrap();
@@ -193,13 +194,15 @@ fn stage_converges_on_the_paper_ground_truth() {
     }
     // origin = the newest measurement folded: batch k is stamped (k + 1) · 0.5 s
     assert_eq!(out.estimates.last().unwrap().header.origin_ns, STEPS as u64 * PERIOD_NS);
-    // belief after every update (default), clustered belief at most once per second
+    // belief after every update (default), clustered belief at most once per its interval
     assert_eq!(out.beliefs.len(), STEPS);
     let span_s = (STEPS as u64 + 8) as f64 * 0.5;
-    assert!(out.clustered.len() as f64 <= span_s + 1.0, "{} clustered beliefs in {span_s} s", out.clustered.len());
-    assert!(out.clustered.len() as f64 >= STEPS as f64 * 0.5 * 0.9);
+    let clustered = out.clustered.len() as f64;
+    assert!(clustered <= span_s / clustered_interval_s + 1.0, "{clustered} clustered beliefs in {span_s} s");
+    assert!(clustered >= STEPS as f64 * 0.5 / clustered_interval_s * 0.9, "{clustered} clustered beliefs");
+    let interval_ns = (clustered_interval_s * 1e9) as u64;
     for pair in out.clustered.windows(2) {
-        assert!(pair[1].0.sent_ns >= pair[0].0.sent_ns + 1_000_000_000, "clustered beliefs closer than 1 s");
+        assert!(pair[1].0.sent_ns >= pair[0].0.sent_ns + interval_ns, "clustered beliefs closer than the interval");
     }
     for (h, count, sum) in &out.clustered {
         assert!(*count > 0 && *count <= 100);

@@ -62,7 +62,7 @@ impl OptimizerAlgorithm {
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
     /// Horizon T (waypoints per robot); 5: the team size of the paper's trials with T = 5 gives
-    /// 75 decision variables, solved in well under the 1 s replanning period (see BENCHMARKS).
+    /// 75 decision variables, solved in well under the 2 s replanning period (see BENCHMARKS).
     pub horizon_steps: usize,
     /// λ of eq 23 (nats per metre of team flight); 0.005: 100 m of extra flight (about one
     /// crossing of the 100 m area) must buy at least 0.5 nat, a tenth of H(w) for 100 clusters.
@@ -75,7 +75,7 @@ pub struct Config {
     /// n_cp = 100, T = R = 5 takes ~0.55 ms here, so a solve is ~18 ms (budget 20 ms), and MMA
     /// has by then gained 0.82 of the 0.94 nat it gains in 120 evaluations (`bench::sweep`).
     pub max_evaluations: u32,
-    /// Wall-clock safety limit inside NLopt (s); 0.1 s: a tenth of the replanning period, only
+    /// Wall-clock safety limit inside NLopt (s); 0.1 s: a twentieth of the replanning period, only
     /// reached on a loaded machine (the evaluation cap normally ends the solve first).
     pub max_time_s: f64,
     /// NLopt relative tolerance on x and on the objective; 1e-4: waypoints to ~1 cm on a 100 m area.
@@ -89,9 +89,12 @@ pub struct Config {
     /// Highest waypoint altitude (m); 4 m: the source heights of the paper's trials are 1–3 m, a
     /// plume is not sensed much above it.
     pub altitude_max_m: f64,
-    /// Replanning rate f_p (Hz); 1 Hz as in the paper.
+    /// Replanning rate f_p (Hz); 0.5 Hz. The paper does not give f_p. With the estimator's 0.5 s
+    /// batches, 0.5 Hz found as many leaks as 1 Hz in paired campaign A/Bs (100 against 98 of
+    /// 100 trials of (a), 45 against 38 of 60 of (e)), with half the planning work (BENCHMARKS.md,
+    /// "Session 17").
     pub replanning_rate_hz: f64,
-    /// A teammate not heard from for longer than this is left out of R (s); 5 s: five
+    /// A teammate not heard from for longer than this is left out of R (s); 5 s: two and a half
     /// replanning periods, longer than a few dropped radio packets.
     pub teammate_timeout_s: f64,
     /// Smoothing length δ of each leg of D (m); 0.1 m: far below a waypoint spacing, large
@@ -114,7 +117,7 @@ impl Default for Config {
             area_max_m: [50.0, 50.0],
             altitude_min_m: 1.0,
             altitude_max_m: 4.0,
-            replanning_rate_hz: 1.0,
+            replanning_rate_hz: 0.5,
             teammate_timeout_s: 5.0,
             path_smoothing_m: 0.1,
             sensor: SensorModel::default(),
@@ -685,12 +688,13 @@ mod tests {
         ];
         let team = opt.select_team((1, [0.0; 3]), &mates, 10_000_000_000);
         assert_eq!(team.iter().map(|t| t.0).collect::<Vec<_>>(), vec![1, 2]);
+        let period_ns = (1e9 / Config::default().replanning_rate_hz).round() as u64;
         assert_eq!(opt.next_replan_ns(), None);
         assert!(opt.poll_replan(0));
-        assert_eq!(opt.next_replan_ns(), Some(1_000_000_000));
-        assert!(!opt.poll_replan(999_999_999));
-        assert!(opt.poll_replan(1_000_000_000));
-        assert_eq!(opt.next_replan_ns(), Some(2_000_000_000));
+        assert_eq!(opt.next_replan_ns(), Some(period_ns));
+        assert!(!opt.poll_replan(period_ns - 1));
+        assert!(opt.poll_replan(period_ns));
+        assert_eq!(opt.next_replan_ns(), Some(2 * period_ns));
     }
 
     #[test]

@@ -42,7 +42,7 @@ pub enum ComputeTimeModel {
 /// (n_cp = 100, T = 5, R = 5, 30 MMA evaluations) takes ~18 ms on one core of this machine
 /// (`cargo bench -p waypoint_optimizer`); the paper's Odroid XU4 companion computer is roughly
 /// 2–3× slower per core, so 50 ms is what a flight would report, and it stays a small fraction
-/// of the 1 s replanning period.
+/// of the 2 s replanning period.
 pub const DEFAULT_MODELLED_COMPUTE_TIME_S: f64 = 0.05;
 
 impl Default for ComputeTimeModel {

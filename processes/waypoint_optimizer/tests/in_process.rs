@@ -131,9 +131,11 @@ impl Stage for Producer {
     }
 }
 
+/// The scenario's timings are written for f_p = 1 Hz (the default is 0.5 Hz): a plan each
+/// second, and a teammate timeout of one period.
 fn stage_config() -> StageConfig {
     StageConfig {
-        optimizer: Config { teammate_timeout_s: 1.0, ..Config::default() },
+        optimizer: Config { teammate_timeout_s: 1.0, replanning_rate_hz: 1.0, ..Config::default() },
         compute_time_model: ComputeTimeModel::FixedS(0.05),
     }
 }
