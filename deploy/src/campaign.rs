@@ -366,7 +366,7 @@ impl Trial<'_> {
             final_error_m: m.final_error_std_m.map(|(e, _)| e),
             final_std_m: m.final_error_std_m.map(|(_, s)| s),
             holding_intervals_ns: m.holding_intervals_ns,
-            sim_time_s: outcome.sim_end_ns as f64 * 1e-9,
+            sim_time_s: outcome.sim_end_ns as f64 / 1e9,
             digest: outcome.recorder.digest(),
         };
         Ok((record, TrialTiming { planner: planner.to_string(), index, wall_s, cpu_s }))

@@ -872,7 +872,8 @@ pub fn run(args: MissionArgs) -> Result<()> {
         "time_to_success_s": time_to_success,
         "final_error_m": final_error,
         "final_std_m": final_std,
-        "sim_time_s": end as f64 * 1e-9,
+        // divided, not multiplied by 1e-9 (inexact): a whole-second end stays a whole number
+        "sim_time_s": end as f64 / 1e9,
         "wall_s": wall_s,
         "digest": outcome.recorder.digest(),
         "counters": {
