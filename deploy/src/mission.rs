@@ -951,3 +951,24 @@ pub fn install_stop_flag() -> &'static std::sync::atomic::AtomicBool {
     }
     &STOP
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The stages' own defaults for what `--replanning-rate-hz` derives (the clustered-belief
+    /// interval 1/f_p, the controller's hold after three replans) must be what the derivation
+    /// gives at the default f_p, or the flag set to its default would change a mission.
+    #[test]
+    fn defaults_follow_the_replanning_rate_they_derive_from() {
+        let scenario = sim::world::Scenario::paper_case_a();
+        let ports = Ports { mavlink: 0, radio: 0 };
+        let default_hz = waypoint_optimizer::Config::default().replanning_rate_hz;
+        let plain = robot_configs(&scenario, 0, ports, StageOverrides::default());
+        let overridden = StageOverrides { replanning_rate_hz: Some(default_hz), ..StageOverrides::default() };
+        let derived = robot_configs(&scenario, 0, ports, overridden);
+        assert_eq!(derived.waypoints.optimizer.replanning_rate_hz, plain.waypoints.optimizer.replanning_rate_hz);
+        assert_eq!(derived.estimator.clustered_belief_min_interval_s, plain.estimator.clustered_belief_min_interval_s);
+        assert_eq!(derived.controller.control.trajectory_max_age_s, plain.controller.control.trajectory_max_age_s);
+    }
+}
