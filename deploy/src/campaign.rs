@@ -365,6 +365,8 @@ impl Trial<'_> {
             time_to_success_s: m.time_to_success_s,
             final_error_m: m.final_error_std_m.map(|(e, _)| e),
             final_std_m: m.final_error_std_m.map(|(_, s)| s),
+            longest_confidently_wrong_s: m.longest_confidently_wrong_s,
+            belief_resets: outcome.counters.iter().filter(|(k, _)| k.ends_with(".estimator.belief_resets")).map(|(_, v)| v).sum(),
             holding_intervals_ns: m.holding_intervals_ns,
             sim_time_s: outcome.sim_end_ns as f64 / 1e9,
             digest: outcome.recorder.digest(),
@@ -574,7 +576,7 @@ fn write_outputs(out: &Path, info: &CampaignInfo, records: Vec<TrialRecord>, tim
     for (name, s) in &summary.planners {
         let at = |m: &BTreeMap<String, Option<f64>>, k: &str| m.get(k).copied().flatten().map_or("—".to_string(), |v| format!("{:.0} %", v * 100.0));
         println!(
-            "{name}: {} trials · found {}/{} · found at 300/600/900 s: {} / {} / {} · holding: {} / {} / {} · median {} · 80 % at {} · {:.1} s wall, {:.1} s CPU per trial",
+            "{name}: {} trials · found {}/{} · found at 300/600/900 s: {} / {} / {} · holding: {} / {} / {} · median {} · 80 % at {} · confidently wrong {:.0} % (at the end {:.0} %) · {:.1} s wall, {:.1} s CPU per trial",
             s.trials,
             s.found,
             s.trials,
@@ -586,6 +588,8 @@ fn write_outputs(out: &Path, info: &CampaignInfo, records: Vec<TrialRecord>, tim
             at(&s.holding_rate_at_s, "900"),
             s.median_time_to_success_s.map_or("—".into(), |t| format!("{t:.0} s")),
             s.time_to_80_percent_s.map_or("never".into(), |t| format!("{t:.0} s")),
+            s.confidently_wrong_rate * 100.0,
+            s.confidently_wrong_at_end_rate * 100.0,
             mean_wall.get(name.as_str()).copied().unwrap_or(f64::NAN),
             mean_cpu.get(name.as_str()).copied().unwrap_or(f64::NAN),
         );

@@ -9,6 +9,10 @@
 //!   that hold began, and the found curve at `t` counts the trials whose success time is ≤ `t`
 //!   (cumulative: a trial once found stays found);
 //! - *holding*: the criterion holds at that instant (the team's newest estimates at `t`).
+//!
+//! Trust is counted two ways too ([`ConfidentlyWrong`]): a robot *confidently wrong* for a whole
+//! window after the belief has had time to form (its own σ small while its own error is large),
+//! and the team's final answer confidently wrong (eq 35's spread small, eq 34's error large).
 
 use crate::report::{EstimatePoint, Recorder, SuccessCriterion};
 use serde::{Deserialize, Serialize};
@@ -20,6 +24,56 @@ pub const CURVE_STEP_S: f64 = 10.0;
 
 /// Times (s) of `success_rate_at_s` and `holding_rate_at_s` (5, 10 and 15 minutes).
 pub const CHECKPOINTS_S: [u64; 3] = [300, 600, 900];
+
+/// What counts as a confident wrong answer: σ below `std_below_m` while the error is above
+/// `error_above_m`. A robot counts when that holds, by its own estimate, for `window_s` without a
+/// break at or after `after_s`; the team counts when its final eq 34–35 state does.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ConfidentlyWrong {
+    /// The spread under which an estimate is confident (m).
+    pub std_below_m: f64,
+    /// The error over which an estimate is wrong (m).
+    pub error_above_m: f64,
+    /// Windows start no earlier than this (s): before it the belief is still forming.
+    pub after_s: f64,
+    /// How long a robot must stay confidently wrong to count (s).
+    pub window_s: f64,
+}
+
+impl Default for ConfidentlyWrong {
+    fn default() -> Self {
+        Self { std_below_m: 5.0, error_above_m: 10.0, after_s: 300.0, window_s: 30.0 }
+    }
+}
+
+impl ConfidentlyWrong {
+    /// Whether an (error, σ) pair is confidently wrong.
+    pub fn holds(&self, error_m: f64, std_m: f64) -> bool {
+        std_m < self.std_below_m && error_m > self.error_above_m
+    }
+
+    /// The longest time (s) any one robot was confidently wrong by its own estimate, counted from
+    /// `after_s` to `end_ns` (each estimate stands until the robot's next one).
+    pub fn longest_s(&self, recorder: &Recorder, truth_m: [f64; 3], end_ns: u64) -> f64 {
+        let after_ns = (self.after_s * 1e9) as u64;
+        let mut longest_ns = 0u64;
+        for series in recorder.estimates.values() {
+            let mut since: Option<u64> = None;
+            let points: Vec<&EstimatePoint> = series.iter().filter(|p| p.stamp_ns <= end_ns).collect();
+            for (k, p) in points.iter().enumerate() {
+                let until_ns = points.get(k + 1).map_or(end_ns, |q| q.stamp_ns);
+                let error = norm([p.mean_m[0] - truth_m[0], p.mean_m[1] - truth_m[1], p.mean_m[2] - truth_m[2]]);
+                if self.holds(error, norm(p.std_m)) {
+                    let start = *since.get_or_insert(p.stamp_ns.max(after_ns));
+                    longest_ns = longest_ns.max(until_ns.saturating_sub(start));
+                } else {
+                    since = None;
+                }
+            }
+        }
+        longest_ns as f64 / 1e9
+    }
+}
 
 /// What one trial produced (everything the summary needs; no wall times, so equal seeds give
 /// equal records).
@@ -44,6 +98,12 @@ pub struct TrialRecord {
     pub final_error_m: Option<f64>,
     /// Team spread (eq 35) at the end (m); `None` as above.
     pub final_std_m: Option<f64>,
+    /// The longest time one robot was confidently wrong after `ConfidentlyWrong::after_s` (s).
+    #[serde(default)]
+    pub longest_confidently_wrong_s: f64,
+    /// Belief resets of the team's estimators (no particle explained a batch), summed.
+    #[serde(default)]
+    pub belief_resets: u64,
     /// Intervals [start, end) in ns during which the criterion held; `end = None`: still holding
     /// at the end of the trial.
     pub holding_intervals_ns: Vec<(u64, Option<u64>)>,
@@ -62,6 +122,8 @@ pub struct TrialMetrics {
     pub holding_intervals_ns: Vec<(u64, Option<u64>)>,
     /// Team error and spread at `end_ns` (m), as [`Recorder::team_at`].
     pub final_error_std_m: Option<(f64, f64)>,
+    /// [`ConfidentlyWrong::longest_s`] with the default bounds (s).
+    pub longest_confidently_wrong_s: f64,
 }
 
 fn norm(v: [f64; 3]) -> f64 {
@@ -127,6 +189,7 @@ pub fn trial_metrics(recorder: &Recorder, truth_m: [f64; 3], criterion: SuccessC
         time_to_success_s: success_ns.map(|s| s as f64 * 1e-9),
         holding_intervals_ns: intervals,
         final_error_std_m: team(&latest, truth_m),
+        longest_confidently_wrong_s: ConfidentlyWrong::default().longest_s(recorder, truth_m, end_ns),
     }
 }
 
@@ -149,6 +212,11 @@ pub struct PlannerSummary {
     pub median_time_to_success_s: Option<f64>,
     /// First time (s) at which ≥ 80 % of the trials are found; `null` if never.
     pub time_to_80_percent_s: Option<f64>,
+    /// Fraction of trials in which a robot was confidently wrong ([`ConfidentlyWrong`]) for a
+    /// whole window after the belief formed.
+    pub confidently_wrong_rate: f64,
+    /// Fraction of trials whose final team estimate is confidently wrong.
+    pub confidently_wrong_at_end_rate: f64,
     /// The trials, by index.
     pub results: Vec<TrialRecord>,
 }
@@ -210,6 +278,12 @@ pub fn summarize(mut records: Vec<TrialRecord>, duration_s: f64) -> PlannerSumma
     // the k-th smallest success time with k = ceil(0.8 n): from then on ≥ 80 % are found
     let needed = (4 * n).div_ceil(5);
     let time_to_80_percent_s = if n == 0 { None } else { needed.checked_sub(1).and_then(|k| found_times.get(k).copied()) };
+    let wrong = ConfidentlyWrong::default();
+    let wrong_window = records.iter().filter(|r| r.longest_confidently_wrong_s >= wrong.window_s).count();
+    let wrong_at_end = records
+        .iter()
+        .filter(|r| matches!((r.final_error_m, r.final_std_m), (Some(e), Some(s)) if wrong.holds(e, s)))
+        .count();
     PlannerSummary {
         trials: n,
         found: found_times.len(),
@@ -219,6 +293,8 @@ pub fn summarize(mut records: Vec<TrialRecord>, duration_s: f64) -> PlannerSumma
         holding_curve,
         median_time_to_success_s: quantile(&times_or_duration(&records, duration_s), 0.5),
         time_to_80_percent_s,
+        confidently_wrong_rate: rate(wrong_window),
+        confidently_wrong_at_end_rate: rate(wrong_at_end),
         results: records,
     }
 }
@@ -254,6 +330,8 @@ mod tests {
             time_to_success_s,
             final_error_m: Some(1.0),
             final_std_m: Some(1.0),
+            longest_confidently_wrong_s: 0.0,
+            belief_resets: 0,
             holding_intervals_ns: holding,
             sim_time_s: 900.0,
             digest: String::new(),
@@ -330,6 +408,40 @@ mod tests {
         assert_eq!(s.holding_rate_at_s["900"], None);
         assert_eq!(s.success_curve.last(), Some(&[60.0, 1.0]));
         assert_eq!(s.holding_curve.len(), 7);
+    }
+
+    #[test]
+    fn confidently_wrong_counts_only_after_the_belief_formed_and_without_a_break() {
+        let c = ConfidentlyWrong::default();
+        let end = 900 * S;
+        // wrong (σ 1 m, error 20 m) from 250 s to 340 s: 40 s of it after 300 s
+        let r = recorder(&[point(0, 0, 20.0, 15.0), point(0, 250, 20.0, 1.0), point(0, 340, 1.0, 1.0)]);
+        assert_eq!(c.longest_s(&r, TRUTH, end), 40.0);
+        // the same until 320 s: 20 s, under the window
+        let r = recorder(&[point(0, 250, 20.0, 1.0), point(0, 320, 1.0, 1.0)]);
+        assert_eq!(c.longest_s(&r, TRUTH, end), 20.0);
+        // broken at 320 s by one good estimate: two runs of 20 and 25 s, neither a window
+        let r = recorder(&[point(0, 300, 20.0, 1.0), point(0, 320, 1.0, 1.0), point(0, 321, 20.0, 1.0), point(0, 346, 1.0, 1.0)]);
+        assert_eq!(c.longest_s(&r, TRUTH, end), 25.0);
+        // wide (σ 6 m) or near (error 9 m) is not confidently wrong
+        let r = recorder(&[point(0, 300, 20.0, 6.0), point(0, 500, 9.0, 1.0)]);
+        assert_eq!(c.longest_s(&r, TRUTH, end), 0.0);
+        // one robot of two, wrong to the end of the trial: 600 s
+        let r = recorder(&[point(0, 300, 1.0, 1.0), point(1, 200, 30.0, 2.0), point(0, 800, 1.0, 1.0)]);
+        assert_eq!(c.longest_s(&r, TRUTH, end), 600.0);
+        assert_eq!(c.longest_s(&r, TRUTH, 310 * S), 10.0);
+        assert_eq!(trial_metrics(&r, TRUTH, SuccessCriterion::default(), end).longest_confidently_wrong_s, 600.0);
+    }
+
+    #[test]
+    fn confidently_wrong_rates() {
+        let mut records: Vec<TrialRecord> = (0..4).map(|i| record(i, None, vec![])).collect();
+        records[0].longest_confidently_wrong_s = 30.0; // exactly the window counts
+        records[1].longest_confidently_wrong_s = 29.9;
+        (records[2].final_error_m, records[2].final_std_m) = (Some(12.0), Some(3.0));
+        (records[3].final_error_m, records[3].final_std_m) = (Some(12.0), Some(5.0));
+        let s = summarize(records, 900.0);
+        assert_eq!((s.confidently_wrong_rate, s.confidently_wrong_at_end_rate), (0.25, 0.25));
     }
 
     #[test]
