@@ -19,8 +19,10 @@ pub const MAX_AGENTS: usize = 10;
 pub const MAX_SEGMENTS: usize = MAX_HORIZON;
 /// Largest number of polynomial coefficients per segment and axis (degree ≤ 11).
 pub const MAX_POLY_COEFFS: usize = 12;
-/// Bytes reserved in a [`Belief`] for the estimator's own small state (RNG, dedup tables, …).
-pub const BELIEF_STATE_BYTES: usize = 8192;
+/// Bytes reserved in a [`Belief`] for the estimator's own state (RNG, dedup tables, queued
+/// observations and the window of evidence a collapsed belief is rebuilt from): 8 KiB plus
+/// 1,024 evidence records of 88 bytes.
+pub const BELIEF_STATE_BYTES: usize = 8192 + 1024 * 88;
 /// Named counters in a [`Health`] message.
 pub const HEALTH_COUNTERS: usize = 16;
 /// Latency histograms summarised in a [`Health`] message: enough for the estimator's 4 input
@@ -211,7 +213,7 @@ message!(NeighborState);
 /// The whole particle belief of one robot (eq 2), plus the estimator's state to resume from.
 #[derive(Debug, Clone, Copy, ZeroCopySend, Zeroable, PlainOldDataWithoutPadding)]
 #[repr(C)]
-#[type_name("demait::Belief::v1")]
+#[type_name("demait::Belief::v2")]
 pub struct Belief {
     /// Common header; `stamp_ns` is the time of the last folded update.
     pub header: Header,

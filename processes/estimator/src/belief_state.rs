@@ -9,7 +9,7 @@
 //!   every update before reading them (they only break LLE ties at the end of an update), so a
 //!   restored filter continues bit-identically with zeros there (tested).
 //!
-//! Layout v1 of `filter_state` (all integers u64 LE, floats f64 LE, offsets in bytes):
+//! Layout v2 of `filter_state` (all integers u64 LE, floats f64 LE, offsets in bytes):
 //! ```text
 //!   0  magic "DMEF" (4 bytes), layout version u32 = 1
 //!   8  snapshot version, config fingerprint
@@ -24,6 +24,9 @@
 //!      last_raw_value
 //! +    queue: length, then per observation agent (u32), sensor (u32), seq, stamp_ns,
 //!      position[3], compensated, raw, sample rate
+//! +    evidence window: length, then per observation position[3], count, ln count!,
+//!      sample period, ln sample period, lag valid, lag previous output, lag decays (rise,
+//!      recovery)
 //! ```
 //! The message is large and the host does not zero it: only the valid prefixes are written.
 
@@ -32,21 +35,25 @@ use ipc_types::{Belief, BELIEF_STATE_BYTES};
 use crate::config::Config;
 use crate::filter::{Counters, ParticleFilter, SourceState};
 use crate::observation::{SeqWindow, REJECT_REASON_COUNT};
-use crate::snapshot::{FilterSnapshot, ObservationRecord, RestoreError};
-use crate::{MAX_AGENTS, MAX_PARTICLES, SOURCE_COUNT};
+use crate::snapshot::{EvidenceRecord, FilterSnapshot, ObservationRecord, RestoreError};
+use crate::{MAX_AGENTS, MAX_EVIDENCE_OBSERVATIONS, MAX_PARTICLES, SOURCE_COUNT};
 
 /// Magic of the `filter_state` bytes.
 pub const FILTER_STATE_MAGIC: [u8; 4] = *b"DMEF";
 /// Layout version of the `filter_state` bytes.
-pub const FILTER_STATE_LAYOUT: u32 = 1;
-/// Bytes of the fixed part of layout v1 (everything before the queued observations).
+pub const FILTER_STATE_LAYOUT: u32 = 2;
+/// Bytes of the fixed part of the layout (everything before the queued observations).
 pub const FIXED_STATE_BYTES: usize =
     8 + 16 + 32 + 24 + 40 + 32 + 8 * (REJECT_REASON_COUNT + 8) + 32 + 72 + 8 * (1 + MAX_AGENTS) + 64 * SOURCE_COUNT + 8;
 /// Bytes per queued observation.
 pub const QUEUED_OBSERVATION_BYTES: usize = 72;
-/// Queued observations that fit next to the fixed part (the stage publishes right after an
-/// update, when the queue is empty).
-pub const MAX_QUEUE_IN_BELIEF: usize = (BELIEF_STATE_BYTES - FIXED_STATE_BYTES) / QUEUED_OBSERVATION_BYTES;
+/// Bytes per observation of the evidence window.
+pub const EVIDENCE_OBSERVATION_BYTES: usize = 88;
+/// Bytes of a full evidence window with its length.
+const EVIDENCE_BYTES: usize = 8 + EVIDENCE_OBSERVATION_BYTES * MAX_EVIDENCE_OBSERVATIONS;
+/// Queued observations that fit next to the fixed part and a full evidence window (the stage
+/// publishes right after an update, when the queue is empty).
+pub const MAX_QUEUE_IN_BELIEF: usize = (BELIEF_STATE_BYTES - FIXED_STATE_BYTES - EVIDENCE_BYTES) / QUEUED_OBSERVATION_BYTES;
 
 /// Why the filter could not be written into a `Belief`.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -201,6 +208,15 @@ pub fn write_belief(filter: &ParticleFilter, belief: &mut Belief) -> Result<(), 
         w.f64(o.raw_value);
         w.f64(o.sample_rate_hz);
     }
+    w.u64(filter.evidence.len() as u64);
+    for p in &filter.evidence {
+        let r = EvidenceRecord::from_prepared(p);
+        w.f64s(&r.position_m);
+        w.u64(r.count);
+        w.f64s(&[r.ln_count_factorial, r.sample_period_s, r.ln_sample_period]);
+        w.u64(r.lag_valid);
+        w.f64s(&[r.lag_previous_output, r.lag_decay_rise, r.lag_decay_recovery]);
+    }
     belief.filter_state_len = w.at as u32;
     Ok(())
 }
@@ -282,6 +298,24 @@ pub fn restore_from_belief(config: Config, belief: &Belief) -> Result<ParticleFi
             sample_rate_hz: r.f64()?,
         };
     }
+    let evidence_len = r.u64()?;
+    if evidence_len > MAX_EVIDENCE_OBSERVATIONS as u64 {
+        return Err(DecodeError::Layout("evidence length"));
+    }
+    s.evidence_len = evidence_len;
+    for slot in s.evidence.iter_mut().take(evidence_len as usize) {
+        *slot = EvidenceRecord {
+            position_m: r.f64s()?,
+            count: r.u64()?,
+            ln_count_factorial: r.f64()?,
+            sample_period_s: r.f64()?,
+            ln_sample_period: r.f64()?,
+            lag_valid: r.u64()?,
+            lag_previous_output: r.f64()?,
+            lag_decay_rise: r.f64()?,
+            lag_decay_recovery: r.f64()?,
+        };
+    }
     if r.at != len {
         return Err(DecodeError::Layout("trailing bytes"));
     }
@@ -315,7 +349,10 @@ mod tests {
         let (f, _) = filter_after(3);
         let mut b = ipc_types::boxed_zeroed::<Belief>();
         write_belief(&f, &mut b).unwrap();
-        assert_eq!(b.filter_state_len as usize, FIXED_STATE_BYTES);
+        let evidence = f.evidence().len();
+        assert!(evidence > 0);
+        assert_eq!(b.filter_state_len as usize, FIXED_STATE_BYTES + 8 + EVIDENCE_OBSERVATION_BYTES * evidence);
+        assert_eq!(std::mem::size_of::<EvidenceRecord>(), EVIDENCE_OBSERVATION_BYTES);
         assert!(MAX_QUEUE_IN_BELIEF >= 64, "{MAX_QUEUE_IN_BELIEF}");
     }
 
@@ -383,11 +420,12 @@ mod tests {
         /// Hostile bytes: any corruption of the state bytes is refused or restores a valid
         /// filter, never panics.
         #[test]
-        fn corrupted_state_never_panics(at in 0usize..FIXED_STATE_BYTES, byte in any::<u8>(), len in 0u32..9000) {
+        fn corrupted_state_never_panics(at in 0usize..BELIEF_STATE_BYTES, byte in any::<u8>(), len in 0u32..(BELIEF_STATE_BYTES as u32 + 10)) {
             let (f, _) = filter_after(1);
             let mut b = ipc_types::boxed_zeroed::<Belief>();
             write_belief(&f, &mut b).unwrap();
-            b.filter_state[at] = byte;
+            // anywhere in what was written: the fixed part, the queue and the evidence window
+            b.filter_state[at % b.filter_state_len as usize] = byte;
             if len % 3 == 0 { b.filter_state_len = len; }
             if let Ok(g) = restore_from_belief(*f.config(), &b) {
                 prop_assert!(g.weights().iter().all(|w| w.is_finite()));

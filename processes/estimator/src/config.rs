@@ -245,6 +245,35 @@ pub struct Config {
     /// batch is inconsistent with every particle and the belief is reset around the observations.
     /// −50 (likelihood < 2e−22 per observation for the *best* particle).
     pub collapse_log_likelihood_per_observation: f64,
+    /// How a collapsed belief is rebuilt (see `Recovery`).
+    pub recovery: Recovery,
+}
+
+/// How a collapsed belief is rebuilt: from the prior (source position around χ), brought to the
+/// posterior of the newest `window_observations` observations by progressive correction
+/// (likelihood tempering, Ristic et al.): each stage raises the likelihood's exponent φ as far as
+/// keeps the effective sample size at half the particles, resamples, and moves every particle
+/// with `moves_per_stage` random-walk Metropolis steps on the tempered posterior (resample-move,
+/// as AutoSTE does). The window keeps the evidence a batch alone would forget; the tempering keeps
+/// hundreds of observations from collapsing fresh particles onto one.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Recovery {
+    /// Observations kept for a rebuild (the newest, in fold order). 512: about 40 s of a
+    /// five-robot team's MOX and MPS samples. At most `MAX_EVIDENCE_OBSERVATIONS`; they travel
+    /// in the belief snapshot, so a restarted filter rebuilds from the same evidence.
+    pub window_observations: usize,
+    /// Metropolis steps per tempering stage. 2.
+    pub moves_per_stage: usize,
+    /// Most tempering stages; if φ has not reached 1 by then, the last stage jumps to it (and
+    /// the weights, not the moves, carry the rest). 20.
+    pub max_stages: usize,
+}
+
+impl Default for Recovery {
+    fn default() -> Self {
+        Self { window_observations: 512, moves_per_stage: 2, max_stages: 20 }
+    }
 }
 
 impl Default for Config {
@@ -273,6 +302,7 @@ impl Default for Config {
             height_range_m: [-10.0, 150.0],
             future_tolerance_s: 1.0,
             collapse_log_likelihood_per_observation: -50.0,
+            recovery: Recovery::default(),
         }
     }
 }
@@ -363,6 +393,12 @@ impl Config {
         }
         if !self.collapse_log_likelihood_per_observation.is_finite() {
             return Err(ConfigError::Parameter("collapse_log_likelihood_per_observation"));
+        }
+        if self.recovery.window_observations > crate::MAX_EVIDENCE_OBSERVATIONS {
+            return Err(ConfigError::Parameter("recovery.window_observations"));
+        }
+        if self.recovery.max_stages == 0 || self.recovery.max_stages > 1000 || self.recovery.moves_per_stage > 100 {
+            return Err(ConfigError::Parameter("recovery"));
         }
         Ok(())
     }

@@ -140,6 +140,9 @@ pub struct ParticleFilter {
     /// (sin θ, cos θ) of every particle as it is now (derived state, not in snapshots): computed
     /// where θ changes (prediction, reset, share, restore) and used by the next update.
     pub(crate) trig: Vec<[f64; 2]>,
+    /// The newest folded observations, oldest first (at most `Recovery::window_observations`):
+    /// the evidence a collapsed belief is rebuilt from.
+    pub(crate) evidence: std::collections::VecDeque<PreparedObservation>,
 }
 
 /// Particles per prediction RNG stream (fixed, so independent of the rayon split).
@@ -340,6 +343,53 @@ fn wrap_angle(v: f64, lo: f64) -> f64 {
     lo + if t >= std::f64::consts::TAU { 0.0 } else { t }
 }
 
+/// NaN (a likelihood that could not be evaluated) counts as impossible.
+fn finite_or_neg_infinity(v: f64) -> f64 {
+    if v.is_nan() || v == f64::INFINITY {
+        f64::NEG_INFINITY
+    } else {
+        v
+    }
+}
+
+/// Normalized weights ∝ exp(step · ll) (shifted by the maximum); `None` if no particle has a
+/// finite log-likelihood.
+fn tempered_weights(ll: &[f64], step: f64) -> Option<Vec<f64>> {
+    let best = ll.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if !best.is_finite() {
+        return None;
+    }
+    let mut w: Vec<f64> = ll.iter().map(|&l| if l == f64::NEG_INFINITY { 0.0 } else { (step * (l - best)).exp() }).collect();
+    let total: f64 = w.iter().sum();
+    if !(total.is_finite() && total > 0.0) {
+        return None;
+    }
+    for x in &mut w {
+        *x /= total;
+    }
+    Some(w)
+}
+
+/// The largest tempering increment δ ≤ `remaining` whose weights ∝ exp(δ · ll) keep an effective
+/// sample size of at least `target_ess` (bisection, 50 halvings: δ to 10⁻¹⁵ of `remaining`).
+fn tempering_step(ll: &[f64], remaining: f64, target_ess: f64) -> f64 {
+    let ess = |step: f64| tempered_weights(ll, step).map_or(0.0, |w| resample::effective_sample_size(&w));
+    if ess(remaining) >= target_ess {
+        return remaining;
+    }
+    let (mut lo, mut hi) = (0.0, remaining);
+    for _ in 0..50 {
+        let mid = 0.5 * (lo + hi);
+        if ess(mid) >= target_ess {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    // never stall: at least a small step, even when one particle dominates at any δ > 0
+    lo.max(remaining * 1e-3)
+}
+
 impl ParticleFilter {
     /// A filter with n_p particles drawn from the uniform prior.
     pub fn new(config: Config, seed: u64) -> Result<Self, ConfigError> {
@@ -363,6 +413,7 @@ impl ParticleFilter {
             last_mle: None,
             lle_indices: Vec::new(),
             trig: Vec::new(),
+            evidence: std::collections::VecDeque::new(),
         };
         filter.trig = sin_cos_theta(&filter.particles);
         filter.select_lles();
@@ -397,6 +448,11 @@ impl ParticleFilter {
     /// Indices of the LLE particles (eq 6): slot j is replaced by agent j's MLE (eq 14).
     pub fn lle_indices(&self) -> &[usize] {
         &self.lle_indices
+    }
+
+    /// The observations a collapsed belief would be rebuilt from, oldest first.
+    pub fn evidence(&self) -> impl ExactSizeIterator<Item = &PreparedObservation> {
+        self.evidence.iter()
     }
 
     /// Location χ and value of the maximum observation so far, among those that count at least one
@@ -474,6 +530,7 @@ impl ParticleFilter {
         }
 
         let prepared = self.prepare_batch(&batch);
+        self.remember(&prepared);
         self.counters.folded += batch.len() as u64;
         self.counters.updates += 1;
 
@@ -493,7 +550,7 @@ impl ParticleFilter {
             || best / (prepared.len() as f64) < self.config.collapse_log_likelihood_per_observation;
         let mut reset = false;
         if collapsed || !self.reweight(&log_likelihood) {
-            trig = self.reset_around_observations(&prepared);
+            trig = self.rebuild_from_evidence();
             reset = true;
         } else {
             self.last_log_likelihood = log_likelihood;
@@ -554,7 +611,15 @@ impl ParticleFilter {
         prepared
     }
 
-    /// Eq 12 in log space per particle, computed in parallel, one independent term per particle.
+    /// Appends a folded batch to the evidence window, dropping the oldest beyond its length.
+    fn remember(&mut self, prepared: &[PreparedObservation]) {
+        let keep = self.config.recovery.window_observations;
+        self.evidence.extend(prepared.iter().copied());
+        let excess = self.evidence.len().saturating_sub(keep);
+        self.evidence.drain(..excess);
+    }
+
+    /// Eq 12 in log space for the filter's particles (see [`Self::log_likelihoods_of`]).
     fn log_likelihoods(
         &self,
         prepared: &[PreparedObservation],
@@ -562,14 +627,28 @@ impl ParticleFilter {
         chi_previous: Option<[f64; 3]>,
         trig: &[[f64; 2]],
     ) -> Vec<f64> {
+        self.log_likelihoods_of(&self.particles, trig, prepared, chi_now, chi_previous)
+    }
+
+    /// Eq 12 in log space per particle, computed in parallel, one independent term per particle:
+    /// the Poisson terms of `prepared`, plus the Gaussian on `chi_now`, minus the one on
+    /// `chi_previous`.
+    fn log_likelihoods_of(
+        &self,
+        particles: &[[f64; SOURCE_TERM_COUNT]],
+        trig: &[[f64; 2]],
+        prepared: &[PreparedObservation],
+        chi_now: Option<[f64; 3]>,
+        chi_previous: Option<[f64; 3]>,
+    ) -> Vec<f64> {
         let plume = self.config.plume;
         let min = self.config.min_expected_count;
         let ln_min = min.ln();
         let std = self.config.max_location_std_m;
         let norm = likelihood::location_normalization(&std);
-        let mut out = vec![0.0; self.particles.len()];
+        let mut out = vec![0.0; particles.len()];
         out.par_chunks_mut(PARALLEL_CHUNK)
-            .zip(self.particles.par_chunks(PARALLEL_CHUNK).zip(trig.par_chunks(PARALLEL_CHUNK)))
+            .zip(particles.par_chunks(PARALLEL_CHUNK).zip(trig.par_chunks(PARALLEL_CHUNK)))
             .for_each(|(out, (particles, trig))| {
                 let columns = likelihood::ParticleColumns::new(particles, trig);
                 likelihood::poisson_log_likelihood_columns(&plume, &columns, prepared, min, ln_min, out);
@@ -631,19 +710,21 @@ impl ParticleFilter {
 
     /// No particle explains the batch (finite support, or a wrong belief): start again from the
     /// prior, with the source position drawn around χ (the maximum observation so far) with
-    /// std γ, reflected into the prior. The new particles are then weighted by this batch's
-    /// Poisson likelihood only: the Gaussian on χ is the proposal, so it cancels in the
-    /// importance weight. If even that fails the weights stay uniform.
+    /// std γ, reflected into the prior, and bring the particles to the posterior of the evidence
+    /// window (which holds this batch) by progressive correction with resample-move
+    /// (`config::Recovery`). The Gaussian on χ is the proposal, so it cancels in the importance
+    /// weights of the first stage; the Metropolis moves target prior × N(χ) × likelihood^φ. If no
+    /// particle gives a finite likelihood the weights stay uniform.
     /// Returns sin/cos θ of the new particles.
-    fn reset_around_observations(&mut self, prepared: &[PreparedObservation]) -> Vec<[f64; 2]> {
+    fn rebuild_from_evidence(&mut self) -> Vec<[f64; 2]> {
         self.counters.resets += 1;
-        tracing::warn!(resets = self.counters.resets, "no particle explains the observations: belief reset");
         let prior = self.config.prior;
         let std = self.config.max_location_std_m;
+        let chi = self.max_observation.map(|m| m.1);
         let n = self.particles.len();
         for i in 0..n {
             let mut a = sample_prior(&prior, &mut self.rng);
-            if let Some((_, chi)) = self.max_observation {
+            if let Some(chi) = chi {
                 for j in 0..3 {
                     let z: f64 = self.rng.sample(StandardNormal);
                     a[j] = reflect(chi[j] + std[j] * z, prior.lower[j], prior.upper[j]);
@@ -651,17 +732,142 @@ impl ParticleFilter {
             }
             self.particles[i] = a;
         }
-        self.weights = vec![1.0 / n as f64; n];
-        let trig = sin_cos_theta(&self.particles);
-        let ll = self.log_likelihoods(prepared, None, None, &trig);
-        let best = ll.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        if best.is_finite() && self.reweight(&ll) {
-            self.last_log_likelihood = ll;
-        } else {
+        let window: Vec<PreparedObservation> = self.evidence.iter().copied().collect();
+        let mut trig = sin_cos_theta(&self.particles);
+        let mut ll: Vec<f64> = self.log_likelihoods(&window, None, None, &trig).into_iter().map(finite_or_neg_infinity).collect();
+        let recovery = self.config.recovery;
+        let target_ess = 0.5 * n as f64;
+        let mut phi = 0.0;
+        let mut stages = 0;
+        let mut scale = 0.5;
+        let mut accepted_share = 0.0;
+        loop {
+            stages += 1;
+            let last = stages >= recovery.max_stages;
+            let step = if last { 1.0 - phi } else { tempering_step(&ll, 1.0 - phi, target_ess) };
+            phi = if step >= 1.0 - phi { 1.0 } else { phi + step };
+            let Some(weights) = tempered_weights(&ll, step) else {
+                self.weights = vec![1.0 / n as f64; n];
+                self.last_log_likelihood = vec![0.0; n];
+                tracing::warn!(resets = self.counters.resets, "no particle explains the evidence window: belief reset to the prior");
+                return trig;
+            };
+            self.weights = weights;
+            if phi >= 1.0 {
+                break;
+            }
+            let mut ancestors = vec![0; n];
+            resample::systematic_resample(&self.weights, &mut ancestors, &mut self.rng);
+            self.particles = ancestors.iter().map(|&a| self.particles[a]).collect();
+            ll = ancestors.iter().map(|&a| ll[a]).collect();
+            trig = ancestors.iter().map(|&a| trig[a]).collect();
             self.weights = vec![1.0 / n as f64; n];
-            self.last_log_likelihood = vec![0.0; n];
+            for _ in 0..recovery.moves_per_stage {
+                accepted_share = self.metropolis_move(&window, chi, phi, scale, &mut ll, &mut trig);
+                // keep the acceptance near the usual 0.2–0.5: smaller steps when few are taken
+                if accepted_share < 0.15 {
+                    scale *= 0.5;
+                } else if accepted_share > 0.5 {
+                    scale = (scale * 1.5).min(2.0);
+                }
+            }
         }
+        tracing::warn!(
+            resets = self.counters.resets,
+            window = window.len(),
+            stages,
+            accepted_share,
+            "no particle explained the observations: belief rebuilt from the evidence window"
+        );
+        self.last_log_likelihood = ll;
         trig
+    }
+
+    /// One random-walk Metropolis step of every particle on prior × N(χ) × likelihood^φ of
+    /// `window`: a Gaussian step of `scale` times each term's spread over the particles (θ
+    /// wraps on the full circle; a step outside the uniform prior is refused). The proposals
+    /// and acceptance draws come in particle order from the filter's generator; the likelihoods
+    /// are computed in parallel. Returns the share of steps taken.
+    fn metropolis_move(
+        &mut self,
+        window: &[PreparedObservation],
+        chi: Option<[f64; 3]>,
+        phi: f64,
+        scale: f64,
+        ll: &mut [f64],
+        trig: &mut [[f64; 2]],
+    ) -> f64 {
+        let prior = self.config.prior;
+        let circular = prior.wind_direction_is_circular();
+        let step = self.spread(trig).map(|s| scale * s);
+        let mut proposals = self.particles.clone();
+        for p in &mut proposals {
+            for j in 0..SOURCE_TERM_COUNT {
+                let z: f64 = self.rng.sample(StandardNormal);
+                p[j] += step[j] * z;
+            }
+            if circular {
+                p[5] = wrap_angle(p[5], prior.lower[5]);
+            }
+        }
+        let proposal_trig = sin_cos_theta(&proposals);
+        let proposal_ll = self.log_likelihoods_of(&proposals, &proposal_trig, window, None, None);
+        let location_std = self.config.max_location_std_m;
+        let norm = likelihood::location_normalization(&location_std);
+        let location = |a: &[f64; SOURCE_TERM_COUNT]| {
+            chi.map_or(0.0, |chi| likelihood::location_log_likelihood_normalized(&chi, a, &location_std, norm))
+        };
+        let mut accepted = 0usize;
+        for i in 0..proposals.len() {
+            let u: f64 = self.rng.gen();
+            let candidate = finite_or_neg_infinity(proposal_ll[i]);
+            if !prior.contains(&proposals[i]) || candidate == f64::NEG_INFINITY {
+                continue;
+            }
+            let log_ratio = if ll[i] == f64::NEG_INFINITY {
+                f64::INFINITY
+            } else {
+                phi * (candidate - ll[i]) + location(&proposals[i]) - location(&self.particles[i])
+            };
+            if u.ln() < log_ratio {
+                self.particles[i] = proposals[i];
+                trig[i] = proposal_trig[i];
+                ll[i] = candidate;
+                accepted += 1;
+            }
+        }
+        accepted as f64 / proposals.len().max(1) as f64
+    }
+
+    /// Each term's spread over the (equally weighted) particles: the standard deviation, θ's
+    /// circular one (√(−2 ln R̄), at most π) on the full circle; never below 10⁻⁶ of the prior's
+    /// width, so a cloud of copies can still move.
+    fn spread(&self, trig: &[[f64; 2]]) -> [f64; SOURCE_TERM_COUNT] {
+        let prior = self.config.prior;
+        let n = self.particles.len().max(1) as f64;
+        let mut mean = [0.0; SOURCE_TERM_COUNT];
+        for a in &self.particles {
+            for j in 0..SOURCE_TERM_COUNT {
+                mean[j] += a[j] / n;
+            }
+        }
+        let mut var = [0.0; SOURCE_TERM_COUNT];
+        for a in &self.particles {
+            for j in 0..SOURCE_TERM_COUNT {
+                let d = a[j] - mean[j];
+                var[j] += d * d / n;
+            }
+        }
+        let mut spread = var.map(f64::sqrt);
+        if prior.wind_direction_is_circular() {
+            let (s, c) = trig.iter().fold((0.0, 0.0), |(s, c), t| (s + t[0] / n, c + t[1] / n));
+            let resultant = (s * s + c * c).sqrt().min(1.0);
+            spread[5] = if resultant > 0.0 { (-2.0 * resultant.ln()).max(0.0).sqrt().min(std::f64::consts::PI) } else { std::f64::consts::PI };
+        }
+        for j in 0..SOURCE_TERM_COUNT {
+            spread[j] = spread[j].max(1e-6 * (prior.upper[j] - prior.lower[j]));
+        }
+        spread
     }
 
     /// Eq 4 mean, per-term std, eq 5 MLE, eq 13 ESS, all summed in index order.

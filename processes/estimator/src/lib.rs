@@ -40,5 +40,8 @@ const _: () = assert!(gas_model::SOURCE_TERM_COUNT == ipc_types::SOURCE_TERMS);
 /// Observations that can wait between two updates. 256: a 10-robot team with both sensors at
 /// their default rates (2 Hz + 0.5 Hz) produces 25 per second, so this holds 10 s of backlog.
 pub const MAX_QUEUED_OBSERVATIONS: usize = 256;
+/// Most observations a filter keeps to rebuild a collapsed belief (`config::Recovery`). 1024:
+/// about 80 s of a five-robot team's samples; 88 bytes each in the belief snapshot.
+pub const MAX_EVIDENCE_OBSERVATIONS: usize = 1024;
 /// Number of (agent, sensor) sources tracked for deduplication and eq 11.
 pub const SOURCE_COUNT: usize = MAX_AGENTS * observation::SENSOR_KIND_COUNT;

@@ -8,10 +8,11 @@ use rand_chacha::ChaCha8Rng;
 use crate::config::Config;
 use crate::filter::{Counters, ParticleFilter, SourceState};
 use crate::observation::{self, Observation, SensorKind};
-use crate::{MAX_AGENTS, MAX_PARTICLES, MAX_QUEUED_OBSERVATIONS, SOURCE_COUNT};
+use crate::likelihood::{LagTerm, PreparedObservation};
+use crate::{MAX_AGENTS, MAX_EVIDENCE_OBSERVATIONS, MAX_PARTICLES, MAX_QUEUED_OBSERVATIONS, SOURCE_COUNT};
 
 /// Layout version of `FilterSnapshot`.
-pub const SNAPSHOT_VERSION: u64 = 1;
+pub const SNAPSHOT_VERSION: u64 = 2;
 
 /// An `Observation` in fixed layout.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -33,6 +34,82 @@ pub struct ObservationRecord {
     pub raw_value: f64,
     /// f_s (Hz).
     pub sample_rate_hz: f64,
+}
+
+/// A `PreparedObservation` of the evidence window in fixed layout (every field as computed when
+/// it was folded, so a rebuild after a restart uses the same bits).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[repr(C)]
+pub struct EvidenceRecord {
+    /// Sensor position (m).
+    pub position_m: [f64; 3],
+    /// ⌈z⌉.
+    pub count: u64,
+    /// ln ⌈z⌉!.
+    pub ln_count_factorial: f64,
+    /// 1 / f_s (s).
+    pub sample_period_s: f64,
+    /// ln(1 / f_s).
+    pub ln_sample_period: f64,
+    /// 1 if the eq 11 lag term below applies.
+    pub lag_valid: u64,
+    /// z_{k−1} of eq 11.
+    pub lag_previous_output: f64,
+    /// e^{−Δ/ε_rise}.
+    pub lag_decay_rise: f64,
+    /// e^{−Δ/ε_rec}.
+    pub lag_decay_recovery: f64,
+}
+
+impl EvidenceRecord {
+    /// The record of one prepared observation.
+    pub fn from_prepared(p: &PreparedObservation) -> Self {
+        let (lag_valid, lag) = p.lag.map_or((0, LagTerm { previous_output: 0.0, decay_rise: 0.0, decay_recovery: 0.0 }), |l| (1, l));
+        Self {
+            position_m: p.position_m,
+            count: p.count,
+            ln_count_factorial: p.ln_count_factorial,
+            sample_period_s: p.sample_period_s,
+            ln_sample_period: p.ln_sample_period,
+            lag_valid,
+            lag_previous_output: lag.previous_output,
+            lag_decay_rise: lag.decay_rise,
+            lag_decay_recovery: lag.decay_recovery,
+        }
+    }
+
+    /// The prepared observation back, if every field is in range (the record may come from
+    /// another process's memory).
+    pub fn to_prepared(&self) -> Option<PreparedObservation> {
+        let finite = self.position_m.iter().all(|v| v.is_finite())
+            && self.ln_count_factorial.is_finite()
+            && self.sample_period_s.is_finite()
+            && self.sample_period_s > 0.0
+            && self.ln_sample_period.is_finite();
+        let lag = match self.lag_valid {
+            0 => None,
+            1 => {
+                let decay_ok = |d: f64| (0.0..=1.0).contains(&d);
+                if !(self.lag_previous_output.is_finite() && decay_ok(self.lag_decay_rise) && decay_ok(self.lag_decay_recovery)) {
+                    return None;
+                }
+                Some(LagTerm {
+                    previous_output: self.lag_previous_output,
+                    decay_rise: self.lag_decay_rise,
+                    decay_recovery: self.lag_decay_recovery,
+                })
+            }
+            _ => return None,
+        };
+        finite.then_some(PreparedObservation {
+            position_m: self.position_m,
+            count: self.count,
+            ln_count_factorial: self.ln_count_factorial,
+            sample_period_s: self.sample_period_s,
+            ln_sample_period: self.ln_sample_period,
+            lag,
+        })
+    }
 }
 
 /// The complete filter state. About 1.5 MB at `MAX_PARTICLES`: allocate it on the heap
@@ -92,6 +169,10 @@ pub struct FilterSnapshot {
     pub lle_indices: [u64; MAX_AGENTS],
     /// Per-particle log-likelihood of the last update (LLE tie-break).
     pub last_log_likelihood: [f64; MAX_PARTICLES],
+    /// Observations in the evidence window.
+    pub evidence_len: u64,
+    /// The evidence window, oldest first.
+    pub evidence: [EvidenceRecord; MAX_EVIDENCE_OBSERVATIONS],
 }
 
 // No padding: the size is the sum of the field sizes.
@@ -114,8 +195,11 @@ const _: () = {
         + 8 * SOURCE_TERM_COUNT
         + 8
         + 8 * MAX_AGENTS
-        + 8 * MAX_PARTICLES;
+        + 8 * MAX_PARTICLES
+        + 8
+        + size_of::<[EvidenceRecord; MAX_EVIDENCE_OBSERVATIONS]>();
     assert!(size_of::<FilterSnapshot>() == fields);
+    assert!(size_of::<EvidenceRecord>() == 88);
     assert!(size_of::<ObservationRecord>() == 72);
     assert!(size_of::<SourceState>() == 64);
     assert!(size_of::<Counters>() == 8 * (REJECTS + 8));
@@ -212,6 +296,10 @@ impl ParticleFilter {
         for (slot, &i) in out.lle_indices.iter_mut().zip(&self.lle_indices) {
             *slot = i as u64;
         }
+        out.evidence_len = self.evidence.len() as u64;
+        for (slot, p) in out.evidence.iter_mut().zip(self.evidence.iter().map(Some).chain(std::iter::repeat(None))) {
+            *slot = p.map_or_else(EvidenceRecord::default, EvidenceRecord::from_prepared);
+        }
     }
 
     /// The complete state, on the heap.
@@ -280,6 +368,14 @@ impl ParticleFilter {
             }
             lle_indices.push(i);
         }
+        let evidence_len = usize::try_from(snapshot.evidence_len).unwrap_or(usize::MAX);
+        if evidence_len > config.recovery.window_observations {
+            return Err(RestoreError::OutOfRange("evidence_len"));
+        }
+        let evidence = snapshot.evidence[..evidence_len]
+            .iter()
+            .map(|r| r.to_prepared().ok_or(RestoreError::OutOfRange("evidence")))
+            .collect::<Result<_, _>>()?;
         let finite3 = |p: &[f64; 3]| p.iter().all(|v| v.is_finite());
         if !finite3(&snapshot.max_observation_position_m)
             || !snapshot.max_observation_value.is_finite()
@@ -304,6 +400,7 @@ impl ParticleFilter {
             last_mle: (snapshot.last_mle_valid != 0).then_some(snapshot.last_mle),
             lle_indices,
             trig: Vec::new(), // recomputed by the next update
+            evidence,
         })
     }
 }

@@ -369,6 +369,83 @@ fn all_likelihoods_underflow_resets_the_belief_without_nan() {
     assert!(near > 1600, "{near} of 2000 near χ");
 }
 
+/// The filter with every particle on `alpha` and equal weights (a belief held wrongly), through
+/// its snapshot: everything else as it was.
+fn held_wrongly(filter: &ParticleFilter, alpha: [f64; 8]) -> ParticleFilter {
+    let mut s = filter.snapshot();
+    let n = filter.particles().len();
+    s.particles[..n].fill(alpha);
+    s.weights[..n].fill(1.0 / n as f64);
+    ParticleFilter::from_snapshot(*filter.config(), &s).expect("a valid snapshot")
+}
+
+/// A wrong source 28 m from the ring that releases nothing: it predicts no encounter where the
+/// ring sees some.
+const WRONG_SOURCE: [f64; 8] = [45.0, 45.0, 2.5, 0.0, 2.0, 0.5, 0.35, 0.75];
+
+/// The default configuration with `particles` and a collapse threshold that one batch of the
+/// ring crosses when no particle predicts any encounter (a count of one costs about −28).
+fn collapsing_config(particles: usize) -> Config {
+    Config { particle_count: particles, collapse_log_likelihood_per_observation: -5.0, ..Config::default() }
+}
+
+/// A belief held wrongly (every particle on `WRONG_SOURCE`) collapses on the next batch; the
+/// rebuild from the evidence window lands near the truth, because the window still holds the
+/// earlier batches, where a rebuild from the newest batch alone (a window of one batch) cannot
+/// tell the source from anything else that explains 16 numbers.
+#[test]
+fn a_collapsed_belief_is_rebuilt_from_the_evidence_window() {
+    let batches = ring_batches(60, None, 21);
+    let rebuild = |window: usize| {
+        let mut config = collapsing_config(2000);
+        config.recovery.window_observations = window;
+        let mut f = ParticleFilter::new(config, 8).unwrap();
+        run(&mut f, &batches[..40]);
+        assert_eq!(f.counters().resets, 0);
+        let mut f = held_wrongly(&f, WRONG_SOURCE);
+        for o in &batches[40] {
+            f.push_observation(*o).unwrap();
+        }
+        let out = f.update(41 * HALF_SECOND_NS).unwrap();
+        assert!(out.reset, "the wrong belief collapses");
+        let e = out.estimate;
+        let kept = f.evidence().len();
+        ((e.mean[0] - PAPER_TRUTH[0]).hypot(e.mean[1] - PAPER_TRUTH[1]), e.std[0].hypot(e.std[1]), kept)
+    };
+    let (error_window, std_window, kept) = rebuild(512);
+    assert_eq!(kept, 512);
+    let (error_batch, std_batch, kept_batch) = rebuild(16);
+    assert_eq!(kept_batch, 16);
+    eprintln!("rebuild from 512 observations: error {error_window:.2} m, σ {std_window:.2} m; from one batch: {error_batch:.2} m, σ {std_batch:.2} m");
+    assert!(error_window < 3.0, "{error_window}");
+    assert!(error_window < 2.0 * std_window.max(0.5), "the truth within 2σ: {error_window} vs {std_window}");
+    assert!(error_window < error_batch || std_window < std_batch, "the window knows more than one batch");
+}
+
+/// A restored filter rebuilds a collapsed belief exactly as the uninterrupted one does: the
+/// evidence window travels in the snapshot.
+#[test]
+fn a_restored_filter_rebuilds_bit_identically() {
+    let batches = ring_batches(30, None, 4);
+    let config = collapsing_config(1000);
+    let mut f = ParticleFilter::new(config, 9).unwrap();
+    run(&mut f, &batches[..20]);
+    let mut f = held_wrongly(&f, WRONG_SOURCE);
+    let mut g = ParticleFilter::from_snapshot(config, &f.snapshot()).unwrap();
+    assert!(g.evidence().eq(f.evidence()));
+    for (k, batch) in batches[20..24].iter().enumerate() {
+        for o in batch {
+            f.push_observation(*o).unwrap();
+            g.push_observation(*o).unwrap();
+        }
+        let now = (k as u64 + 21) * HALF_SECOND_NS;
+        let (a, b) = (f.update(now).unwrap(), g.update(now).unwrap());
+        assert_eq!(a, b);
+        assert_eq!(a.reset, k == 0);
+    }
+    assert_eq!(bits(&f), bits(&g));
+}
+
 /// Clean-air noise is no detection: readings inside the count dead band (0 encounters) leave χ
 /// unset and the belief where the prior has it; the first reading of a whole encounter sets χ.
 #[test]
