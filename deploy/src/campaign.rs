@@ -186,6 +186,10 @@ pub struct TrialTiming {
     pub wall_s: f64,
     /// CPU time of the trial (s): its one-core cost, whatever else the machine runs.
     pub cpu_s: f64,
+    /// The part of `cpu_s` spent in each stage kind, summed over robots (s); the rest is the
+    /// host's and the recorder's.
+    #[serde(default)]
+    pub stage_cpu_s: BTreeMap<String, f64>,
 }
 
 /// How one shard ran.
@@ -348,11 +352,11 @@ impl Trial<'_> {
             scenario.source = draw_source(seed, scenario.area_min_m, scenario.area_max_m);
         }
         let started = Instant::now();
-        let cpu_started = thread_cpu_s();
+        let cpu_started = runtime::clock::thread_cpu_ns();
         let outcome = mission::run_in_process(&scenario, &margs, self.criterion)
             .with_context(|| format!("trial {index} (planner {planner}, seed {seed})"))?;
         let wall_s = started.elapsed().as_secs_f64();
-        let cpu_s = thread_cpu_s() - cpu_started;
+        let cpu_s = (runtime::clock::thread_cpu_ns().saturating_sub(cpu_started)) as f64 / 1e9;
         let truth = [scenario.source.x_m, scenario.source.y_m, scenario.source.z_m];
         let m = trial_metrics(&outcome.recorder, truth, self.criterion, outcome.sim_end_ns);
         let record = TrialRecord {
@@ -371,7 +375,7 @@ impl Trial<'_> {
             sim_time_s: outcome.sim_end_ns as f64 / 1e9,
             digest: outcome.recorder.digest(),
         };
-        Ok((record, TrialTiming { planner: planner.to_string(), index, wall_s, cpu_s }))
+        Ok((record, TrialTiming { planner: planner.to_string(), index, wall_s, cpu_s, stage_cpu_s: outcome.stage_cpu_s }))
     }
 }
 
@@ -530,19 +534,6 @@ fn run_parallel<T: Send>(
     Ok(out)
 }
 
-/// CPU time of the calling thread (s): a trial runs wholly on its worker's pool thread, so this
-/// is the trial's one-core cost even on a machine shared with other work.
-fn thread_cpu_s() -> f64 {
-    let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
-    // SAFETY: clock_gettime writes one timespec through a valid pointer.
-    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
-    if rc == 0 {
-        t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
-    } else {
-        f64::NAN
-    }
-}
-
 fn sort_records(planners: &[String], records: &mut [TrialRecord], timing: &mut [TrialTiming]) {
     let rank = |p: &str| planners.iter().position(|q| q == p).unwrap_or(usize::MAX);
     records.sort_by_key(|r| (rank(&r.planner), r.index));
@@ -569,7 +560,14 @@ fn write_outputs(out: &Path, info: &CampaignInfo, records: Vec<TrialRecord>, tim
     }
     let mean_wall: BTreeMap<&str, f64> = sums.iter().map(|(p, (w, _, n))| (*p, w / (*n).max(1) as f64)).collect();
     let mean_cpu: BTreeMap<&str, f64> = sums.iter().map(|(p, (_, c, n))| (*p, c / (*n).max(1) as f64)).collect();
-    let timing_json = serde_json::json!({ "mean_trial_wall_s": mean_wall, "mean_trial_cpu_s": mean_cpu, "runs": runs, "trials": timing });
+    let timing_json = serde_json::json!({
+        "mean_trial_wall_s": mean_wall,
+        "mean_trial_cpu_s": mean_cpu,
+        "median_trial_cpu_s": cpu_breakdown(&timing, |t| Some(t.cpu_s)),
+        "median_trial_stage_cpu_s": stage_cpu_medians(&timing),
+        "runs": runs,
+        "trials": timing,
+    });
     std::fs::write(out.join("timing.json"), serde_json::to_string_pretty(&timing_json)? + "\n")?;
     let title = format!("{} ({}, {} robots)", info.scenario_name, info.plume, info.agents);
     pictures::write_pictures(out, &summary.planners, info.duration_s, &title)?;
@@ -596,6 +594,46 @@ fn write_outputs(out: &Path, info: &CampaignInfo, records: Vec<TrialRecord>, tim
     }
     println!("wrote {}, timing.json, success.svg, box.svg", path.display());
     Ok(())
+}
+
+/// Per planner, the median over its trials of `value` (trials without one left out).
+fn cpu_breakdown(timing: &[TrialTiming], value: impl Fn(&TrialTiming) -> Option<f64>) -> BTreeMap<String, f64> {
+    let mut by_planner: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+    for t in timing {
+        if let Some(v) = value(t) {
+            by_planner.entry(t.planner.clone()).or_default().push(v);
+        }
+    }
+    by_planner
+        .into_iter()
+        .filter_map(|(p, mut v)| {
+            v.sort_by(f64::total_cmp);
+            summary::quantile(&v, 0.5).map(|m| (p, m))
+        })
+        .collect()
+}
+
+/// Per planner and stage kind, the median over trials of the stage's CPU per trial, with
+/// `host` for what the trial spent outside the stages.
+fn stage_cpu_medians(timing: &[TrialTiming]) -> BTreeMap<String, BTreeMap<String, f64>> {
+    let mut kinds: std::collections::BTreeSet<String> = timing.iter().flat_map(|t| t.stage_cpu_s.keys().cloned()).collect();
+    kinds.insert("host".into());
+    let mut out: BTreeMap<String, BTreeMap<String, f64>> = BTreeMap::new();
+    for kind in kinds {
+        let value = |t: &TrialTiming| {
+            if t.stage_cpu_s.is_empty() {
+                None
+            } else if kind == "host" {
+                Some(t.cpu_s - t.stage_cpu_s.values().sum::<f64>())
+            } else {
+                Some(t.stage_cpu_s.get(&kind).copied().unwrap_or(0.0))
+            }
+        };
+        for (planner, median) in cpu_breakdown(timing, value) {
+            out.entry(planner).or_default().insert(kind.clone(), median);
+        }
+    }
+    out
 }
 
 fn is_shard_file(name: &str) -> bool {

@@ -315,6 +315,9 @@ pub struct Outcome {
     pub swaps: Vec<crate::swap::SwapReport>,
     /// CPU time and peak memory per process name (the mission process itself last).
     pub processes: Vec<(String, crate::launch::ResourceUsage)>,
+    /// In-process: CPU time (s) of each stage kind's activations on the ticking thread, summed
+    /// over robots (`runtime::memory::InProcess::stage_cpu_ns`); empty for a multi-process run.
+    pub stage_cpu_s: BTreeMap<String, f64>,
 }
 
 /// This process's own CPU time and peak resident memory so far (`getrusage(RUSAGE_SELF)`).
@@ -755,6 +758,9 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
         let agent = if kind == StageKind::Simulator { 0 } else { ((i - 1) / 6) as u32 };
         outcome.latency.insert((agent, kind.code()), crate::latency::StageLatency::from_recorder(agent, kind, recorder));
     }
+    for (_, kind, ns) in host.stage_cpu_ns() {
+        *outcome.stage_cpu_s.entry(kind.name().to_string()).or_default() += ns as f64 / 1e9;
+    }
     outcome.processes = vec![("demait (in-process: every stage)".to_string(), own_usage())];
     Ok(outcome)
 }
@@ -898,6 +904,8 @@ pub fn run(args: MissionArgs) -> Result<()> {
             "peak_rss_mb": u.peak_rss_bytes as f64 / 1e6,
         })).collect::<Vec<_>>(),
         "cpu_s": outcome.processes.iter().map(|(_, u)| u.user_cpu_s + u.system_cpu_s).sum::<f64>(),
+        // in-process: each stage kind's CPU on the ticking thread, summed over robots
+        "stage_cpu_s": outcome.stage_cpu_s,
         "stage_counters": c,
         "timeline": outcome.recorder.timeline(truth_xyz, end, 10.0),
     });

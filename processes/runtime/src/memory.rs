@@ -144,6 +144,8 @@ struct Hosted {
     link_reported: bool,
     /// That stage wrote to the link since this one last ran ([`Stage::link_writes`]).
     link_written: bool,
+    /// CPU time of the calling thread spent in this stage's activations (ns).
+    cpu_ns: u64,
 }
 
 impl Hosted {
@@ -298,7 +300,7 @@ impl InProcess {
         let recorder = HealthRecorder::new(ipc_types::latency_clock::SIMULATED);
         let agent = ports.outputs.iter().chain(ports.inputs.iter()).find_map(|p| service_agent(&p.service_name));
         let agent = agent.map_or(-1, i64::from);
-        self.stages.push(Hosted { stage, inputs, outputs, recorder, epoch, agent, activated: false, link_reported: false, link_written: false });
+        self.stages.push(Hosted { stage, inputs, outputs, recorder, epoch, agent, activated: false, link_reported: false, link_written: false, cpu_ns: 0 });
     }
 
     /// Activates the stages due at `now_ns` (each sees what was sent before `now_ns`): those
@@ -330,6 +332,7 @@ impl InProcess {
             let mut published = 0;
             let _span = tracing::debug_span!("step", stage = %hosted.stage.kind().name(), agent = hosted.agent, now_ns).entered();
             let started = crate::clock::monotonic_ns();
+            let cpu_started = crate::clock::thread_cpu_ns();
             let mut ctx = MemContext {
                 now_ns,
                 epoch: hosted.epoch,
@@ -348,6 +351,7 @@ impl InProcess {
                 Err(e) => return Err(e),
             }
             hosted.recorder.record_compute(crate::clock::monotonic_ns().saturating_sub(started));
+            hosted.cpu_ns += crate::clock::thread_cpu_ns().saturating_sub(cpu_started);
             outcome.published += published;
             if let Some(w) = hosted.stage.next_wakeup_ns().filter(|&w| w != NO_WAKEUP) {
                 outcome.next_wakeup_ns = Some(outcome.next_wakeup_ns.map_or(w, |o| o.min(w)));
@@ -371,6 +375,13 @@ impl InProcess {
                 hosted.link_written = true;
             }
         }
+    }
+
+    /// CPU time (ns) each stage's activations took on the thread that ran the ticks, in the order
+    /// the stages were added: (robot or −1, stage, ns). Parallel work a stage hands to other
+    /// threads is not in it (a campaign trial runs its stages' parallel kernels on its own thread).
+    pub fn stage_cpu_ns(&self) -> impl Iterator<Item = (i64, StageKind, u64)> + '_ {
+        self.stages.iter().map(|h| (h.agent, h.stage.kind(), h.cpu_ns))
     }
 
     /// Stage activations so far, summed over stages (each stage once per tick it ran).
