@@ -14,6 +14,7 @@
 //!   runs with one seed give the same file byte for byte), `timing.json` (wall times),
 //!   `success.svg`, `box.svg`.
 
+pub mod confidence;
 mod pictures;
 pub mod summary;
 

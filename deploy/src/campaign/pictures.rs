@@ -1,19 +1,21 @@
 //! The campaign's pictures: `success.svg` (found and holding rate vs time per planner, as the
-//! paper's Fig 5, 7, 8, 9) and `box.svg` (time to success per planner, never-found trials at the
-//! duration; the mean marked ×).
+//! paper's Fig 5, 7, 8, 9, the found rate in its 95 % Wilson band) and `box.svg` (time to success
+//! per planner, never-found trials at the duration; the mean marked ×).
 
+use super::confidence::rate_interval_95;
 use super::summary::{quantile, times_or_duration, PlannerSummary};
 use anyhow::{anyhow, Result};
 use plotters::prelude::*;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-fn plot_err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+/// A plotters error as an anyhow error.
+pub(crate) fn plot_err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
     anyhow!("plot: {e:?}")
 }
 
 /// The paper's colours: raster black, clustering blue, MI (DeMAIT) red.
-fn colour(planner: &str, i: usize) -> RGBAColor {
+pub(crate) fn colour(planner: &str, i: usize) -> RGBAColor {
     match planner {
         "raster" => BLACK.to_rgba(),
         "clustering" => BLUE.to_rgba(),
@@ -29,13 +31,24 @@ pub fn write_pictures(out: &Path, planners: &BTreeMap<String, PlannerSummary>, d
         let root = SVGBackend::new(&success_path, (900, 500)).into_drawing_area();
         root.fill(&WHITE).map_err(plot_err)?;
         let mut chart = ChartBuilder::on(&root)
-            .caption(format!("{title}: success rate (solid: found, thin: holding)"), ("sans-serif", 18))
+            .caption(format!("{title}: success rate (solid: found, band: its 95 % interval, thin: holding)"), ("sans-serif", 18))
             .margin(20)
             .x_label_area_size(40)
             .y_label_area_size(50)
             .build_cartesian_2d(0.0..duration_s.max(1.0), 0.0..1.0)
             .map_err(plot_err)?;
         chart.configure_mesh().x_desc("time (s)").y_desc("success rate").draw().map_err(plot_err)?;
+        // every band before any line, so no band covers another planner's line
+        for (i, (name, s)) in planners.iter().enumerate() {
+            // the band's outline: upper bounds forward in time, lower bounds back
+            let bounds: Vec<(f64, [f64; 2])> =
+                s.success_curve.iter().filter_map(|p| rate_interval_95(p[1], s.trials).map(|b| (p[0], b))).collect();
+            let outline: Vec<(f64, f64)> =
+                bounds.iter().map(|(t, b)| (*t, b[1])).chain(bounds.iter().rev().map(|(t, b)| (*t, b[0]))).collect();
+            if !outline.is_empty() {
+                chart.draw_series(std::iter::once(Polygon::new(outline, colour(name, i).mix(0.1).filled()))).map_err(plot_err)?;
+            }
+        }
         for (i, (name, s)) in planners.iter().enumerate() {
             let c = colour(name, i);
             chart
