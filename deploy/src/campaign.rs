@@ -31,8 +31,13 @@ use summary::{summarize, trial_metrics, PlannerSummary, TrialRecord};
 /// The planners a campaign can compare, in the order `all` runs them.
 pub const PLANNERS: [&str; 3] = ["mi", "raster", "clustering"];
 
-/// Version of the shard file format.
-const SHARD_FORMAT: u32 = 1;
+/// Version of the shard file format (2: the header carries the commit and the effective stage
+/// settings).
+const SHARD_FORMAT: u32 = 2;
+
+/// The commit this `demait` was built from (`-dirty`: with uncommitted changes; `unknown`: built
+/// without git), from deploy/build.rs.
+pub const COMMIT: &str = env!("DEMAIT_COMMIT");
 
 /// Arguments of `demait campaign`.
 #[derive(Debug, Clone, clap::Args)]
@@ -123,6 +128,8 @@ pub struct RunArgs {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CampaignInfo {
+    /// The commit of the `demait` that ran it ([`COMMIT`]).
+    pub commit: String,
     /// `--scenario` as given.
     pub scenario: String,
     /// The scenario's own name.
@@ -149,17 +156,14 @@ pub struct CampaignInfo {
     pub error_bound_m: f64,
     /// Eq 35 bound (m).
     pub std_bound_m: f64,
-    /// Particles per robot (`null`: the estimator's default).
-    pub particles: Option<usize>,
-    /// The estimator's update interval (s), when overridden (absent: the estimator's default).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub estimator_update_interval_s: Option<f64>,
-    /// The interval the estimator's walk σ are per (s), when overridden.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub estimator_walk_interval_s: Option<f64>,
-    /// f_p (Hz), when overridden.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub replanning_rate_hz: Option<f64>,
+    /// Particles per robot (as run: the override or the estimator's default).
+    pub particles: usize,
+    /// The estimator's update interval (s), as run.
+    pub estimator_update_interval_s: f64,
+    /// The interval the estimator's walk σ are per (s), as run.
+    pub estimator_walk_interval_s: f64,
+    /// f_p, the MI planner's replanning rate (Hz), as run.
+    pub replanning_rate_hz: f64,
     /// Source terms drawn per trial over Table 2(e)'s ranges.
     pub random_source: bool,
     /// Step of the curves (s).
@@ -416,10 +420,14 @@ fn run_trials(a: &RunArgs) -> Result<()> {
     if a.trials == 0 {
         bail!("--trials 0: nothing to run");
     }
-    let base = mission::load_scenario(&mission_args(a, "mi", a.seed)?)?;
+    let margs = mission_args(a, "mi", a.seed)?;
+    let base = mission::load_scenario(&margs)?;
     let random_source = a.random_source || a.scenario == "e" || base.name == "e_randomized";
     let criterion = SuccessCriterion { confirmation_s: a.confirm_s, ..SuccessCriterion::default() };
+    // the settings every trial runs with: the stages' configs as a mission derives them
+    let stages = mission::robot_configs(&base, 0, mission::Ports::for_this_process(), margs.stage_overrides());
     let info = CampaignInfo {
+        commit: COMMIT.to_string(),
         scenario: a.scenario.clone(),
         scenario_name: base.name.clone(),
         plume: plume_name(base.plume).into(),
@@ -433,10 +441,10 @@ fn run_trials(a: &RunArgs) -> Result<()> {
         confirmation_s: criterion.confirmation_s,
         error_bound_m: criterion.error_bound_m,
         std_bound_m: criterion.std_bound_m,
-        particles: a.particles,
-        estimator_update_interval_s: a.estimator_update_interval_s,
-        estimator_walk_interval_s: a.estimator_walk_interval_s,
-        replanning_rate_hz: a.replanning_rate_hz,
+        particles: stages.estimator.filter.particle_count,
+        estimator_update_interval_s: stages.estimator.update_min_interval_s,
+        estimator_walk_interval_s: stages.estimator.filter.random_walk.per_interval_s,
+        replanning_rate_hz: stages.waypoints.optimizer.replanning_rate_hz,
         random_source,
         curve_step_s: summary::CURVE_STEP_S,
     };
