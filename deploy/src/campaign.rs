@@ -13,9 +13,11 @@
 //! - for a whole campaign (no `--shard`, or after `merge`): `summary.json` (no wall times, so two
 //!   runs with one seed give the same file byte for byte), `timing.json` (wall times),
 //!   `success.svg`, `box.svg`.
+//!
+//! A campaign is one [`Cell`]; `demait study` runs many through the same [`run_cells`].
 
 pub mod confidence;
-mod pictures;
+pub(crate) mod pictures;
 pub mod summary;
 
 use crate::mission::{self, MissionArgs};
@@ -78,7 +80,29 @@ pub struct RunArgs {
     /// mi | raster | clustering | all (comma-separated lists work too: mi,raster).
     #[arg(long, default_value = "mi")]
     pub planner: String,
-    /// Trials per planner.
+    /// Trials, seed, sharding and stage settings.
+    #[command(flatten)]
+    pub cell: CellArgs,
+    /// Output directory.
+    #[arg(long, default_value = "campaign-out")]
+    pub out: PathBuf,
+    /// rate | filament (default: the scenario's).
+    #[arg(long)]
+    pub plume: Option<String>,
+    /// Team size (default: the scenario's; keeps the first N starts; Table 2(c) uses 1–5).
+    #[arg(long)]
+    pub agents: Option<usize>,
+    /// Draw the source terms per trial over Table 2(e)'s ranges (always on for scenario e, whose
+    /// TOML name is e_randomized).
+    #[arg(long)]
+    pub random_source: bool,
+}
+
+/// The arguments `demait campaign` and `demait study` share: how many trials, their seeds and
+/// shard, and the settings of every trial.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CellArgs {
+    /// Trials per planner (in a study: per planner in every cell).
     #[arg(long, default_value_t = 100)]
     pub trials: u64,
     /// Campaign seed: trial i's seed is derived from (seed, i) only.
@@ -87,9 +111,6 @@ pub struct RunArgs {
     /// Run only the trials with index % N == I and write a shard file (e.g. 0/4).
     #[arg(long)]
     pub shard: Option<String>,
-    /// Output directory.
-    #[arg(long, default_value = "campaign-out")]
-    pub out: PathBuf,
     /// Particles per robot (default: the estimator's, 10,000).
     #[arg(long)]
     pub particles: Option<usize>,
@@ -102,16 +123,6 @@ pub struct RunArgs {
     /// As `demait mission --replanning-rate-hz`.
     #[arg(long, value_name = "HZ")]
     pub replanning_rate_hz: Option<f64>,
-    /// rate | filament (default: the scenario's).
-    #[arg(long)]
-    pub plume: Option<String>,
-    /// Team size (default: the scenario's; keeps the first N starts; Table 2(c) uses 1–5).
-    #[arg(long)]
-    pub agents: Option<usize>,
-    /// Draw the source terms per trial over Table 2(e)'s ranges (always on for scenario e, whose
-    /// TOML name is e_randomized).
-    #[arg(long)]
-    pub random_source: bool,
     /// Trials run at once (this many workers, each with a one-thread rayon pool for the trial's
     /// inner parallel work; default: the cores).
     #[arg(long)]
@@ -203,7 +214,7 @@ pub struct ShardRun {
     pub jobs: usize,
     /// Trials in this shard (all planners).
     pub trials: usize,
-    /// Wall time of the whole shard (s).
+    /// Wall time of the whole shard (s): from its first trial's start to its last trial's end.
     pub wall_s: f64,
 }
 
@@ -226,8 +237,12 @@ pub struct ShardFile {
 /// Runs `demait campaign`.
 pub fn run(args: CampaignArgs) -> Result<()> {
     match args.command {
-        Some(CampaignCommand::Merge { dirs, out, partial }) => merge(&dirs, &out, partial),
-        None => run_trials(&args.run),
+        Some(CampaignCommand::Merge { dirs, out, partial }) => merge(&dirs, &out, partial).map(drop),
+        None => {
+            let threads = args.run.cell.jobs;
+            let cell = Cell::prepare(format!("scenario {}", args.run.scenario), args.run)?;
+            run_cells("demait campaign", &[cell], threads).map(drop)
+        }
     }
 }
 
@@ -319,12 +334,12 @@ fn mission_args(a: &RunArgs, planner: &str, seed: u64) -> Result<MissionArgs> {
     m.in_process = true;
     m.out = a.out.clone();
     m.full = true;
-    m.duration_s = a.duration_s;
-    m.confirm_s = a.confirm_s;
-    m.particles = a.particles;
-    m.estimator_update_interval_s = a.estimator_update_interval_s;
-    m.estimator_walk_interval_s = a.estimator_walk_interval_s;
-    m.replanning_rate_hz = a.replanning_rate_hz;
+    m.duration_s = a.cell.duration_s;
+    m.confirm_s = a.cell.confirm_s;
+    m.particles = a.cell.particles;
+    m.estimator_update_interval_s = a.cell.estimator_update_interval_s;
+    m.estimator_walk_interval_s = a.cell.estimator_walk_interval_s;
+    m.replanning_rate_hz = a.cell.replanning_rate_hz;
     m.quiet = true;
     Ok(m)
 }
@@ -336,17 +351,17 @@ fn plume_name(kind: sim::world::PlumeKind) -> &'static str {
     }
 }
 
-struct Trial<'a> {
-    args: &'a RunArgs,
-    base: &'a sim::world::Scenario,
+struct Trial {
+    args: RunArgs,
+    base: sim::world::Scenario,
     random_source: bool,
     criterion: SuccessCriterion,
 }
 
-impl Trial<'_> {
+impl Trial {
     fn run(&self, planner: &str, index: u64) -> Result<(TrialRecord, TrialTiming)> {
-        let seed = trial_seed(self.args.seed, index);
-        let margs = mission_args(self.args, planner, seed)?;
+        let seed = trial_seed(self.args.cell.seed, index);
+        let margs = mission_args(&self.args, planner, seed)?;
         let mut scenario = self.base.clone();
         scenario.seed = seed;
         if self.random_source {
@@ -378,17 +393,20 @@ impl Trial<'_> {
     }
 }
 
-/// A progress bar on stderr (hidden when stderr is not a terminal; plain lines then, every 5 %).
-struct Progress {
+/// A progress bar on stderr over `total` trials (hidden when stderr is not a terminal; plain
+/// lines then, every 5 %, headed by the command's name).
+pub(crate) struct Progress {
     bar: indicatif::ProgressBar,
     tty: bool,
     total: u64,
     done: std::sync::atomic::AtomicU64,
     started: Instant,
+    command: String,
 }
 
 impl Progress {
-    fn new(total: u64) -> Self {
+    /// A bar for `command` (e.g. `demait campaign`) over `total` trials.
+    pub(crate) fn new(command: &str, total: u64) -> Self {
         use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
         use std::io::IsTerminal as _;
         let tty = std::io::stderr().is_terminal();
@@ -397,10 +415,11 @@ impl Progress {
             bar.set_style(style.progress_chars("=> "));
         }
         bar.enable_steady_tick(std::time::Duration::from_secs(1));
-        Self { bar, tty, total, done: 0.into(), started: Instant::now() }
+        Self { bar, tty, total, done: 0.into(), started: Instant::now(), command: command.to_string() }
     }
 
-    fn tick(&self) {
+    /// One more trial done.
+    pub(crate) fn tick(&self) {
         let done = self.done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
         let elapsed = self.started.elapsed().as_secs_f64();
         let rate = done as f64 / elapsed.max(1e-9);
@@ -409,81 +428,164 @@ impl Progress {
         let every = (self.total / 20).max(1);
         if !self.tty && (done % every == 0 || done == self.total) {
             let eta = (self.total - done) as f64 / rate.max(1e-12);
-            eprintln!("demait campaign: {done}/{} trials · {:.2} trials/min · ETA {:.0} s", self.total, rate * 60.0, eta);
+            eprintln!("{}: {done}/{} trials · {:.2} trials/min · ETA {:.0} s", self.command, self.total, rate * 60.0, eta);
         }
+    }
+
+    /// Removes the bar.
+    pub(crate) fn finish(&self) {
+        self.bar.finish_and_clear();
     }
 }
 
-fn run_trials(a: &RunArgs) -> Result<()> {
-    let planners = parse_planners(&a.planner)?;
-    let (shard, shards) = parse_shard(a.shard.as_deref())?;
-    if a.trials == 0 {
-        bail!("--trials 0: nothing to run");
+/// One campaign ready to run: its trials' settings and scenario, its planners and shard, and
+/// its header.
+pub struct Cell {
+    /// Names the campaign in messages (`scenario a`, `cell rate-c3`).
+    pub name: String,
+    trial: Trial,
+    planners: Vec<String>,
+    shard: (u64, u64),
+    /// The header of its shard file and summary.
+    pub info: CampaignInfo,
+}
+
+/// One trial to run: of which cell, planner and index.
+struct Job<'a> {
+    cell: usize,
+    planner: &'a str,
+    index: u64,
+}
+
+impl Cell {
+    /// Checks the arguments and loads the scenario (so a study finds a bad cell before it runs
+    /// any).
+    pub fn prepare(name: String, a: RunArgs) -> Result<Self> {
+        let planners = parse_planners(&a.planner)?;
+        let shard = parse_shard(a.cell.shard.as_deref())?;
+        if a.cell.trials == 0 {
+            bail!("--trials 0: nothing to run");
+        }
+        let margs = mission_args(&a, "mi", a.cell.seed)?;
+        let base = mission::load_scenario(&margs)?;
+        let random_source = a.random_source || a.scenario == "e" || base.name == "e_randomized";
+        let criterion = SuccessCriterion { confirmation_s: a.cell.confirm_s, ..SuccessCriterion::default() };
+        // the settings every trial runs with: the stages' configs as a mission derives them
+        let stages = mission::robot_configs(&base, 0, mission::Ports::for_this_process(), margs.stage_overrides());
+        let info = CampaignInfo {
+            commit: COMMIT.to_string(),
+            scenario: a.scenario.clone(),
+            scenario_name: base.name.clone(),
+            plume: plume_name(base.plume).into(),
+            agents: base.agents.len(),
+            area_min_m: base.area_min_m,
+            area_max_m: base.area_max_m,
+            planners: planners.clone(),
+            trials: a.cell.trials,
+            seed: a.cell.seed,
+            duration_s: a.cell.duration_s,
+            confirmation_s: criterion.confirmation_s,
+            error_bound_m: criterion.error_bound_m,
+            std_bound_m: criterion.std_bound_m,
+            particles: stages.estimator.filter.particle_count,
+            estimator_update_interval_s: stages.estimator.update_min_interval_s,
+            estimator_walk_interval_s: stages.estimator.filter.random_walk.per_interval_s,
+            replanning_rate_hz: stages.waypoints.optimizer.replanning_rate_hz,
+            random_source,
+            curve_step_s: summary::CURVE_STEP_S,
+        };
+        Ok(Self { name, trial: Trial { args: a, base, random_source, criterion }, planners, shard, info })
     }
-    let margs = mission_args(a, "mi", a.seed)?;
-    let base = mission::load_scenario(&margs)?;
-    let random_source = a.random_source || a.scenario == "e" || base.name == "e_randomized";
-    let criterion = SuccessCriterion { confirmation_s: a.confirm_s, ..SuccessCriterion::default() };
-    // the settings every trial runs with: the stages' configs as a mission derives them
-    let stages = mission::robot_configs(&base, 0, mission::Ports::for_this_process(), margs.stage_overrides());
-    let info = CampaignInfo {
-        commit: COMMIT.to_string(),
-        scenario: a.scenario.clone(),
-        scenario_name: base.name.clone(),
-        plume: plume_name(base.plume).into(),
-        agents: base.agents.len(),
-        area_min_m: base.area_min_m,
-        area_max_m: base.area_max_m,
-        planners: planners.clone(),
-        trials: a.trials,
-        seed: a.seed,
-        duration_s: a.duration_s,
-        confirmation_s: criterion.confirmation_s,
-        error_bound_m: criterion.error_bound_m,
-        std_bound_m: criterion.std_bound_m,
-        particles: stages.estimator.filter.particle_count,
-        estimator_update_interval_s: stages.estimator.update_min_interval_s,
-        estimator_walk_interval_s: stages.estimator.filter.random_walk.per_interval_s,
-        replanning_rate_hz: stages.waypoints.optimizer.replanning_rate_hz,
-        random_source,
-        curve_step_s: summary::CURVE_STEP_S,
-    };
-    let jobs: Vec<(&str, u64)> =
-        (0..a.trials).filter(|i| i % shards == shard).flat_map(|i| planners.iter().map(move |p| (p.as_str(), i))).collect();
-    let threads = a.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from)).max(1);
-    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
-    eprintln!(
-        "demait campaign: scenario {} · {} robots · {} plume · planners {} · {} of {} trials each (shard {shard}/{shards}) · seed {} · {threads} jobs",
-        base.name,
-        base.agents.len(),
-        info.plume,
-        planners.join(","),
-        jobs.len() / planners.len().max(1),
-        a.trials,
-        a.seed
-    );
-    let trial = Trial { args: a, base: &base, random_source, criterion };
-    let progress = Progress::new(jobs.len() as u64);
-    let started = Instant::now();
-    let results = run_parallel(&jobs, threads, |planner, index| trial.run(planner, index), || progress.tick())?;
-    progress.bar.finish_and_clear();
-    let run = ShardRun { shard: [shard, shards], jobs: threads, trials: results.len(), wall_s: started.elapsed().as_secs_f64() };
-    let (mut records, mut timing): (Vec<TrialRecord>, Vec<TrialTiming>) = results.into_iter().unzip();
-    sort_records(&planners, &mut records, &mut timing);
-    let file = ShardFile { format: SHARD_FORMAT, campaign: info.clone(), run: run.clone(), results: records, timing };
-    let shard_path = a.out.join(format!("trials-{shard}-of-{shards}.json"));
-    std::fs::write(&shard_path, serde_json::to_string_pretty(&file)?).with_context(|| format!("cannot write {}", shard_path.display()))?;
-    if shards == 1 {
-        write_outputs(&a.out, &info, file.results, file.timing, vec![run])?;
-    } else {
+
+    /// The output folder.
+    pub fn out(&self) -> &Path {
+        &self.trial.args.out
+    }
+
+    /// This shard's trials, every planner per index (the cell's number is `cell`).
+    fn jobs(&self, cell: usize) -> Vec<Job<'_>> {
+        let (shard, shards) = self.shard;
+        let planners = &self.planners;
+        (0..self.info.trials)
+            .filter(|i| i % shards == shard)
+            .flat_map(|index| planners.iter().map(move |p| Job { cell, planner: p.as_str(), index }))
+            .collect()
+    }
+
+    /// Writes the shard file and, for a whole campaign, the summary and pictures (returned).
+    /// `results` are (record and timing, start, end) per trial, the times since the run began.
+    fn finish(&self, command: &str, results: Vec<TimedTrial>, threads: usize) -> Result<Option<Summary>> {
+        let (shard, shards) = self.shard;
+        let first_start = results.iter().map(|r| r.1).min().unwrap_or_default();
+        let last_end = results.iter().map(|r| r.2).max().unwrap_or_default();
+        let wall_s = last_end.saturating_sub(first_start).as_secs_f64();
+        let run = ShardRun { shard: [shard, shards], jobs: threads, trials: results.len(), wall_s };
+        let (mut records, mut timing): (Vec<TrialRecord>, Vec<TrialTiming>) = results.into_iter().map(|r| r.0).unzip();
+        sort_records(&self.planners, &mut records, &mut timing);
+        let file = ShardFile { format: SHARD_FORMAT, campaign: self.info.clone(), run: run.clone(), results: records, timing };
+        let out = self.out();
+        let shard_path = out.join(format!("trials-{shard}-of-{shards}.json"));
+        std::fs::write(&shard_path, serde_json::to_string_pretty(&file)?).with_context(|| format!("cannot write {}", shard_path.display()))?;
+        if shards == 1 {
+            return write_outputs(out, &self.info, file.results, file.timing, vec![run]).map(Some);
+        }
         println!(
-            "wrote {} ({} trials, {:.1} s wall); merge every shard with `demait campaign merge DIR... --out DIR`",
+            "wrote {} ({} trials, {:.1} s wall); merge every shard with `{command} merge DIR... --out DIR`",
             shard_path.display(),
             run.trials,
             run.wall_s
         );
+        Ok(None)
     }
-    Ok(())
+}
+
+/// A trial's record and timing, with when it started and ended since the run began.
+type TimedTrial = ((TrialRecord, TrialTiming), std::time::Duration, std::time::Duration);
+
+/// Runs every cell's shard of trials as one job list on `threads` workers (default: the cores),
+/// so the workers stay busy until the last trial of the last cell, under one progress bar
+/// headed `command`. Returns each cell's summary (`None` for a shard).
+pub(crate) fn run_cells(command: &str, cells: &[Cell], threads: Option<usize>) -> Result<Vec<Option<Summary>>> {
+    let threads = threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from)).max(1);
+    let mut jobs = Vec::new();
+    for (number, cell) in cells.iter().enumerate() {
+        std::fs::create_dir_all(cell.out()).with_context(|| format!("cannot create {}", cell.out().display()))?;
+        let own = cell.jobs(number);
+        let (shard, shards) = cell.shard;
+        eprintln!(
+            "{command}: {} · {} · {} robots · {} plume · planners {} · {} of {} trials each (shard {shard}/{shards}) · seed {} · {threads} jobs",
+            cell.name,
+            cell.info.scenario_name,
+            cell.info.agents,
+            cell.info.plume,
+            cell.planners.join(","),
+            own.len() / cell.planners.len().max(1),
+            cell.info.trials,
+            cell.info.seed
+        );
+        jobs.extend(own);
+    }
+    let progress = Progress::new(command, jobs.len() as u64);
+    let started = Instant::now();
+    let results = run_parallel(
+        &jobs,
+        threads,
+        |job| {
+            let cell = cells.get(job.cell).ok_or_else(|| anyhow!("no cell {}", job.cell))?;
+            let begun = started.elapsed();
+            let result = cell.trial.run(job.planner, job.index).with_context(|| cell.name.clone())?;
+            Ok((result, begun, started.elapsed()))
+        },
+        || progress.tick(),
+    )?;
+    progress.finish();
+    let mut per_cell: Vec<Vec<TimedTrial>> = cells.iter().map(|_| Vec::new()).collect();
+    for (job, result) in jobs.iter().zip(results) {
+        if let Some(own) = per_cell.get_mut(job.cell) {
+            own.push(result);
+        }
+    }
+    cells.iter().zip(per_cell).map(|(cell, results)| cell.finish(command, results, threads)).collect()
 }
 
 /// Runs `jobs` on `threads` workers, each trial inside its worker's own one-thread rayon pool,
@@ -492,9 +594,9 @@ fn run_trials(a: &RunArgs) -> Result<()> {
 /// stack, stalling the first for the second's duration (and blurring per-trial times). The
 /// inner work is single-threaded per trial, so the results cannot depend on `threads`.
 fn run_parallel<T: Send>(
-    jobs: &[(&str, u64)],
+    jobs: &[Job<'_>],
     threads: usize,
-    run: impl Fn(&str, u64) -> Result<T> + Sync,
+    run: impl Fn(&Job<'_>) -> Result<T> + Sync,
     done: impl Fn() + Sync,
 ) -> Result<Vec<T>> {
     use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -512,8 +614,8 @@ fn run_parallel<T: Send>(
             scope.spawn(move || {
                 while !failed.load(Ordering::Relaxed) {
                     let k = next.fetch_add(1, Ordering::Relaxed);
-                    let (Some(&(planner, index)), Some(slot)) = (jobs.get(k), slots.get(k)) else { break };
-                    let result = pool.install(|| run(planner, index));
+                    let (Some(job), Some(slot)) = (jobs.get(k), slots.get(k)) else { break };
+                    let result = pool.install(|| run(job));
                     failed.fetch_or(result.is_err(), Ordering::Relaxed);
                     done();
                     if let Ok(mut s) = slot.lock() {
@@ -524,11 +626,11 @@ fn run_parallel<T: Send>(
         }
     });
     let mut out = Vec::with_capacity(jobs.len());
-    for (slot, (planner, index)) in slots.into_iter().zip(jobs) {
+    for (slot, job) in slots.into_iter().zip(jobs) {
         match slot.into_inner().map_err(|_| anyhow!("a trial worker panicked"))? {
             Some(r) => out.push(r?),
             None if failed.load(Ordering::Relaxed) => continue,
-            None => bail!("trial {index} of planner {planner} did not run"),
+            None => bail!("trial {} of planner {} did not run", job.index, job.planner),
         }
     }
     if failed.load(Ordering::Relaxed) {
@@ -556,8 +658,8 @@ fn sort_records(planners: &[String], records: &mut [TrialRecord], timing: &mut [
     timing.sort_by_key(|t| (rank(&t.planner), t.index));
 }
 
-/// Writes summary.json, timing.json and the pictures of a whole campaign.
-fn write_outputs(out: &Path, info: &CampaignInfo, records: Vec<TrialRecord>, timing: Vec<TrialTiming>, runs: Vec<ShardRun>) -> Result<()> {
+/// Writes summary.json, timing.json and the pictures of a whole campaign; returns the summary.
+fn write_outputs(out: &Path, info: &CampaignInfo, records: Vec<TrialRecord>, timing: Vec<TrialTiming>, runs: Vec<ShardRun>) -> Result<Summary> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let mut by_planner: BTreeMap<String, Vec<TrialRecord>> = info.planners.iter().map(|p| (p.clone(), Vec::new())).collect();
     for r in records {
@@ -600,17 +702,18 @@ fn write_outputs(out: &Path, info: &CampaignInfo, records: Vec<TrialRecord>, tim
         );
     }
     println!("wrote {}, timing.json, success.svg, box.svg", path.display());
-    Ok(())
+    Ok(summary)
 }
 
-fn is_shard_file(name: &str) -> bool {
+/// A shard file's name: `trials-I-of-N.json`.
+pub(crate) fn is_shard_file(name: &str) -> bool {
     name.strip_prefix("trials-").and_then(|r| r.strip_suffix(".json")).is_some_and(|r| {
         r.split_once("-of-").is_some_and(|(i, n)| i.parse::<u64>().is_ok() && n.parse::<u64>().is_ok())
     })
 }
 
-/// `demait campaign merge DIR... --out DIR [--partial]`.
-fn merge(dirs: &[PathBuf], out: &Path, partial: bool) -> Result<()> {
+/// `demait campaign merge DIR... --out DIR [--partial]`; returns the summary.
+pub(crate) fn merge(dirs: &[PathBuf], out: &Path, partial: bool) -> Result<Summary> {
     let mut files = Vec::new();
     for dir in dirs {
         for entry in std::fs::read_dir(dir).with_context(|| format!("cannot read {}", dir.display()))? {
@@ -715,31 +818,56 @@ mod tests {
         assert!(is_shard_file("trials-0-of-2.json") && !is_shard_file("summary.json") && !is_shard_file("trials-a-of-2.json"));
     }
 
-    #[test]
-    fn mission_defaults_parse() {
-        let a = RunArgs {
+    fn small_run() -> RunArgs {
+        RunArgs {
             scenario: "b".into(),
             planner: "mi".into(),
-            trials: 1,
-            seed: 1,
-            shard: None,
+            cell: CellArgs {
+                trials: 1,
+                seed: 1,
+                shard: None,
+                particles: Some(300),
+                estimator_update_interval_s: Some(1.5),
+                estimator_walk_interval_s: Some(0.25),
+                replanning_rate_hz: Some(0.5),
+                jobs: None,
+                duration_s: 60.0,
+                confirm_s: 30.0,
+            },
             out: "x".into(),
-            particles: Some(300),
-            estimator_update_interval_s: Some(1.5),
-            estimator_walk_interval_s: Some(0.25),
-            replanning_rate_hz: Some(0.5),
             plume: None,
             agents: Some(2),
             random_source: false,
-            jobs: None,
-            duration_s: 60.0,
-            confirm_s: 30.0,
-        };
-        let m = mission_args(&a, "raster", 9).unwrap();
+        }
+    }
+
+    #[test]
+    fn mission_defaults_parse() {
+        let m = mission_args(&small_run(), "raster", 9).unwrap();
         assert!(m.in_process && m.full && m.quiet);
         assert_eq!((m.scenario.as_str(), m.planner.as_str(), m.seed, m.particles, m.agents), ("b", "raster", 9, Some(300), Some(2)));
         assert_eq!(m.stage_overrides().update_min_interval_s, Some(1.5));
         assert_eq!(m.stage_overrides().walk_per_interval_s, Some(0.25));
         assert_eq!(m.stage_overrides().replanning_rate_hz, Some(0.5));
+    }
+
+    #[test]
+    fn the_header_records_every_setting_as_run() {
+        let overridden = Cell::prepare("b".into(), small_run()).unwrap().info;
+        assert_eq!(
+            (overridden.particles, overridden.estimator_update_interval_s, overridden.estimator_walk_interval_s, overridden.replanning_rate_hz),
+            (300, 1.5, 0.25, 0.5)
+        );
+        // not overridden: the stages' own defaults, as the trials run them
+        let mut plain = small_run();
+        plain.cell = CellArgs { particles: None, estimator_update_interval_s: None, estimator_walk_interval_s: None, replanning_rate_hz: None, ..plain.cell };
+        let info = Cell::prepare("b".into(), plain).unwrap().info;
+        let estimator = estimator::stage::StageConfig::default();
+        assert_eq!(info.particles, estimator.filter.particle_count);
+        assert_eq!(info.estimator_update_interval_s, estimator.update_min_interval_s);
+        assert_eq!(info.estimator_walk_interval_s, estimator.filter.random_walk.per_interval_s);
+        assert_eq!(info.replanning_rate_hz, waypoint_optimizer::stage::StageConfig::default().optimizer.replanning_rate_hz);
+        assert_eq!(info.commit, COMMIT);
+        assert!(!COMMIT.is_empty());
     }
 }

@@ -2,6 +2,9 @@
 //! one seed gives the same summary.json byte for byte (with 2 trials at once, and as two merged
 //! one-trial shards), and a campaign of every planner runs.
 
+mod common;
+
+use common::read;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -30,22 +33,12 @@ fn campaign(out: &Path, extra: &[&str]) {
     );
 }
 
-fn read(path: &Path) -> String {
-    std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("demait_campaign_{name}_{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    dir
-}
-
 #[test]
 fn same_seed_same_summary_and_shards_merge_to_it() {
     // one seed run twice: unsharded with 2 trials at once, and as 2 shards of 1 trial merged:
     // the summaries must be equal byte for byte, which is both "same seed, same summary"
     // (whatever runs concurrently) and "shards merge to the whole"
-    let base = scratch("determinism");
+    let base = common::scratch("campaign", "determinism");
     let whole = base.join("whole");
     campaign(&whole, &["--trials", "2", "--jobs", "2"]);
     let summary = read(&whole.join("summary.json"));
@@ -90,7 +83,7 @@ fn same_seed_same_summary_and_shards_merge_to_it() {
 
 #[test]
 fn every_planner_runs() {
-    let out = scratch("all");
+    let out = common::scratch("campaign", "all");
     campaign(&out, &["--planner", "all", "--trials", "1"]);
     let value: serde_json::Value = serde_json::from_str(&read(&out.join("summary.json"))).expect("summary is JSON");
     for p in ["mi", "raster", "clustering"] {
