@@ -16,6 +16,7 @@ mod launch;
 mod mission;
 mod pictures;
 mod report;
+mod study;
 mod swap;
 mod watch;
 
@@ -41,6 +42,8 @@ enum Command {
     Ctl(control::CtlArgs),
     /// Monte Carlo campaign of in-process trials (Table 2 of the paper).
     Campaign(campaign::CampaignArgs),
+    /// The paper's whole study: every cell of Table 2 for every planner, as campaigns in one run.
+    Study(study::StudyArgs),
     /// Replace one running stage with another binary, make-before-break.
     Swap(swap::SwapArgs),
     /// Print per-hop latency of a running pipeline (p50 / p99 / max, from its stages' health).
@@ -175,10 +178,10 @@ fn run_bench(which: &str, quick: bool) -> Result<()> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    // A campaign runs hundreds of trials in this process: every stage's routine info lines and
+    // A campaign (or study) runs hundreds of trials in this process: every stage's routine info lines and
     // start-up warnings would be thousands of lines around the progress. Errors only, unless
     // RUST_LOG says otherwise. (Set before any thread exists.)
-    if matches!(cli.command, Command::Campaign(_)) && std::env::var_os("RUST_LOG").is_none() {
+    if matches!(cli.command, Command::Campaign(_) | Command::Study(_)) && std::env::var_os("RUST_LOG").is_none() {
         std::env::set_var("RUST_LOG", "error");
     }
     // An in-process mission's stage spans are in this process: its --trace is written here.
@@ -199,6 +202,7 @@ fn main() -> ExitCode {
         Command::Status(args) => control::status_cli(args),
         Command::Ctl(args) => control::ctl_cli(args),
         Command::Campaign(args) => campaign::run(args),
+        Command::Study(args) => study::run(args),
         Command::Swap(args) => swap::swap_cli(args),
         Command::Latency(args) => latency::run(&args),
         Command::Bench { which, json: _, quick } => run_bench(&which, quick),
