@@ -123,6 +123,9 @@ pub struct CellArgs {
     /// As `demait mission --replanning-rate-hz`.
     #[arg(long, value_name = "HZ")]
     pub replanning_rate_hz: Option<f64>,
+    /// As `demait mission --optimizer-max-evaluations`.
+    #[arg(long, value_name = "N")]
+    pub optimizer_max_evaluations: Option<u32>,
     /// Trials run at once (this many workers, each with a one-thread rayon pool for the trial's
     /// inner parallel work; default: the cores).
     #[arg(long)]
@@ -175,6 +178,8 @@ pub struct CampaignInfo {
     pub estimator_walk_interval_s: f64,
     /// f_p, the MI planner's replanning rate (Hz), as run.
     pub replanning_rate_hz: f64,
+    /// The MI planner's most objective evaluations per solve, as run.
+    pub optimizer_max_evaluations: u32,
     /// Source terms drawn per trial over Table 2(e)'s ranges.
     pub random_source: bool,
     /// Step of the curves (s).
@@ -344,6 +349,7 @@ fn mission_args(a: &RunArgs, planner: &str, seed: u64) -> Result<MissionArgs> {
     m.estimator_update_interval_s = a.cell.estimator_update_interval_s;
     m.estimator_walk_interval_s = a.cell.estimator_walk_interval_s;
     m.replanning_rate_hz = a.cell.replanning_rate_hz;
+    m.optimizer_max_evaluations = a.cell.optimizer_max_evaluations;
     m.quiet = true;
     Ok(m)
 }
@@ -497,6 +503,7 @@ impl Cell {
             estimator_update_interval_s: stages.estimator.update_min_interval_s,
             estimator_walk_interval_s: stages.estimator.filter.random_walk.per_interval_s,
             replanning_rate_hz: stages.waypoints.optimizer.replanning_rate_hz,
+            optimizer_max_evaluations: stages.waypoints.optimizer.max_evaluations,
             random_source,
             curve_step_s: summary::CURVE_STEP_S,
         };
@@ -872,6 +879,7 @@ mod tests {
                 estimator_update_interval_s: Some(1.5),
                 estimator_walk_interval_s: Some(0.25),
                 replanning_rate_hz: Some(0.5),
+                optimizer_max_evaluations: Some(12),
                 jobs: None,
                 duration_s: 60.0,
                 confirm_s: 30.0,
@@ -891,24 +899,40 @@ mod tests {
         assert_eq!(m.stage_overrides().update_min_interval_s, Some(1.5));
         assert_eq!(m.stage_overrides().walk_per_interval_s, Some(0.25));
         assert_eq!(m.stage_overrides().replanning_rate_hz, Some(0.5));
+        assert_eq!(m.stage_overrides().optimizer_max_evaluations, Some(12));
     }
 
     #[test]
     fn the_header_records_every_setting_as_run() {
         let overridden = Cell::prepare("b".into(), small_run()).unwrap().info;
         assert_eq!(
-            (overridden.particles, overridden.estimator_update_interval_s, overridden.estimator_walk_interval_s, overridden.replanning_rate_hz),
-            (300, 1.5, 0.25, 0.5)
+            (
+                overridden.particles,
+                overridden.estimator_update_interval_s,
+                overridden.estimator_walk_interval_s,
+                overridden.replanning_rate_hz,
+                overridden.optimizer_max_evaluations
+            ),
+            (300, 1.5, 0.25, 0.5, 12)
         );
         // not overridden: the stages' own defaults, as the trials run them
         let mut plain = small_run();
-        plain.cell = CellArgs { particles: None, estimator_update_interval_s: None, estimator_walk_interval_s: None, replanning_rate_hz: None, ..plain.cell };
+        plain.cell = CellArgs {
+            particles: None,
+            estimator_update_interval_s: None,
+            estimator_walk_interval_s: None,
+            replanning_rate_hz: None,
+            optimizer_max_evaluations: None,
+            ..plain.cell
+        };
         let info = Cell::prepare("b".into(), plain).unwrap().info;
         let estimator = estimator::stage::StageConfig::default();
         assert_eq!(info.particles, estimator.filter.particle_count);
         assert_eq!(info.estimator_update_interval_s, estimator.update_min_interval_s);
         assert_eq!(info.estimator_walk_interval_s, estimator.filter.random_walk.per_interval_s);
-        assert_eq!(info.replanning_rate_hz, waypoint_optimizer::stage::StageConfig::default().optimizer.replanning_rate_hz);
+        let optimizer = waypoint_optimizer::stage::StageConfig::default().optimizer;
+        assert_eq!(info.replanning_rate_hz, optimizer.replanning_rate_hz);
+        assert_eq!(info.optimizer_max_evaluations, optimizer.max_evaluations);
         assert_eq!(info.commit, COMMIT);
         assert!(!COMMIT.is_empty());
     }

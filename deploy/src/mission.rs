@@ -70,6 +70,10 @@ pub struct MissionArgs {
     /// `trajectory_max_age_s`).
     #[arg(long, value_name = "HZ")]
     pub replanning_rate_hz: Option<f64>,
+    /// Most NLopt objective evaluations per waypoint solve of the MI planner (the waypoint
+    /// optimizer's `max_evaluations`, default its own, 30).
+    #[arg(long, value_name = "N")]
+    pub optimizer_max_evaluations: Option<u32>,
     /// Write the stage-step tracing spans as Chrome-trace / Perfetto JSON to this file (each
     /// stage process writes DIR/trace/<process>.json; they are merged onto one time axis here).
     #[arg(long, value_name = "FILE")]
@@ -100,8 +104,8 @@ pub struct MissionArgs {
     /// default, one per core). 1: the simulated team's 31 processes already share the host's
     /// cores, and the heavy stages run several at a tick, so a second thread per stage mostly
     /// adds hand-offs and spinning workers: with 0 the 900 s mission spends 9 % more CPU and 65 %
-    /// more system time for the same wall time (BENCHMARKS.md, "Session 13"). Results do not
-    /// depend on it.
+    /// more system time for the same wall time (BENCHMARKS.md, "Why this default: one thread per
+    /// stage process"). Results do not depend on it.
     #[arg(long, default_value_t = 1)]
     pub stage_threads: usize,
 }
@@ -148,6 +152,9 @@ pub fn load_scenario(args: &MissionArgs) -> Result<sim::world::Scenario> {
             bail!("--replanning-rate-hz {hz}: a positive rate");
         }
     }
+    if args.optimizer_max_evaluations == Some(0) {
+        bail!("--optimizer-max-evaluations 0: at least one evaluation");
+    }
     scenario.duration_s = args.duration_s;
     scenario.seed = args.seed;
     scenario.validate().map_err(|e| anyhow!("scenario: {e}"))?;
@@ -166,6 +173,8 @@ pub struct StageOverrides {
     /// f_p (Hz): the waypoint optimizer's `replanning_rate_hz`, 1/f_p the estimator's
     /// `clustered_belief_min_interval_s`, 3/f_p the controller's `trajectory_max_age_s`.
     pub replanning_rate_hz: Option<f64>,
+    /// The waypoint optimizer's `max_evaluations`.
+    pub optimizer_max_evaluations: Option<u32>,
 }
 
 impl MissionArgs {
@@ -176,6 +185,7 @@ impl MissionArgs {
             update_min_interval_s: self.estimator_update_interval_s,
             walk_per_interval_s: self.estimator_walk_interval_s,
             replanning_rate_hz: self.replanning_rate_hz,
+            optimizer_max_evaluations: self.optimizer_max_evaluations,
         }
     }
 }
@@ -264,6 +274,9 @@ pub fn robot_configs(scenario: &sim::world::Scenario, agent: u32, ports: Ports, 
         waypoints.optimizer.replanning_rate_hz = hz;
         estimator.clustered_belief_min_interval_s = 1.0 / hz;
         controller.control.trajectory_max_age_s = TRAJECTORY_MAX_AGE_REPLANS / hz;
+    }
+    if let Some(n) = overrides.optimizer_max_evaluations {
+        waypoints.optimizer.max_evaluations = n;
     }
     let mut radio = radio_gateway::stage::StageConfig::default();
     radio.link = radio_gateway::stage::LinkConfig::Simulator { base_port: ports.radio };
