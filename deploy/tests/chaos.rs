@@ -5,10 +5,11 @@
 //! Whether one such mission also *localizes* is not asserted here: a chaos run is not
 //! deterministic (a kill lands on whichever lockstep tick the wall clock gives it, 20.02 s in one
 //! run and 20.026 s in the next), and from there the search varies as a new seed would. Measured
-//! (BENCHMARKS.md, Chaos): scenario (b), 3 robots, 200 s, seed 3 was found in 2 of 3 runs with a
-//! kill every 2.5 s and 2 of 3 with one every 5 s, as often as seeds 1-6 without kills (3 of 6).
-//! The assertion this test used to make, final error < 10 m in scenario (a), was met by the prior
-//! mean (the source is at the centre of the area) and failed at 11.05 m once under load.
+//! (BENCHMARKS.md, "Chaos outcomes vary from run to run"): scenario (b), 3 robots, 200 s, seed 3
+//! was found in 2 of 3 runs with a kill every 2.5 s and 2 of 3 with one every 5 s, as often as
+//! seeds 1-6 without kills (3 of 6). A final-error bound (< 10 m in scenario (a)) would not test
+//! restarts: the prior mean meets it (the source is at the centre of the area), and one run under
+//! load ended at 11.05 m.
 
 mod common;
 

@@ -71,7 +71,8 @@ fn mission_multi_process_and_in_process_agree() {
 #[test]
 fn early_stop_is_judged_alike_by_both_hosts() {
     let base = std::env::temp_dir().join(format!("demait_early_stop_test_{}", std::process::id()));
-    // seed 2 is found at 62 s with these arguments (in-process, session 17's defaults)
+    // seed 2 is found at 62 s with these arguments (in-process, the stages' defaults: f_p 0.5 Hz,
+    // 0.5 s estimator batches)
     let args = ["--duration-s", "150", "--particles", "2000", "--seed", "2", "--confirm-s", "5"];
     let processes = common::run_mission(&base.join("p"), &args);
     let in_process = common::run_mission(&base.join("ip"), &[&args[..], &["--in-process"]].concat());

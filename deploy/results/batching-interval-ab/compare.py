@@ -2,7 +2,7 @@
 import json, glob, statistics as st
 def load(arm):
     r={}
-    for f in sorted(glob.glob(f'deploy/results/batching-ab-s9/interval-{arm}/trials-*-of-10.json')):
+    for f in sorted(glob.glob(f'deploy/results/batching-interval-ab/interval-{arm}/trials-*-of-10.json')):
         for x in json.load(open(f))['results']: r[x['index']]=x
     return r
 a,b=load(0),load(1)
@@ -21,6 +21,6 @@ def hold_end(x):
     return any(e is None or e>=int(x['sim_time_s']*1e9)-1 for s,e in iv) if iv and isinstance(iv[0],list) else None
 print('holding at end:', sum(bool(hold_end(a[i])) for i in idx), sum(bool(hold_end(b[i])) for i in idx))
 ca=[];cb=[]
-for f in glob.glob('deploy/results/batching-ab-s9/interval-0/trials-*.json'): ca+= [t['cpu_s'] for t in json.load(open(f))['timing']]
-for f in glob.glob('deploy/results/batching-ab-s9/interval-1/trials-*.json'): cb+= [t['cpu_s'] for t in json.load(open(f))['timing']]
+for f in glob.glob('deploy/results/batching-interval-ab/interval-0/trials-*.json'): ca+= [t['cpu_s'] for t in json.load(open(f))['timing']]
+for f in glob.glob('deploy/results/batching-interval-ab/interval-1/trials-*.json'): cb+= [t['cpu_s'] for t in json.load(open(f))['timing']]
 print('median trial CPU (s):', round(st.median(ca),1), round(st.median(cb),1))

@@ -1,10 +1,11 @@
 # Paired comparison of two campaign arms with the same trial seeds (run from the repository root):
-#   python3 deploy/results/walk-ab-s12/compare.py DIRS_A DIRS_B [LABEL_A LABEL_B]
+#   python3 deploy/results/walk-per-interval-ab/compare.py DIRS_A DIRS_B [LABEL_A LABEL_B]
 # DIRS: comma-separated folders holding the trials-*-of-*.json shards of one arm; trials are
-# paired by index. Session 12's A/B (paired.txt):
-#   python3 deploy/results/walk-ab-s12/compare.py \
-#     deploy/results/batching-ab-s9/interval-0,deploy/results/walk-ab-s12/every-arrival \
-#     deploy/results/walk-ab-s12/batched-walk every-arrival batched+walk
+# paired by index. This folder's A/B, 1 s batches with the walk per 0.15 s against every arrival
+# (paired.txt):
+#   python3 deploy/results/walk-per-interval-ab/compare.py \
+#     deploy/results/batching-interval-ab/interval-0,deploy/results/walk-per-interval-ab/every-arrival \
+#     deploy/results/walk-per-interval-ab/batched-walk every-arrival batched+walk
 import json, glob, sys, statistics as st
 
 def load(dirs):
@@ -37,8 +38,9 @@ def hold_end(x):
 print(f'holding at the end: {la} {sum(hold_end(a[i]) for i in idx)}/{n}, {lb} {sum(hold_end(b[i]) for i in idx)}/{n}')
 print(f'median trial CPU: {la} {st.median(ca):.1f} s, {lb} {st.median(cb):.1f} s (as measured on the machine of each arm)')
 # A miss whose final σ is still near the prior's (~20 m) never localized anything: the team did not
-# meet the plume (session 14: the robots patrol the area's edges, chasing hypotheses whose plumes
-# leave the area). The others localized but did not hold the criterion for the window.
+# meet the plume (the planner's corner trap, BENCHMARKS.md "Known limitations": the robots patrol
+# the area's edges, chasing hypotheses whose plumes leave the area). The others localized but did
+# not hold the criterion for the window.
 def misses(r):
     m = [i for i in idx if not r[i]['found']]
     return [i for i in m if r[i]['final_std_m'] > 10.0], [i for i in m if r[i]['final_std_m'] <= 10.0]

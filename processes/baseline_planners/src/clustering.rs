@@ -71,8 +71,8 @@ pub struct Config {
     /// Longest leg between two published waypoints (m); 3 m: surge and cast legs are short
     /// (2–20 m), and 5 × 3 m = 15 m ahead still lets a 3.5 m/s vehicle keep its speed.
     pub waypoint_spacing_m: f64,
-    /// Publication rate (Hz); 1 Hz: a surge reacts within 1 s of a detection (the MI planner's
-    /// f_p was 1 Hz too until session 17, when it became 0.5 Hz).
+    /// Publication rate (Hz); 1 Hz: a surge reacts within 1 s of a detection. Independent of the
+    /// MI planner's f_p (0.5 Hz by default); Table 2's baseline figures were taken at 1 Hz.
     pub replanning_rate_hz: f64,
     /// Period of the cluster reassignment (s), on the shared mission clock; 10 s: the belief
     /// changes little in 10 s without detections, and reassigning every second would make the

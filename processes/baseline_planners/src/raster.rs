@@ -54,8 +54,8 @@ pub struct Config {
     /// Waypoints per message (T); 5, the MI planner's horizon, at most `MAX_HORIZON`.
     pub horizon_steps: usize,
     /// Publication rate (Hz); 1 Hz: the next lane points each second keep the trajectory ahead of a
-    /// 3.5 m/s vehicle, and the baselines' campaign figures were taken at it (the MI planner's f_p
-    /// was 1 Hz then; it is 0.5 Hz since session 17).
+    /// 3.5 m/s vehicle, and the baselines' campaign figures were taken at it (Table 2, with the MI
+    /// planner at f_p = 1 Hz; the MI planner's default f_p is 0.5 Hz).
     pub replanning_rate_hz: f64,
 }
 

@@ -80,7 +80,8 @@ pub struct RandomWalk {
     /// so batched updates diffuse the particles as much per second as updates at every arrival.
     /// 0.15 s: the mean interval of every-arrival updates with a team's data (6–7 a second, the
     /// 900 s mission), at which the σ above were tuned; it holds with the stage's 0.5 s batches
-    /// (paired campaign A/Bs, BENCHMARKS.md "Session 14" and "Session 17").
+    /// (paired campaign A/Bs, BENCHMARKS.md "Why this default: one estimator update per 0.5 s"
+    /// and "Why this default: f_p = 0.5 Hz").
     pub per_interval_s: f64,
 }
 

@@ -3,18 +3,16 @@
 //!
 //! Distances are taken in a normalized feature space: each term divided by its prior width (so
 //! Q ∈ [0, 1000] does not drown z ∈ [0, 3]), and θ, when its prior is the full circle, embedded as
-//! (cos θ, sin θ)/2π so that 359° and 1° are neighbours (chord ≈ angle/2π for small angles).
+//! (cos θ, sin θ)/2π so that 359° and 1° are neighbors (chord ≈ angle/2π for small angles).
 //!
 //! [`weighted_kmeans_reference`] is the plain algorithm in double precision: k-means++ seeding,
 //! then Lloyd passes over all n × k distances until no assignment changes or `iterations` further
 //! passes. It is the yardstick of the tests and benchmarks
 //! ([`ParticleFilter::clustered_belief_reference`](crate::ParticleFilter::clustered_belief_reference)).
-//! A double-precision AVX2 version of it (columns, seeding by prefix-sum bisection, |c|² − 2 x·c
-//! scores) was written in session 2 and removed once the filter ran the fast path: nothing but
-//! tests and benchmarks used it.
-//! Hamerly's bounds (SDM 2010) were tried and dropped: on 10k-particle beliefs in this 9-D
-//! space 55-95 % of the points failed the bound test in every pass (measured), so they saved
-//! little and cost memory traffic.
+//! It has no fast path of its own: only tests and benchmarks run it.
+//! Hamerly's bounds (SDM 2010) are not used: on 10k-particle beliefs in this 9-D space 55-95 %
+//! of the points fail the bound test in every pass (measured), so they save little and cost
+//! memory traffic.
 //!
 //! [`weighted_kmeans_fast`] is what the filter runs (timings: `demait bench estimator`): the
 //! same k-means++ seeding and Lloyd passes, with the distances in single precision on features
@@ -22,10 +20,10 @@
 //! k-means++ inversion over per-chunk masses, and the passes stopped when one improves the
 //! weighted within-cluster sum of squares by less than a tolerance. Tested against
 //! [`weighted_kmeans_reference`] by that objective (within 6 %, measured ≤ 5.2 %, mean 1.0 %).
-//! Warm-starting from the previous call's centres was tried too and dropped: on ring-of-sensors
-//! beliefs (which resample at most updates) Lloyd from the old centres ended 10–130 % above the
-//! cold k-means++ objective even with re-seeding of the centres that lost their weight, while
-//! k-means++ with 2–3 passes is within 2–4 %.
+//! Every call seeds afresh rather than warm-starting from the previous call's centres: on
+//! ring-of-sensors beliefs (which resample at most updates) Lloyd from the old centres ends
+//! 10–130 % above the cold k-means++ objective even with re-seeding of the centres that lost
+//! their weight, while k-means++ with 2–3 passes is within 2–4 % (measured).
 //! The centre means are summed in index order; assignment runs in parallel, one independent result
 //! per point, so any number of rayon threads gives the same clusters, on any x86-64 CPU
 //! (`mul_add` is one correctly rounded operation with or without hardware FMA).

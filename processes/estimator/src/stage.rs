@@ -51,8 +51,9 @@ pub struct StageConfig {
     /// Default 0.5 s, the MOX sample period: each update folds one own sample and what the team
     /// sent since (section 4.3). With f_p = 0.5 Hz it found as many leaks as every-arrival
     /// updates at f_p = 1 Hz in paired campaign A/Bs (100 against 99 of 100 trials of (a),
-    /// 45 against 40 of 60 of (e)) for about half the CPU per trial (BENCHMARKS.md,
-    /// "Session 17"); 1 s batches lost 5 of 100 on (a) ("Session 12").
+    /// 45 against 40 of 60 of (e)) for about half the CPU per trial (BENCHMARKS.md, "Why this
+    /// default: f_p = 0.5 Hz"); 1 s batches lost 5 of 100 on (a) ("Why this default: the eq 7
+    /// walk per 0.15 s").
     pub update_min_interval_s: f64,
     /// Minimum interval between two `ClusteredBelief` publications (s). 2 s: the waypoint
     /// optimizer replans at f_p = 0.5 Hz and reads only the newest clustered belief, while

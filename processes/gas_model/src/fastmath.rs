@@ -435,9 +435,9 @@ mod tests {
     }
 
     /// The exact bits of every function, pinned: hashes of their outputs on fixed sweeps (inputs
-    /// drawn without libm), recorded from the estimator's and the waypoint optimizer's own copies
-    /// before they were moved here (which also gave the moved functions' bits on 3 million
-    /// further random inputs each). The filter's and the planner's results depend on these bits:
+    /// drawn without libm): the bits the estimator and the waypoint optimizer compute with (taken
+    /// from their own implementations of these functions and matched on 3 million further random
+    /// inputs each). The filter's and the planner's results depend on these bits:
     /// a change to any function must be deliberate (and re-pin these values).
     #[test]
     fn results_are_the_bits_of_the_original_copies() {

@@ -128,8 +128,8 @@ impl Schedule {
     /// Another acknowledgement under a key already recorded: a second instance of the stage
     /// (a hot swap's make-before-break overlap, or a restart that read an older tick from
     /// history). Both instances listen to the key's wake-ups, so the key runs whenever either
-    /// needs it: the earlier timers, either's inputs. Keeping only the first (as before) let
-    /// the new instance's idle timer hide the old one's replanning timer mid-swap.
+    /// needs it: the earlier timers, either's inputs. Keeping only the first would let the new
+    /// instance's idle timer hide the old one's replanning timer mid-swap.
     fn merge(&mut self, ack: &TickAck) {
         self.next_wakeup_ns = self.next_wakeup_ns.min(ack.next_wakeup_ns);
         self.soft_wakeup_ns = self.soft_wakeup_ns.min(ack.soft_wakeup_ns);

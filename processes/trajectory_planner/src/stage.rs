@@ -14,8 +14,8 @@
 //! a jump. With no previous trajectory, or one that has ended by `t0`, the vehicle state's
 //! position and velocity with zero higher derivatives (a pending `Waypoints` waits for the first
 //! vehicle state). A moving-start plan can still be [`PlanError::Infeasible`] (about 10 % of
-//! random replans, 1 of 600 in a 120 s scenario-e mission, where it used to be about a third
-//! before the transition segment of [`TrajectoryPlanner::plan`]): the stage then retries with jerk
+//! random replans, 1 of 600 in a 120 s scenario-e mission; the transition segment of
+//! [`TrajectoryPlanner::plan`] is what keeps it that low): the stage then retries with jerk
 //! and snap set to zero, keeping position, velocity and acceleration continuous (the commanded
 //! attitude stays continuous; only its rate steps), and counts it. If that fails too the old
 //! trajectory stays in force and the failure is counted. An infeasible or non-finite trajectory

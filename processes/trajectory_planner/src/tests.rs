@@ -418,9 +418,9 @@ fn replan_success_rate_from_moving_states() {
 
 
 /// A replan that takes over a trajectory flown at v_max starts at v_max, give or take rounding
-/// (plans of 3.5000001 m/s were seen in missions): no stretch can lower the start speed, so a
-/// strict `speed ≤ v_max` check failed every such replan after all its stretch rounds. The
-/// limit is now the larger of v_max and the start speed, within `LIMIT_TOLERANCE`.
+/// (plans of 3.5000001 m/s occur in missions): no stretch can lower the start speed, so a
+/// strict `speed ≤ v_max` check would fail every such replan after all its stretch rounds. The
+/// limit is the larger of v_max and the start speed, within `LIMIT_TOLERANCE`.
 #[test]
 fn a_start_at_the_speed_limit_is_plannable() {
     let config = Config::default();

@@ -263,8 +263,8 @@ fn successive_trajectories_join_without_a_jump() {
         }
     }
     assert!(checked_full >= 3, "too few replans checked on all five derivatives");
-    // this scenario needed the jerk/snap fallback before moving-start replans began with a
-    // transition segment; now every replan keeps derivatives 0–4 continuous (14 of 14)
+    // without the transition segment that begins a moving-start replan this scenario would need
+    // the jerk/snap fallback; with it every replan keeps derivatives 0–4 continuous (14 of 14)
     assert_eq!((resets, failed), (0, 0), "moving-start replans fell back or failed");
 }
 

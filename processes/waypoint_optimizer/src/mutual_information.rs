@@ -13,10 +13,10 @@
 //!
 //! Each evaluation computes the per-(cluster, position) predictions and their separable terms
 //! once (the paper's caching; [`Likelihood::column_terms`], a vectorized kernel for the chemical
-//! model), then three n×n×K products (F Gᵀ, P G, Pᵀ F) with matrixmultiply's dgemm (on this
-//! 2 GHz Zen 1 machine ~6 Gflop-pairs/s, 75 % of its peak: at n = 100, K = 25 they are ~40 % of
-//! an evaluation); the only transcendental left per pair is one `exp`, a branch-free
-//! polynomial ([`gas_model::fastmath`]) so that the pair loop vectorizes.
+//! model), then three n×n×K products (F Gᵀ, P G, Pᵀ F) with matrixmultiply's dgemm (~6
+//! Gflop-pairs/s on one core of a 2 GHz Zen 1, AMD EPYC family 23, 75 % of its peak: at n = 100,
+//! K = 25 they are ~40 % of an evaluation); the only transcendental left per pair is one `exp`,
+//! a branch-free polynomial ([`gas_model::fastmath`]) so that the pair loop vectorizes.
 //!
 //! Threads: the outer loops run over fixed blocks of rows on the current rayon pool (eq 22);
 //! every block is computed by the same sequential code whatever the pool size, and the per-row

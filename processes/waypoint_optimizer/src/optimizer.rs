@@ -11,7 +11,7 @@
 //! consecutive waypoints coincide (a leg of length ℓ ≫ δ costs ℓ − δ + O(δ²/ℓ)).
 //!
 //! # The initial guess ("the closest particle for each time-step", section 4.3.4)
-//! For each robot, a nearest-neighbour chain over the cluster centroids' source positions:
+//! For each robot, a nearest-neighbor chain over the cluster centroids' source positions:
 //! waypoint t is the source position (x_s, y_s, z_s) of the usable cluster nearest (Euclidean,
 //! 3-D) to waypoint t−1 (the current position for t = 1) among those this robot has not yet
 //! been given (ties: lowest index; when the clusters run out the chain starts over, skipping the
@@ -72,7 +72,8 @@ pub struct Config {
     /// LBFGS stalls at the initial guess, CCSAQ is comparable to MMA (`bench::sweep`).
     pub algorithm: OptimizerAlgorithm,
     /// Most NLopt objective evaluations per solve; 30: one MI + gradient evaluation for
-    /// n_cp = 100, T = R = 5 takes ~0.55 ms here, so a solve is ~18 ms (budget 20 ms), and MMA
+    /// n_cp = 100, T = R = 5 takes 0.28-0.55 ms on one core of a 2 GHz Zen 1 (AMD EPYC family 23;
+    /// BENCHMARKS.md, "Stage kernels"), so a solve stays within its 20 ms budget, and MMA
     /// has by then gained 0.82 of the 0.94 nat it gains in 120 evaluations (`bench::sweep`).
     pub max_evaluations: u32,
     /// Wall-clock safety limit inside NLopt (s); 0.1 s: a twentieth of the replanning period, only
@@ -92,7 +93,7 @@ pub struct Config {
     /// Replanning rate f_p (Hz); 0.5 Hz. The paper does not give f_p. With the estimator's 0.5 s
     /// batches, 0.5 Hz found as many leaks as 1 Hz in paired campaign A/Bs (100 against 98 of
     /// 100 trials of (a), 45 against 38 of 60 of (e)), with half the planning work (BENCHMARKS.md,
-    /// "Session 17").
+    /// "Why this default: f_p = 0.5 Hz").
     pub replanning_rate_hz: f64,
     /// A teammate not heard from for longer than this is left out of R (s); 5 s: two and a half
     /// replanning periods, longer than a few dropped radio packets.

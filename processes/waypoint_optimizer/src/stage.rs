@@ -39,8 +39,9 @@ pub enum ComputeTimeModel {
 }
 
 /// The default modelled compute time (s). 0.05 s: the median solve for the default problem
-/// (n_cp = 100, T = 5, R = 5, 30 MMA evaluations) takes ~18 ms on one core of this machine
-/// (`cargo bench -p waypoint_optimizer`); the paper's Odroid XU4 companion computer is roughly
+/// (n_cp = 100, T = 5, R = 5, 30 MMA evaluations) takes 9-18 ms on one core of a 2 GHz Zen 1,
+/// AMD EPYC family 23 (`cargo bench -p waypoint_optimizer`; 9.1 ms for 32 evaluations in
+/// BENCHMARKS.md, "Stage kernels"); the paper's Odroid XU4 companion computer is roughly
 /// 2–3× slower per core, so 50 ms is what a flight would report, and it stays a small fraction
 /// of the 2 s replanning period.
 pub const DEFAULT_MODELLED_COMPUTE_TIME_S: f64 = 0.05;
@@ -87,7 +88,7 @@ pub struct StageCounters {
     pub beliefs_rejected: u64,
     /// Own vehicle states rejected (non-finite position).
     pub vehicle_states_rejected: u64,
-    /// Neighbour states rejected (non-finite position, or the own agent id).
+    /// Neighbor states rejected (non-finite position, or the own agent id).
     pub neighbor_states_rejected: u64,
     /// Robots (own included) in the last published plan.
     pub team_size: u64,
