@@ -1,6 +1,7 @@
 # Paired comparison of two campaign arms run with the same campaign seed (trials paired by index):
-#   python3 deploy/results/compare.py DIRS_A DIRS_B [LABEL_A LABEL_B]
-# DIRS: comma-separated folders holding one arm's trials-*-of-*.json shard files. For every figure
+#   python3 deploy/results/compare.py DIRS_A[@PLANNER] DIRS_B[@PLANNER] [LABEL_A LABEL_B]
+# DIRS: comma-separated folders holding one arm's trials-*-of-*.json shard files; @PLANNER keeps
+# that planner's trials only (to compare two planners on the same seeds). For every figure
 # it prints both arms, the discordant pairs and the two-sided exact sign test on them (binomial,
 # p = 0.5): the chance of a split at least that uneven if the arms did not differ.
 import glob, json, math, statistics as st, sys
@@ -8,13 +9,15 @@ import glob, json, math, statistics as st, sys
 CONFIDENT_STD_M, WRONG_ERROR_M, WINDOW_S = 5.0, 10.0, 30.0
 
 
-def load(dirs):
+def load(spec):
+    dirs, _, planner = spec.partition('@')
     records, cpu = {}, []
     for f in sorted(f for d in dirs.split(',') for f in glob.glob(f'{d}/trials-*-of-*.json')):
         shard = json.load(open(f))
         for r in shard['results']:
-            records[(r['planner'], r['index'])] = r
-        cpu += [t['cpu_s'] for t in shard['timing']]
+            if planner in ('', r['planner']):
+                records[r['index'] if planner else (r['planner'], r['index'])] = r
+        cpu += [t['cpu_s'] for t in shard['timing'] if planner in ('', t['planner'])]
     return records, cpu
 
 
@@ -62,9 +65,10 @@ def main():
     print(f'belief resets per trial (mean): {la} {st.mean(a[k].get("belief_resets", 0) for k in keys):.1f}, {lb} {st.mean(b[k].get("belief_resets", 0) for k in keys):.1f}')
     print(f'median trial CPU: {la} {st.median(ca):.1f} s, {lb} {st.median(cb):.1f} s')
     for label, r in ((la, a), (lb, b)):
+        index = lambda k: k[1] if isinstance(k, tuple) else k
         misses = [k for k in keys if not r[k]['found']]
-        never = [k[1] for k in misses if r[k]['final_std_m'] is None or r[k]['final_std_m'] > 10.0]
-        print(f'misses of {label}: {[k[1] for k in misses]} (never converged, final σ > 10 m: {never})')
+        never = [index(k) for k in misses if r[k]['final_std_m'] is None or r[k]['final_std_m'] > 10.0]
+        print(f'misses of {label}: {[index(k) for k in misses]} (never converged, final σ > 10 m: {never})')
 
 
 main()
