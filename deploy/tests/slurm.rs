@@ -148,11 +148,13 @@ fn sharded_on_slurm_merges_to_the_unsharded_summary_and_a_failed_shard_reruns() 
     let cluster = Cluster { base: base.clone(), conf: dir.join("slurm.conf"), dir, ports: free_ports() };
     let started = Instant::now();
     let output = cluster.script("start");
-    if !output.status.success() {
-        let why = if output.status.code() == Some(3) { "slurm-wlm and munge could not be installed" } else { "the cluster did not start" };
-        eprintln!("slurm test skipped: {why}:\n{}\n{}", text(&output), cluster.logs());
+    // Only missing packages (no package source reachable) skip; a cluster that is installed but
+    // does not start is a broken local-cluster.sh and fails the test.
+    if output.status.code() == Some(3) {
+        eprintln!("slurm test skipped: slurm-wlm and munge could not be installed:\n{}", text(&output));
         return;
     }
+    assert!(output.status.success(), "the cluster did not start:\n{}\n{}", text(&output), cluster.logs());
     eprintln!("slurm test: cluster up in {:.1} s", started.elapsed().as_secs_f64());
 
     // The campaign's demait fails its shard 1 while the file `fail` exists: a failed task.
