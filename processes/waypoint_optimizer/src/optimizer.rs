@@ -17,16 +17,6 @@
 //! been given (ties: lowest index; when the clusters run out the chain starts over, skipping the
 //! cluster just visited), clamped into the bounds.
 //!
-//! # The warm start ([`Config::warm_start`])
-//! MMA with a few tens of evaluations is a local method: from the nearest-cluster chain alone
-//! every replan starts again beside the robots, and a plan towards information farther away is
-//! rediscovered (or not) every 2 s. [`WaypointOptimizer::plan_from`] therefore also offers the
-//! previous plan, as it was and shifted by one step (its first waypoint dropped, its last one
-//! repeated), for the robots it covered (the chain for the others). The objective is evaluated
-//! at each candidate and NLopt starts from the best (ties: the chain, then the held plan). Eq 23
-//! is unchanged; a replan on an unchanged problem continues the previous solve instead of
-//! repeating it.
-//!
 //! The optimizer never returns a worse point than its initial guess: every evaluated point is
 //! tracked and the best (clamped into the bounds and re-evaluated) is returned.
 
@@ -113,10 +103,6 @@ pub struct Config {
     pub path_smoothing_m: f64,
     /// The planning likelihood; chemical (eq 15) for the mission, range/bearing for Fig 4.
     pub sensor: SensorModel,
-    /// Also start from the previous plan (held and shifted by one step) when it scores better
-    /// than the nearest-cluster chain (module docs, "The warm start"); true. A restarted stage
-    /// has no previous plan, so its first replan starts from the chain.
-    pub warm_start: bool,
 }
 
 impl Default for Config {
@@ -136,7 +122,6 @@ impl Default for Config {
             teammate_timeout_s: 5.0,
             path_smoothing_m: 0.1,
             sensor: SensorModel::default(),
-            warm_start: true,
         }
     }
 }
@@ -229,27 +214,11 @@ pub struct Plan {
     pub distance_m: f64,
     /// The objective at the initial guess (nats); `objective ≥ initial_objective`.
     pub initial_objective: f64,
-    /// Objective evaluations: NLopt's, plus one per candidate initial guess and one (two if the
+    /// Objective evaluations: NLopt's, plus one for the initial guess and one (two if the
     /// initial guess is returned) to re-evaluate the returned point.
     pub evaluations: u32,
     /// NLopt's termination status (or why NLopt was not run).
     pub status: String,
-    /// Which candidate NLopt started from.
-    #[serde(default)]
-    pub initial_guess: InitialGuess,
-}
-
-/// The candidate starting points of a solve (module docs, "The warm start").
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum InitialGuess {
-    /// The nearest-cluster chain (section 4.3.4).
-    #[default]
-    NearestClusters,
-    /// The previous plan as it was.
-    PreviousPlan,
-    /// The previous plan shifted by one step.
-    PreviousPlanShifted,
 }
 
 impl Plan {
@@ -420,40 +389,6 @@ pub fn initial_guess(
     out
 }
 
-/// The previous plan as starting points for the robots of `agents` (robot-major, `horizon`
-/// waypoints each, clamped into the bounds): `shift` 0 holds it, 1 drops its first waypoint and
-/// repeats its last. A robot the previous plan does not cover keeps its row of `fallback`.
-/// `None` when the previous plan covers none of the robots.
-pub fn previous_plan_guess(
-    previous: &Plan,
-    agents: &[AgentId],
-    fallback: &[[f64; 3]],
-    horizon: usize,
-    shift: usize,
-    lower: [f64; 3],
-    upper: [f64; 3],
-) -> Option<Vec<[f64; 3]>> {
-    let mut out = fallback.to_vec();
-    let mut covered = false;
-    for (r, agent) in agents.iter().enumerate() {
-        let Some(row) = previous.agents.iter().position(|a| a == agent).and_then(|i| previous.waypoints.get(i)) else {
-            continue;
-        };
-        let Some(&last) = row.last() else { continue };
-        if !row.iter().flatten().all(|v| v.is_finite()) {
-            continue;
-        }
-        for t in 0..horizon {
-            let wp = row.get(t + shift).copied().unwrap_or(last);
-            if let Some(slot) = out.get_mut(r * horizon + t) {
-                *slot = clamp3(wp, lower, upper);
-            }
-        }
-        covered = true;
-    }
-    covered.then_some(out)
-}
-
 impl WaypointOptimizer {
     /// A new stage; the config is checked.
     pub fn new(config: Config) -> Result<Self, ConfigError> {
@@ -506,24 +441,12 @@ impl WaypointOptimizer {
     }
 
     /// Solve eq 23 for the team (`team_positions` includes the own robot; duplicates of an
-    /// agent id keep the first entry), starting from the nearest-cluster chain.
+    /// agent id keep the first entry).
     pub fn plan(
         &self,
         belief: &ClusterBelief,
         team_positions: &[(AgentId, [f64; 3])],
         own_agent: AgentId,
-    ) -> Result<Plan, PlanError> {
-        self.plan_from(belief, team_positions, own_agent, None)
-    }
-
-    /// [`Self::plan`], also starting from `previous` (the last plan) when
-    /// [`Config::warm_start`] is set and it scores better (module docs, "The warm start").
-    pub fn plan_from(
-        &self,
-        belief: &ClusterBelief,
-        team_positions: &[(AgentId, [f64; 3])],
-        own_agent: AgentId,
-        previous: Option<&Plan>,
     ) -> Result<Plan, PlanError> {
         let cfg = &self.config;
         cfg.validate()?;
@@ -553,16 +476,8 @@ impl WaypointOptimizer {
         let starts: Vec<[f64; 3]> = team.iter().map(|(_, p)| *p).collect();
         let (lower, upper) = cfg.bounds_corners();
         let guess = initial_guess(belief, &starts, horizon, lower, upper);
-        let agents: Vec<AgentId> = team.iter().map(|(a, _)| *a).collect();
-        let mut candidates = vec![(InitialGuess::NearestClusters, guess.iter().flatten().copied().collect::<Vec<f64>>())];
-        if let (true, Some(previous)) = (cfg.warm_start, previous) {
-            for (kind, shift) in [(InitialGuess::PreviousPlan, 0), (InitialGuess::PreviousPlanShifted, 1)] {
-                if let Some(g) = previous_plan_guess(previous, &agents, &guess, horizon, shift, lower, upper) {
-                    candidates.push((kind, g.iter().flatten().copied().collect()));
-                }
-            }
-        }
-        let n_dims = guess.len() * 3;
+        let x0: Vec<f64> = guess.iter().flatten().copied().collect();
+        let n_dims = x0.len();
 
         let mut solve = Solve {
             belief,
@@ -575,18 +490,11 @@ impl WaypointOptimizer {
             positions: Vec::with_capacity(guess.len()),
             gradient: Vec::with_capacity(guess.len()),
             evaluations: 0,
-            best_x: Vec::with_capacity(n_dims),
+            best_x: x0.clone(),
             best_objective: f64::NEG_INFINITY,
             panicked: false,
         };
-        // the chain first: a candidate must score strictly better to replace it
-        let (mut start_kind, mut x0, mut initial_objective) = (InitialGuess::NearestClusters, Vec::new(), f64::NEG_INFINITY);
-        for (kind, x) in candidates {
-            let (objective, _, _) = solve.evaluate(&x, None);
-            if x0.is_empty() || objective > initial_objective {
-                (start_kind, x0, initial_objective) = (kind, x, objective);
-            }
-        }
+        let (initial_objective, _, _) = solve.evaluate(&x0, None);
 
         let lower_v: Vec<f64> = (0..n_dims).map(|i| lower[i % 3]).collect();
         let upper_v: Vec<f64> = (0..n_dims).map(|i| upper[i % 3]).collect();
@@ -654,7 +562,6 @@ impl WaypointOptimizer {
             initial_objective,
             evaluations: solve.evaluations,
             status,
-            initial_guess: start_kind,
         })
     }
 }
@@ -735,14 +642,6 @@ mod tests {
             let team: Vec<(AgentId, [f64; 3])> = (0..r).map(|i| (10 - i as u32, [rng.gen_range(-10.0..60.0), rng.gen_range(-10.0..60.0), rng.gen_range(0.0..6.0)])).collect();
             let plan = opt.plan(&belief, &team, 10).unwrap();
             prop_assert!(plan.objective >= plan.initial_objective);
-            // from any previous plan (here: another team's, partly outside the area) a warm
-            // start is never worse than the chain alone
-            let mut stray = plan.clone();
-            stray.agents.iter_mut().for_each(|a| *a = a.wrapping_sub(1));
-            stray.waypoints.iter_mut().flatten().for_each(|wp| wp[0] += rng.gen_range(-30.0..30.0));
-            let warm = opt.plan_from(&belief, &team, 10, Some(&stray)).unwrap();
-            prop_assert!(warm.initial_objective >= plan.initial_objective);
-            prop_assert!(warm.objective >= warm.initial_objective);
             prop_assert!(plan.objective.is_finite() && plan.mutual_information_nats >= 0.0);
             prop_assert_eq!(plan.waypoints.len(), r);
             prop_assert_eq!(plan.agents[plan.own_index], 10);
@@ -754,59 +653,6 @@ mod tests {
                 }
             }
         }
-    }
-
-    #[test]
-    fn previous_plan_guess_holds_or_shifts_covered_robots_and_keeps_the_chain_for_others() {
-        let previous = Plan {
-            agents: vec![2, 5],
-            waypoints: vec![
-                vec![[1.0, 1.0, 2.0], [2.0, 2.0, 2.0], [3.0, 3.0, 2.0]],
-                vec![[60.0, 10.0, 9.0], [11.0, 11.0, 2.0], [12.0, 12.0, 2.0]],
-            ],
-            own_index: 0,
-            objective: 0.0,
-            mutual_information_nats: 0.0,
-            distance_m: 0.0,
-            initial_objective: 0.0,
-            evaluations: 0,
-            status: String::new(),
-            initial_guess: InitialGuess::NearestClusters,
-        };
-        let fallback = vec![[7.0, 7.0, 1.0]; 9];
-        let (lo, hi) = ([0.0, 0.0, 1.0], [50.0, 50.0, 4.0]);
-        // robots 1 (not in the previous plan), 2, 5 in decision-vector order
-        let held = previous_plan_guess(&previous, &[1, 2, 5], &fallback, 3, 0, lo, hi).unwrap();
-        assert_eq!(&held[0..3], &fallback[0..3]);
-        assert_eq!(&held[3..6], &previous.waypoints[0][..]);
-        assert_eq!(held[6], [50.0, 10.0, 4.0], "clamped into the bounds");
-        let shifted = previous_plan_guess(&previous, &[1, 2, 5], &fallback, 3, 1, lo, hi).unwrap();
-        assert_eq!(&shifted[3..6], &[[2.0, 2.0, 2.0], [3.0, 3.0, 2.0], [3.0, 3.0, 2.0]]);
-        assert_eq!(previous_plan_guess(&previous, &[1, 3], &fallback[..6], 3, 0, lo, hi), None);
-    }
-
-    #[test]
-    fn a_replan_of_an_unchanged_problem_continues_the_previous_solve() {
-        let mut rng = ChaCha8Rng::seed_from_u64(11);
-        let belief = random_belief(&mut rng, 40);
-        let config = Config { max_evaluations: 8, ..Config::default() };
-        let opt = WaypointOptimizer::new(config.clone()).unwrap();
-        let team: Vec<(AgentId, [f64; 3])> = (0..3).map(|i| (i, [5.0 + 10.0 * i as f64, 2.0, 2.0])).collect();
-        let first = opt.plan(&belief, &team, 1).unwrap();
-        assert!(first.objective > first.initial_objective, "{first:?}");
-        let mut previous = first.clone();
-        let mut objectives = vec![first.objective];
-        for _ in 0..3 {
-            let next = opt.plan_from(&belief, &team, 1, Some(&previous)).unwrap();
-            assert_ne!(next.initial_guess, InitialGuess::NearestClusters, "{next:?}");
-            assert!(next.objective >= previous.objective, "{} < {}", next.objective, previous.objective);
-            objectives.push(next.objective);
-            previous = next;
-        }
-        assert!(objectives[3] > objectives[0], "{objectives:?}");
-        // switched off, the previous plan is ignored: the cold solve, bit for bit
-        let cold = WaypointOptimizer::new(Config { warm_start: false, ..config }).unwrap();
-        assert_eq!(cold.plan_from(&belief, &team, 1, Some(&previous)).unwrap(), cold.plan(&belief, &team, 1).unwrap());
     }
 
     #[test]

@@ -92,8 +92,6 @@ pub struct StageCounters {
     pub neighbor_states_rejected: u64,
     /// Robots (own included) in the last published plan.
     pub team_size: u64,
-    /// Published plans whose solve started from the previous plan (`Config::warm_start`).
-    pub plans_warm_started: u64,
 }
 
 /// The newest clustered belief, converted.
@@ -257,7 +255,7 @@ impl Stage for WaypointOptimizerStage {
         let mut team = self.optimizer.select_team((self.agent, own_position), &heard, now);
         team.truncate(MAX_AGENTS);
         let started = Instant::now();
-        let result = self.optimizer.plan_from(&kept.belief, &team, self.agent, self.last_plan.as_ref());
+        let result = self.optimizer.plan(&kept.belief, &team, self.agent);
         let measured_ns = u64::try_from(started.elapsed().as_nanos()).unwrap_or(u64::MAX);
         ctx.record_latency("compute_plan", measured_ns);
         let plan = match result {
@@ -297,9 +295,6 @@ impl Stage for WaypointOptimizerStage {
         })?;
         self.counters.plans_published += 1;
         self.counters.team_size = plan.agents.len() as u64;
-        if plan.initial_guess != crate::optimizer::InitialGuess::NearestClusters {
-            self.counters.plans_warm_started += 1;
-        }
         tracing::debug!(seq, team = plan.agents.len(), objective = plan.objective, mi = plan.mutual_information_nats, status = %plan.status, "waypoints published");
         self.last_plan = Some(plan);
         Ok(())
@@ -318,7 +313,6 @@ impl Stage for WaypointOptimizerStage {
         out("vehicle_states_rejected", c.vehicle_states_rejected);
         out("neighbor_states_rejected", c.neighbor_states_rejected);
         out("team_size", c.team_size);
-        out("plans_warm_started", c.plans_warm_started);
     }
 }
 
