@@ -1010,16 +1010,8 @@ impl ParticleFilter {
     }
 
     /// This robot's MLE (eq 5 of the last update) to publish, at most once per
-    /// `mle_share_min_interval_s`; `None` before the first update, while rate-limited, and
-    /// until the filter has folded a detection (an observation that counts an encounter, which
-    /// also sets χ).
-    ///
-    /// Before any detection the likelihood is a product of Poisson zero-count terms e^{−μ},
-    /// maximal (and tied) for every particle whose plume reaches no sensor: the "MLE" is then an
-    /// arbitrary one of them (often a source near the area's edge whose plume blows out of it),
-    /// and eq 14 would copy it into a teammate's filter every second as if it were evidence.
+    /// `mle_share_min_interval_s`; `None` before the first update or while rate-limited.
     pub fn outgoing_mle(&mut self, now_ns: u64) -> Option<[f64; SOURCE_TERM_COUNT]> {
-        self.max_observation?;
         let mle = self.last_mle?;
         let interval_ns = (self.config.mle_share_min_interval_s * 1e9) as u64;
         if let Some(last) = self.last_share_sent_ns {

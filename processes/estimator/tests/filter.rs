@@ -513,31 +513,3 @@ fn stage_kmeans_is_within_six_percent_of_the_reference() {
     eprintln!("worst ratio fast / reference: {worst:.4}");
     assert!(worst <= 1.06, "{worst}");
 }
-
-/// Before any detection every particle whose plume misses the sensors ties for the maximum
-/// likelihood: nothing is shared (eq 14) until an observation counts an encounter.
-#[test]
-fn no_mle_is_shared_before_the_first_detection() {
-    let mut f = ParticleFilter::new(Config { particle_count: 500, ..Config::default() }, 4).unwrap();
-    let with_plume = ring_batches(4, None, 3);
-    // the same sensors in clean air: every value zero
-    let clean: Vec<Vec<Observation>> = with_plume
-        .iter()
-        .map(|batch| batch.iter().map(|o| Observation { compensated_value: 0.0, raw_value: 0.0, ..*o }).collect())
-        .collect();
-    run(&mut f, &clean[..2]);
-    assert_eq!(f.max_observation(), None);
-    assert_eq!(f.outgoing_mle(2 * HALF_SECOND_NS), None);
-    assert_eq!(f.outgoing_mle(10 * HALF_SECOND_NS), None);
-    assert_eq!(f.counters().shares_sent, 0);
-    // the ring sees the plume in the next batches: the MLE is shared from then on
-    for (k, batch) in with_plume[2..].iter().enumerate() {
-        for o in batch {
-            f.push_observation(*o).expect("valid observation");
-        }
-        f.update((k as u64 + 3) * HALF_SECOND_NS);
-    }
-    assert!(f.max_observation().is_some());
-    assert!(f.outgoing_mle(20 * HALF_SECOND_NS).is_some());
-    assert_eq!(f.counters().shares_sent, 1);
-}
