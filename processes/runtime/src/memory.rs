@@ -27,11 +27,17 @@ struct ServiceState {
     subscribers: Vec<Rc<RefCell<Queue>>>,
 }
 
+/// Sees every message published on an [`InProcess`] host, with its service name, after its
+/// header is stamped (see [`InProcess::set_tap`]).
+pub type Tap = Box<dyn FnMut(&str, &dyn AnyMessage)>;
+
 /// The in-memory bus: one entry per service name, with iceoryx2's history and safe-overflow
 /// buffer semantics.
 #[derive(Default)]
 struct Bus {
     services: BTreeMap<String, ServiceState>,
+    /// The owner's view of every publish; not a subscriber, so no stage sees a reader more.
+    tap: Option<Tap>,
 }
 
 impl Bus {
@@ -48,6 +54,9 @@ impl Bus {
     }
 
     fn publish(&mut self, name: &str, history: usize, message: Shared) {
+        if let Some(tap) = self.tap.as_mut() {
+            tap(name, message.as_ref());
+        }
         let service = self.services.entry(name.to_string()).or_default();
         service.history_capacity = service.history_capacity.max(history);
         for s in &service.subscribers {
@@ -256,6 +265,8 @@ pub struct InProcess {
     activations: u64,
     /// The stages' [`Stage::link_peers`] were read (at the first tick).
     link_peers_read: bool,
+    /// The time of the tick being run, or of the last one (see [`InProcess::tick_clock`]).
+    tick_ns: Rc<std::cell::Cell<u64>>,
 }
 
 impl core::fmt::Debug for InProcess {
@@ -306,6 +317,7 @@ impl InProcess {
     /// Activates the stages due at `now_ns` (each sees what was sent before `now_ns`): those
     /// that need every tick, and the others when they have a due input or timer.
     pub fn tick(&mut self, now_ns: u64) -> Result<TickOutcome, StageError> {
+        self.tick_ns.set(now_ns);
         let mut outcome = TickOutcome { next_wakeup_ns: None, published: 0, notify_ns: 0, wait_ns: 0 };
         let mut link_writes: Vec<(u32, StageKind)> = Vec::new();
         if !self.link_peers_read {
@@ -412,6 +424,19 @@ impl InProcess {
         let name = ipc_types::service_name::<T>(agent);
         let queue = self.bus.borrow_mut().subscribe(&name, T::QOS.history, usize::MAX / 2);
         Probe { queue, _topic: PhantomData }
+    }
+
+    /// The time of the tick being run (or of the last one run): for an owner's view of what the
+    /// stages do outside the bus, such as what a stage writes to its link during its step.
+    pub fn tick_clock(&self) -> Rc<std::cell::Cell<u64>> {
+        self.tick_ns.clone()
+    }
+
+    /// Calls `tap` with every message published from now on, in publish order, with its service
+    /// name (a recorder's view of the bus). The tap is no subscriber: [`Context::has_readers`]
+    /// and every queue are as without it, so tapping changes nothing a stage sees.
+    pub fn set_tap(&mut self, tap: Tap) {
+        self.bus.borrow_mut().tap = Some(tap);
     }
 
     /// Health counters and histograms of stage `index` (in the order stages were added): input
@@ -661,6 +686,25 @@ mod tests {
         }
         // first tick 5; soft 12 → tick 15; 22 → 25; 32 → 35; 42 → 45
         assert_eq!(*ran_at.borrow(), vec![5, 15, 25, 35, 45]);
+    }
+
+    #[test]
+    fn a_tap_sees_every_publish_and_is_no_reader() {
+        let (mut host, wanted, _) = writer_host(false);
+        let seen: Log<(String, u64, u64)> = Log::default();
+        let log = seen.clone();
+        host.set_tap(Box::new(move |service, m| log.borrow_mut().push((service.to_string(), m.header().seq, m.header().sent_ns))));
+        host.tick(5).expect("tick");
+        host.tick(9).expect("tick");
+        // no stage reads either output, with the tap as without it
+        assert_eq!(*wanted.borrow(), vec![(false, false), (false, false)]);
+        let want = vec![
+            ("demait/0/estimate".to_string(), 1, 5),
+            ("demait/0/belief".to_string(), 1, 5),
+            ("demait/0/estimate".to_string(), 2, 9),
+            ("demait/0/belief".to_string(), 2, 9),
+        ];
+        assert_eq!(*seen.borrow(), want);
     }
 
     #[test]
