@@ -15,6 +15,7 @@ mod latency;
 mod launch;
 mod mission;
 mod pictures;
+mod recording;
 mod report;
 mod study;
 mod swap;

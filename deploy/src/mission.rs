@@ -14,8 +14,10 @@ use anyhow::{anyhow, bail, Context as _, Result};
 use ipc_types::{EstimateTopic, GroundTruthTopic, HealthTopic, StageKind};
 use runtime::PortDeclarations;
 use serde::Serialize;
+use std::cell::RefCell;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::rc::Rc;
 use std::time::{Duration, Instant};
 
 /// Arguments of `demait mission`.
@@ -97,6 +99,17 @@ pub struct MissionArgs {
     /// BIN, make-before-break; repeatable. `result.json` gains `swaps` with the measured gaps.
     #[arg(long, value_name = "T:[aN.]STAGE=BIN")]
     pub swap_at: Vec<String>,
+    /// Record every message of every service (in-process only) into this MCAP file: one channel
+    /// per service, JSON bodies with a JSON schema per message type, zstd chunks, on the
+    /// simulated clock (see deploy/src/recording.rs; Foxglove opens it). The mission's results
+    /// are the same with and without it.
+    #[arg(long, value_name = "FILE.mcap")]
+    pub record: Option<PathBuf>,
+    /// With --record: keep each robot's full particle belief at most once per this many
+    /// simulated seconds (0 = every published belief; each is about 1.8 MB of JSON at 10,000
+    /// particles, published after every update).
+    #[arg(long, value_name = "SECONDS", default_value_t = 60.0)]
+    pub record_belief_interval_s: f64,
     /// Print no progress lines while running (campaign trials run many missions at once).
     #[arg(long)]
     pub quiet: bool,
@@ -328,6 +341,8 @@ pub struct Outcome {
     pub swaps: Vec<crate::swap::SwapReport>,
     /// CPU time and peak memory per process name (the mission process itself last).
     pub processes: Vec<(String, crate::launch::ResourceUsage)>,
+    /// What `--record` wrote.
+    pub recording: Option<crate::recording::RecordingReport>,
     /// In-process: CPU time (s) of each stage kind's activations on the ticking thread, summed
     /// over robots (`runtime::memory::InProcess::stage_cpu_ns`); empty for a multi-process run.
     pub stage_cpu_s: BTreeMap<String, f64>,
@@ -695,6 +710,16 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
         sim_radio.push(Box::new(a));
         robot_radio.push(b);
     }
+    // the tap is set before any stage is added, so no publish (even at construction) is missed
+    let recorder = match &args.record {
+        Some(path) => {
+            let recorder = Rc::new(RefCell::new(crate::recording::FlightRecorder::create(path, args.record_belief_interval_s)?));
+            let tap = recorder.clone();
+            host.set_tap(Box::new(move |service, message| tap.borrow_mut().record(service, message)));
+            Some(recorder)
+        }
+        None => None,
+    };
     let mut ports_decl = PortDeclarations::new();
     let sim_stage = sim::stage::SimStage::new(scenario.clone(), args.seed, &mut ports_decl, sim_mavlink, sim_radio)?;
     host.add(Box::new(sim_stage), ports_decl, 0);
@@ -717,7 +742,16 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
         let s = trajectory_planner::stage::TrajectoryPlannerStage::new(c.trajectory, agent, &mut p)?;
         host.add(Box::new(s), p, 0);
         let mut p = PortDeclarations::new();
-        let s = controller::stage::ControllerStage::new_with_link(c.controller, agent, &mut p, Box::new(mavlink))?;
+        let mavlink: Box<dyn DatagramLink> = match &recorder {
+            Some(recorder) => Box::new(crate::recording::SetpointRecordingLink {
+                inner: Box::new(mavlink),
+                agent,
+                recorder: recorder.clone(),
+                clock: host.tick_clock(),
+            }),
+            None => Box::new(mavlink),
+        };
+        let s = controller::stage::ControllerStage::new_with_link(c.controller, agent, &mut p, mavlink)?;
         host.add(Box::new(s), p, 0);
         let mut p = PortDeclarations::new();
         let key = radio_gateway::stage::parse_team_key(&c.radio.team_key_hex)?;
@@ -729,13 +763,21 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
     let mut own: Vec<_> = (0..agents).map(|a| host.probe::<ipc_types::MeasurementTopic>(a)).collect();
     let mut team: Vec<_> = (0..agents).map(|a| host.probe::<ipc_types::TeamMeasurementTopic>(a)).collect();
     let mut clusters = ClusterDump::new(args, agents, &host)?;
+    let mut next_health_ns = 0;
     let mut outcome = Outcome::default();
     let started = Instant::now();
     let mut last_progress = Instant::now();
     let end_ns = (scenario.duration_s * 1e9) as u64;
     let full = args.full;
     let mut judge = StopJudge::default();
-    host.run(0, end_ns, 100_000_000, |_, now| {
+    host.run(0, end_ns, 100_000_000, |host, now| {
+        if let Some(recorder) = &recorder {
+            // this host publishes no Health: the recording gets each stage's, once a simulated second
+            if now >= next_health_ns {
+                record_health_in_process(host, now, &mut recorder.borrow_mut());
+                next_health_ns = (now / NS_PER_S + 1) * NS_PER_S;
+            }
+        }
         for p in &mut estimates {
             p.drain(|e| record_estimate(&mut outcome, e));
         }
@@ -774,8 +816,33 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
     for (_, kind, ns) in host.stage_cpu_ns() {
         *outcome.stage_cpu_s.entry(kind.name().to_string()).or_default() += ns as f64 / 1e9;
     }
+    if let Some(recorder) = &recorder {
+        // the health at the end, unless the last tick was at a whole second and has it
+        if next_health_ns <= outcome.sim_end_ns {
+            record_health_in_process(&host, outcome.sim_end_ns, &mut recorder.borrow_mut());
+        }
+        outcome.recording = Some(recorder.borrow_mut().finish()?);
+    }
     outcome.processes = vec![("demait (in-process: every stage)".to_string(), own_usage())];
     Ok(outcome)
+}
+
+/// Records each hosted stage's health (counters, latency summaries) at `now_ns`, as the process
+/// host publishes it on `demait/<robot>/health`.
+fn record_health_in_process(host: &runtime::memory::InProcess, now_ns: u64, recorder: &mut crate::recording::FlightRecorder) {
+    for (i, (stage, health_recorder)) in host.recorders().enumerate() {
+        let kind = stage.kind();
+        let agent = if kind == StageKind::Simulator { 0 } else { ((i - 1) / 6) as u32 };
+        let mut counters = Vec::new();
+        stage.counters(&mut |name, value| counters.push((name, value)));
+        let mut health = ipc_types::boxed_zeroed::<ipc_types::Health>();
+        health.header = ipc_types::Header { agent, seq: now_ns / NS_PER_S, stamp_ns: now_ns, sent_ns: now_ns, ..Default::default() };
+        health.stage = kind.code();
+        health.state = ipc_types::health_state::READY;
+        health.process_id = std::process::id();
+        health_recorder.fill(&mut health, &counters);
+        recorder.record(&ipc_types::service_name::<HealthTopic>(agent), &*health);
+    }
 }
 
 /// `--dump-clusters-every-s`: each robot's newest clustered belief, written at a fixed period.
@@ -842,6 +909,9 @@ pub fn run(args: MissionArgs) -> Result<()> {
     check_planner(&args.planner)?;
     if !args.in_process && args.dump_clusters_every_s.is_some() {
         bail!("--dump-clusters-every-s reads the beliefs in-process: add --in-process");
+    }
+    if !args.in_process && args.record.is_some() {
+        bail!("--record taps the in-process host's bus: add --in-process (multi-process recording is not built yet)");
     }
     if args.in_process && (args.chaos_kill_every.is_some() || !args.swap_at.is_empty()) {
         bail!("--chaos-kill-every and --swap-at act on processes: they need the multi-process mission (drop --in-process)");
@@ -921,6 +991,7 @@ pub fn run(args: MissionArgs) -> Result<()> {
         "stage_cpu_s": outcome.stage_cpu_s,
         "stage_counters": c,
         "timeline": outcome.recorder.timeline(truth_xyz, end, 10.0),
+        "recording": outcome.recording,
     });
     crate::latency::write_json(&args.out, &outcome.latency)?;
     if let (Some(trace), false) = (&args.trace, args.in_process) {
@@ -932,7 +1003,14 @@ pub fn run(args: MissionArgs) -> Result<()> {
     }
     let path = args.out.join("result.json");
     std::fs::write(&path, serde_json::to_string_pretty(&result)?)?;
-    crate::pictures::write_pictures(&args.out, &scenario, &outcome, truth_xyz)?;
+    let labels = crate::pictures::Labels {
+        scenario: scenario.name.clone(),
+        seed: args.seed,
+        planner: args.planner.clone(),
+        time_to_success_s: time_to_success,
+        criterion,
+    };
+    crate::pictures::write_pictures(&args.out, &scenario, &outcome, truth_xyz, &labels)?;
     println!(
         "{} after {:.0} s simulated ({:.1} s wall): error {:.2} m, std {:.2} m, time to success {}, digest {}",
         if time_to_success.is_some() { "FOUND" } else { "NOT FOUND" },
