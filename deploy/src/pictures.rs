@@ -137,9 +137,15 @@ fn team_final(outcome: &Outcome) -> Option<([f64; 3], [f64; 3])> {
 
 fn write_map(path: &Path, scenario: &sim::world::Scenario, outcome: &Outcome, truth: [f64; 3], labels: &Labels) -> Result<()> {
     let (lo, hi) = (scenario.area_min_m, scenario.area_max_m);
-    let root = SVGBackend::new(path, (820, 860)).into_drawing_area();
+    let agents = outcome.tracks.first().map_or(0, |(_, p)| p.len());
+    // a legend line each for the plume, every robot, the team's estimate and the truth
+    let legend_px = LEGEND_LINE_PX as u32 * (3 + agents as u32) + 10;
+    let root = SVGBackend::new(path, (MAP_WIDTH_PX, MAP_CHART_HEIGHT_PX + legend_px)).into_drawing_area();
     root.fill(&WHITE).map_err(plot_err)?;
-    let mut chart = ChartBuilder::on(&root)
+    // the legend goes in a strip below the map, where it hides no track
+    let (top, bottom) = root.split_vertically(MAP_CHART_HEIGHT_PX);
+    let mut legend = Vec::new();
+    let mut chart = ChartBuilder::on(&top)
         .caption(labels.title("Map"), TITLE_FONT)
         .margin(15)
         .x_label_area_size(45)
@@ -192,26 +198,18 @@ fn write_map(path: &Path, scenario: &sim::world::Scenario, outcome: &Outcome, tr
             }
         }
     }
-    let plume_legend = plume_colour(PLUME_SHADES * 2 / 3);
-    chart
-        .draw_series(runs)
-        .map_err(plot_err)?
-        .label("plume footprint: expected encounters/s at source height, log (1e-3 … 1e2)")
-        .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 20, y + 5)], plume_legend.filled()));
+    chart.draw_series(runs).map_err(plot_err)?;
+    legend.push((Mark::Area(plume_colour(PLUME_SHADES * 2 / 3).to_rgba()), "plume footprint: expected encounters/s at source height, log-shaded from 1e-3 to 1e2".to_string()));
 
     // Tracks, simplified (a 900 s mission has tens of thousands of samples per robot).
-    let agents = outcome.tracks.first().map_or(0, |(_, p)| p.len());
     let tolerance = TRACK_TOLERANCE_FRACTION * (hi[0] - lo[0]).max(hi[1] - lo[1]);
     for a in 0..agents {
         let colour = robot_colour(a);
         let track: Vec<(f64, f64)> = outcome.tracks.iter().filter_map(|(_, p)| p.get(a)).map(|p| (p[0], p[1])).collect();
         let track = simplify_track(&track, tolerance);
         let start = track.first().copied();
-        chart
-            .draw_series(LineSeries::new(track, colour.stroke_width(2)))
-            .map_err(plot_err)?
-            .label(format!("robot {a}: track (○ start, ● final estimate)"))
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+        chart.draw_series(LineSeries::new(track, colour.stroke_width(2))).map_err(plot_err)?;
+        legend.push((Mark::Line(colour), format!("robot {a}: track (○ start, ● final estimate)")));
         if let Some(start) = start {
             chart.draw_series(std::iter::once(Circle::new(start, 7, colour.stroke_width(2)))).map_err(plot_err)?;
         }
@@ -229,27 +227,46 @@ fn write_map(path: &Path, scenario: &sim::world::Scenario, outcome: &Outcome, tr
             })
             .collect();
         chart.draw_series(std::iter::once(Polygon::new(ellipse.clone(), BLUE.mix(0.12).filled()))).map_err(plot_err)?;
-        chart
-            .draw_series(std::iter::once(PathElement::new(ellipse, BLUE.stroke_width(2))))
-            .map_err(plot_err)?
-            .label(format!("team final estimate ({:.1}, {:.1}) m, 1σ ellipse ({:.1} × {:.1} m)", mean[0], mean[1], std[0], std[1]))
-            .legend(|(x, y)| Circle::new((x + 10, y), 6, BLUE.stroke_width(2)));
+        chart.draw_series(std::iter::once(PathElement::new(ellipse, BLUE.stroke_width(2)))).map_err(plot_err)?;
+        let label = format!("team final estimate ({:.1}, {:.1}) m, 1σ ellipse ({:.1} × {:.1} m)", mean[0], mean[1], std[0], std[1]);
+        legend.push((Mark::Ring(BLUE.to_rgba()), label));
         chart.draw_series(std::iter::once(Cross::new((mean[0], mean[1]), 7, BLUE.stroke_width(2)))).map_err(plot_err)?;
     }
-    chart
-        .draw_series(std::iter::once(TriangleMarker::new((truth[0], truth[1]), 10, BLACK.filled())))
-        .map_err(plot_err)?
-        .label(format!("true source ({:.1}, {:.1}) m", truth[0], truth[1]))
-        .legend(|(x, y)| TriangleMarker::new((x + 10, y), 6, BLACK.filled()));
-    chart
-        .configure_series_labels()
-        .label_font(LABEL_FONT)
-        .position(SeriesLabelPosition::UpperLeft)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .draw()
-        .map_err(plot_err)?;
+    chart.draw_series(std::iter::once(TriangleMarker::new((truth[0], truth[1]), 10, BLACK.filled()))).map_err(plot_err)?;
+    legend.push((Mark::Triangle(BLACK.to_rgba()), format!("true source ({:.1}, {:.1}) m", truth[0], truth[1])));
+    draw_legend(&bottom, &legend)?;
     root.present().map_err(plot_err)
+}
+
+/// The map's width and its chart's height; the legend strip below it has a line per entry.
+const MAP_WIDTH_PX: u32 = 820;
+const MAP_CHART_HEIGHT_PX: u32 = 860;
+const LEGEND_LINE_PX: i32 = 20;
+
+/// The symbol of a legend entry.
+#[derive(Debug, Clone, Copy)]
+enum Mark {
+    Line(RGBAColor),
+    Area(RGBAColor),
+    Ring(RGBAColor),
+    Triangle(RGBAColor),
+}
+
+/// Draws `entries` one per line, symbol then text, from the top left of `area`.
+fn draw_legend(area: &DrawingArea<SVGBackend<'_>, plotters::coord::Shift>, entries: &[(Mark, String)]) -> Result<()> {
+    const LEFT_PX: i32 = 70;
+    for (row, (mark, text)) in (0i32..).zip(entries) {
+        let y = LEGEND_LINE_PX / 2 + row * LEGEND_LINE_PX;
+        match *mark {
+            Mark::Line(c) => area.draw(&PathElement::new(vec![(LEFT_PX, y), (LEFT_PX + 20, y)], c.stroke_width(2))),
+            Mark::Area(c) => area.draw(&Rectangle::new([(LEFT_PX, y - 6), (LEFT_PX + 20, y + 6)], c.filled())),
+            Mark::Ring(c) => area.draw(&Circle::new((LEFT_PX + 10, y), 6, c.stroke_width(2))),
+            Mark::Triangle(c) => area.draw(&TriangleMarker::new((LEFT_PX + 10, y), 7, c.filled())),
+        }
+        .map_err(plot_err)?;
+        area.draw(&Text::new(text.clone(), (LEFT_PX + 30, y - 7), LABEL_FONT.into_font())).map_err(plot_err)?;
+    }
+    Ok(())
 }
 
 /// Each robot's error ‖mean − truth‖ (m) every second, from its newest estimate then.

@@ -64,7 +64,13 @@ fn pictures_have_title_axes_and_legend_and_render() {
     for (name, text) in [("map.svg", &map), ("error.svg", &error)] {
         assert!(text.len() < 400_000, "{name} is {} bytes", text.len());
     }
-    for (svg, width, height) in [("map.svg", 820, 860), ("error.svg", 1000, 520)] {
+    for svg in ["map.svg", "error.svg"] {
+        let text = common::read(&out.join(svg));
+        let size = |name: &str| -> u32 {
+            let at = text.find(&format!(" {name}=\"")).unwrap_or_else(|| panic!("{svg} has no {name}")) + name.len() + 3;
+            text[at..].split('"').next().and_then(|v| v.parse().ok()).unwrap_or_else(|| panic!("{svg}: {name}"))
+        };
+        let (width, height) = (size("width"), size("height"));
         let Some(png) = render_png(&out.join(svg)) else { continue };
         let bytes = std::fs::read(&png).expect("png written");
         assert!(bytes.starts_with(b"\x89PNG\r\n\x1a\n"), "{} is no PNG", png.display());
