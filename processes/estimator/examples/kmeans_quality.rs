@@ -6,8 +6,8 @@ use estimator::{ClusteredBelief, ParticleFilter};
 
 fn wcss(f: &ParticleFilter, c: &ClusteredBelief) -> f64 {
     let prior = f.config().prior;
-    let a = assign_to_centroids(f.particles(), &c.centroids, &prior);
-    within_cluster_sum_of_squares(f.particles(), f.weights(), &a, c.centroids.len(), &prior)
+    let a = assign_to_centroids(f.particles(), &c.centroids, &prior, f.config().cluster_features);
+    within_cluster_sum_of_squares(f.particles(), f.weights(), &a, c.centroids.len(), &prior, f.config().cluster_features)
 }
 
 fn main() {

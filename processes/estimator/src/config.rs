@@ -3,6 +3,7 @@
 use gas_model::{PlumeModel, SensorLag, SOURCE_TERM_COUNT};
 use serde::{Deserialize, Serialize};
 
+use crate::kmeans::ClusterFeatures;
 use crate::{MAX_CLUSTERS, MAX_PARTICLES};
 
 /// Uniform prior over α = [x_s, y_s, z_s, Q, v, θ, D, τ]: per-term lower and upper bounds.
@@ -210,6 +211,13 @@ pub struct Config {
     /// Minimum interval between two outgoing MLE shares (s). 1 s: one 64-byte share per second per
     /// robot is negligible next to the measurements the radio already carries.
     pub mle_share_min_interval_s: f64,
+    /// The terms k-means clusters the particles over (section 4.2.8 leaves it open).
+    /// `source_position`: each cluster is a region of the area carrying its particles' mean
+    /// plume terms. Over all eight normalized terms, 100 clusters split each term about in two
+    /// (100^(1/9) ≈ 1.7 per feature), so an uninformed belief's centroids sit in a few tight
+    /// groups near the quadrant centres of the area and the planner's MI (computed on centroids
+    /// only) peaks there, wherever the particles are.
+    pub cluster_features: ClusterFeatures,
     /// MOX sensor constants.
     pub mox: SensorConfig,
     /// MPS sensor constants.
@@ -292,6 +300,7 @@ impl Default for Config {
             kmeans_iterations: 8,
             kmeans_tolerance: 0.01,
             mle_share_min_interval_s: 1.0,
+            cluster_features: ClusterFeatures::SourcePosition,
             mox: default_mox(),
             mps: default_mps(),
             sensor_dynamics: false,

@@ -1042,6 +1042,7 @@ impl ParticleFilter {
                 self.config.kmeans_iterations,
                 self.config.kmeans_tolerance,
                 &self.config.prior,
+                self.config.cluster_features,
                 &mut self.clustering_rng(),
             )
         })
@@ -1058,6 +1059,7 @@ impl ParticleFilter {
             self.config.cluster_count,
             reference_iterations,
             &self.config.prior,
+            self.config.cluster_features,
             &mut self.clustering_rng(),
         )
     }

@@ -49,16 +49,41 @@ pub struct ClusteredBelief {
     pub weights: Vec<f64>,
 }
 
-/// The feature-space scale of every term: 1 / prior width (1 for a zero width).
-fn feature_scale(prior: &PriorRanges) -> [f64; SOURCE_TERM_COUNT] {
-    std::array::from_fn(|i| {
-        let w = prior.upper[i] - prior.lower[i];
-        if w > 0.0 {
-            1.0 / w
-        } else {
-            1.0
+/// Which source terms the clusters are formed over.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ClusterFeatures {
+    /// All eight terms, each divided by its prior width, θ on the circle.
+    #[default]
+    AllTerms,
+    /// The source position alone, in metres (x, y, z each divided by the wider horizontal
+    /// prior width): the clusters are regions of the area, each carrying its particles' mean
+    /// plume terms.
+    SourcePosition,
+}
+
+/// The feature-space scale of every term (1 / prior width, 1 for a zero width, for
+/// [`ClusterFeatures::AllTerms`]) and the weight of θ's circle embedding.
+fn feature_scale(prior: &PriorRanges, features: ClusterFeatures) -> ([f64; SOURCE_TERM_COUNT], f64) {
+    let width = |i: usize| prior.upper[i] - prior.lower[i];
+    match features {
+        ClusterFeatures::AllTerms => (
+            std::array::from_fn(|i| {
+                let w = width(i);
+                if w > 0.0 {
+                    1.0 / w
+                } else {
+                    1.0
+                }
+            }),
+            1.0,
+        ),
+        ClusterFeatures::SourcePosition => {
+            let horizontal = width(0).max(width(1));
+            let s = if horizontal > 0.0 { 1.0 / horizontal } else { 1.0 };
+            (std::array::from_fn(|i| if i < 3 { s } else { 0.0 }), 0.0)
         }
-    })
+    }
 }
 
 /// One particle's features and (sin θ, cos θ).
@@ -66,9 +91,10 @@ fn feature_scale(prior: &PriorRanges) -> [f64; SOURCE_TERM_COUNT] {
 fn feature_of(
     a: &[f64; SOURCE_TERM_COUNT],
     prior: &PriorRanges,
-    scale: &[f64; SOURCE_TERM_COUNT],
+    scale: &([f64; SOURCE_TERM_COUNT], f64),
     circular: bool,
 ) -> ([f64; FEATURES], f64, f64) {
+    let (scale, theta_weight) = (&scale.0, scale.1);
     let mut f = [0.0; FEATURES];
     let mut k = 0;
     for i in 0..SOURCE_TERM_COUNT {
@@ -80,8 +106,8 @@ fn feature_of(
     }
     let (s, c) = gas_model::fastmath::sin_cos(a[5]);
     if circular {
-        f[7] = c / std::f64::consts::TAU;
-        f[8] = s / std::f64::consts::TAU;
+        f[7] = theta_weight * c / std::f64::consts::TAU;
+        f[8] = theta_weight * s / std::f64::consts::TAU;
     } else {
         f[7] = (a[5] - prior.lower[5]) * scale[5];
     }
@@ -89,9 +115,9 @@ fn feature_of(
 }
 
 /// Maps particles to the normalized feature space.
-pub fn features(particles: &[[f64; SOURCE_TERM_COUNT]], prior: &PriorRanges) -> Vec<[f64; FEATURES]> {
+pub fn features(particles: &[[f64; SOURCE_TERM_COUNT]], prior: &PriorRanges, which: ClusterFeatures) -> Vec<[f64; FEATURES]> {
     let circular = prior.wind_direction_is_circular();
-    let scale = feature_scale(prior);
+    let scale = feature_scale(prior, which);
     particles.iter().map(|a| feature_of(a, prior, &scale, circular).0).collect()
 }
 
@@ -185,13 +211,13 @@ struct Columns {
     cos_theta: Vec<f64>,
 }
 
-gas_model::fma_dispatch!(fn build_columns via build_columns_fma = build_columns_generic(particles: &[[f64; SOURCE_TERM_COUNT]], prior: &PriorRanges) -> Columns);
+gas_model::fma_dispatch!(fn build_columns via build_columns_fma = build_columns_generic(particles: &[[f64; SOURCE_TERM_COUNT]], prior: &PriorRanges, which: ClusterFeatures) -> Columns);
 
 #[inline(always)]
-fn build_columns_generic(particles: &[[f64; SOURCE_TERM_COUNT]], prior: &PriorRanges) -> Columns {
+fn build_columns_generic(particles: &[[f64; SOURCE_TERM_COUNT]], prior: &PriorRanges, which: ClusterFeatures) -> Columns {
     let n = particles.len();
     let circular = prior.wind_direction_is_circular();
-    let scale = feature_scale(prior);
+    let scale = feature_scale(prior, which);
     let mut columns: [Vec<f64>; FEATURES] = std::array::from_fn(|_| Vec::with_capacity(n));
     let mut sin_theta = Vec::with_capacity(n);
     let mut cos_theta = Vec::with_capacity(n);
@@ -546,6 +572,7 @@ pub fn weighted_kmeans_fast<R: Rng>(
     max_passes: usize,
     tolerance: f64,
     prior: &PriorRanges,
+    which: ClusterFeatures,
     rng: &mut R,
 ) -> ClusteredBelief {
     let n = particles.len().min(weights.len());
@@ -554,7 +581,7 @@ pub fn weighted_kmeans_fast<R: Rng>(
     if n == 0 || k == 0 || !(total_weight > 0.0) {
         return ClusteredBelief { centroids: Vec::new(), weights: Vec::new() };
     }
-    let cols = build_columns(&particles[..n], prior);
+    let cols = build_columns(&particles[..n], prior, which);
     let columns = &cols.columns;
     let c32 = Columns32::new(columns, weights, total_weight);
 
@@ -653,10 +680,11 @@ pub fn weighted_kmeans_reference<R: Rng>(
     k: usize,
     iterations: usize,
     prior: &PriorRanges,
+    which: ClusterFeatures,
     rng: &mut R,
 ) -> ClusteredBelief {
     let n = particles.len().min(weights.len());
-    let feats = features(&particles[..n], prior);
+    let feats = features(&particles[..n], prior, which);
     let weights = &weights[..n];
     let total_weight: f64 = weights.iter().sum();
     if n == 0 || k == 0 || !(total_weight > 0.0) {
@@ -772,8 +800,9 @@ pub fn within_cluster_sum_of_squares(
     assignment: &[usize],
     k: usize,
     prior: &PriorRanges,
+    which: ClusterFeatures,
 ) -> f64 {
-    let feats = features(particles, prior);
+    let feats = features(particles, prior, which);
     let mut sums = vec![[0.0; FEATURES]; k];
     let mut mass = vec![0.0; k];
     for i in 0..feats.len() {
@@ -792,9 +821,10 @@ pub fn assign_to_centroids(
     particles: &[[f64; SOURCE_TERM_COUNT]],
     centroids: &[[f64; SOURCE_TERM_COUNT]],
     prior: &PriorRanges,
+    which: ClusterFeatures,
 ) -> Vec<usize> {
-    let feats = features(particles, prior);
-    let cf = features(centroids, prior);
+    let feats = features(particles, prior, which);
+    let cf = features(centroids, prior, which);
     feats
         .iter()
         .map(|f| {
@@ -814,6 +844,43 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
+
+    /// Share of a 1 m grid over the prior's x/y box within `radius_m` of some centroid.
+    fn area_covered(belief: &ClusteredBelief, prior: &PriorRanges, radius_m: f64) -> f64 {
+        let (mut near, mut all) = (0usize, 0usize);
+        let mut x = prior.lower[0] + 0.5;
+        while x < prior.upper[0] {
+            let mut y = prior.lower[1] + 0.5;
+            while y < prior.upper[1] {
+                all += 1;
+                if belief.centroids.iter().any(|c| (c[0] - x).hypot(c[1] - y) <= radius_m) {
+                    near += 1;
+                }
+                y += 1.0;
+            }
+            x += 1.0;
+        }
+        near as f64 / all as f64
+    }
+
+    /// On an uninformed belief (the prior), clusters of the source position tile the area; over
+    /// all eight terms 100 clusters split each term about in two and the centroids bunch near
+    /// a few points, leaving most of the area without a centroid within 3 m.
+    #[test]
+    fn source_position_clusters_tile_the_area_of_an_uninformed_belief() {
+        let prior = PriorRanges::default();
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        let particles: Vec<[f64; SOURCE_TERM_COUNT]> =
+            (0..10_000).map(|_| std::array::from_fn(|i| rng.gen_range(prior.lower[i]..prior.upper[i]))).collect();
+        let weights = vec![1.0; particles.len()];
+        let cluster = |which| weighted_kmeans_fast(&particles, &weights, 100, 8, 0.01, &prior, which, &mut ChaCha8Rng::seed_from_u64(3));
+        let (position, all_terms) = (cluster(ClusterFeatures::SourcePosition), cluster(ClusterFeatures::AllTerms));
+        // measured: 0.93 and 0.41 of the area within 3 m of a centroid
+        let by_position = area_covered(&position, &prior, 3.0);
+        let by_all_terms = area_covered(&all_terms, &prior, 3.0);
+        assert!(by_position > 0.85, "{by_position}");
+        assert!(by_all_terms < 0.6, "{by_all_terms}");
+    }
 
     /// A belief-like particle cloud: `blobs` Gaussian blobs of different widths inside the default
     /// prior (some particles duplicated, as after resampling), with uneven weights (some zero).
@@ -853,8 +920,8 @@ mod tests {
     }
 
     fn objective(c: &ClusteredBelief, particles: &[[f64; SOURCE_TERM_COUNT]], weights: &[f64], prior: &PriorRanges) -> f64 {
-        let assignment = assign_to_centroids(particles, &c.centroids, prior);
-        within_cluster_sum_of_squares(particles, weights, &assignment, c.centroids.len(), prior)
+        let assignment = assign_to_centroids(particles, &c.centroids, prior, ClusterFeatures::AllTerms);
+        within_cluster_sum_of_squares(particles, weights, &assignment, c.centroids.len(), prior, ClusterFeatures::AllTerms)
     }
 
     /// Lloyd's invariant on the reference's results: the weighted within-cluster sum of squares
@@ -864,9 +931,9 @@ mod tests {
         let (particles, weights, prior) = cloud(2000, 12, 42);
         let mut last = f64::INFINITY;
         for iterations in [0, 1, 2, 4, 8] {
-            let c = weighted_kmeans_reference(&particles, &weights, 40, iterations, &prior, &mut ChaCha8Rng::seed_from_u64(5));
-            let assignment = assign_to_centroids(&particles, &c.centroids, &prior);
-            let wcss = within_cluster_sum_of_squares(&particles, &weights, &assignment, c.centroids.len(), &prior);
+            let c = weighted_kmeans_reference(&particles, &weights, 40, iterations, &prior, ClusterFeatures::AllTerms, &mut ChaCha8Rng::seed_from_u64(5));
+            let assignment = assign_to_centroids(&particles, &c.centroids, &prior, ClusterFeatures::AllTerms);
+            let wcss = within_cluster_sum_of_squares(&particles, &weights, &assignment, c.centroids.len(), &prior, ClusterFeatures::AllTerms);
             assert!(wcss <= last * (1.0 + 1e-9), "{iterations} iterations: {wcss} > {last}");
             last = wcss;
         }
@@ -878,7 +945,7 @@ mod tests {
         let (particles, weights, prior) = cloud(3000, 9, 7);
         let run = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
-            pool.install(|| weighted_kmeans_reference(&particles, &weights, 100, 8, &prior, &mut ChaCha8Rng::seed_from_u64(1)))
+            pool.install(|| weighted_kmeans_reference(&particles, &weights, 100, 8, &prior, ClusterFeatures::AllTerms, &mut ChaCha8Rng::seed_from_u64(1)))
         };
         assert!(same(&run(1), &run(2)));
     }
@@ -891,7 +958,7 @@ mod tests {
         for seed in 0..4u64 {
             let (particles, weights, prior) = cloud(CHUNK + 13 + seed as usize, 6, seed);
             let total: f64 = weights.iter().sum();
-            let cols = build_columns(&particles, &prior);
+            let cols = build_columns(&particles, &prior, ClusterFeatures::AllTerms);
             let c32 = Columns32::new(&cols.columns, &weights, total);
             let n = particles.len();
             let centres: Vec<[f32; FEATURES]> = (0..37).map(|c| c32.centre(&gather(&cols.columns, (c * 29 + 3) % n))).collect();
@@ -933,8 +1000,8 @@ mod tests {
         for seed in 0..5u64 {
             let (particles, weights, prior) = cloud(3000, 4 + 5 * seed as usize, seed);
             for k in [1, 20, 100] {
-                let fast = weighted_kmeans_fast(&particles, &weights, k, 8, 0.01, &prior, &mut ChaCha8Rng::seed_from_u64(seed));
-                let plain = weighted_kmeans_reference(&particles, &weights, k, 8, &prior, &mut ChaCha8Rng::seed_from_u64(seed));
+                let fast = weighted_kmeans_fast(&particles, &weights, k, 8, 0.01, &prior, ClusterFeatures::AllTerms, &mut ChaCha8Rng::seed_from_u64(seed));
+                let plain = weighted_kmeans_reference(&particles, &weights, k, 8, &prior, ClusterFeatures::AllTerms, &mut ChaCha8Rng::seed_from_u64(seed));
                 let (a, b) = (objective(&fast, &particles, &weights, &prior), objective(&plain, &particles, &weights, &prior));
                 assert!(a <= 1.03 * b, "seed {seed}, k {k}: {a} vs reference {b}");
                 assert!((fast.weights.iter().sum::<f64>() - 1.0).abs() < 1e-12);
@@ -944,7 +1011,7 @@ mod tests {
         let (particles, weights, prior) = cloud(3000, 9, 7);
         let run = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
-            pool.install(|| weighted_kmeans_fast(&particles, &weights, 100, 8, 0.01, &prior, &mut ChaCha8Rng::seed_from_u64(1)))
+            pool.install(|| weighted_kmeans_fast(&particles, &weights, 100, 8, 0.01, &prior, ClusterFeatures::AllTerms, &mut ChaCha8Rng::seed_from_u64(1)))
         };
         assert!(same(&run(1), &run(2)));
     }

@@ -27,7 +27,7 @@ pub mod tool;
 
 pub use config::{Config, ConfigError, LocationTermMode, PriorRanges, RandomWalk, SensorConfig};
 pub use filter::{Counters, Estimate, ParticleFilter, ShareError, UpdateOutput};
-pub use kmeans::ClusteredBelief;
+pub use kmeans::{ClusterFeatures, ClusteredBelief};
 pub use observation::{Observation, RejectReason, SensorKind};
 pub use snapshot::{FilterSnapshot, RestoreError};
 

@@ -319,8 +319,8 @@ fn kmeans_weights_sum_to_one_and_beat_random_assignment() {
     assert!(clusters.weights.iter().all(|w| *w > 0.0));
     let prior = config.prior;
     let k = clusters.centroids.len();
-    let assignment = estimator::kmeans::assign_to_centroids(f.particles(), &clusters.centroids, &prior);
-    let wcss = estimator::kmeans::within_cluster_sum_of_squares(f.particles(), f.weights(), &assignment, k, &prior);
+    let assignment = estimator::kmeans::assign_to_centroids(f.particles(), &clusters.centroids, &prior, f.config().cluster_features);
+    let wcss = estimator::kmeans::within_cluster_sum_of_squares(f.particles(), f.weights(), &assignment, k, &prior, f.config().cluster_features);
     // random assignment to k groups (a fixed LCG, not the code under test)
     let mut state = 12345u64;
     let random: Vec<usize> = (0..f.particles().len())
@@ -329,7 +329,7 @@ fn kmeans_weights_sum_to_one_and_beat_random_assignment() {
             ((state >> 33) % k as u64) as usize
         })
         .collect();
-    let random_wcss = estimator::kmeans::within_cluster_sum_of_squares(f.particles(), f.weights(), &random, k, &prior);
+    let random_wcss = estimator::kmeans::within_cluster_sum_of_squares(f.particles(), f.weights(), &random, k, &prior, f.config().cluster_features);
     eprintln!("k-means WCSS {wcss:.4e} vs random {random_wcss:.4e}");
     assert!(wcss < 0.5 * random_wcss, "{wcss} vs {random_wcss}");
 }
@@ -489,8 +489,8 @@ fn noise_inside_the_dead_band_sets_no_maximum_location() {
 fn stage_kmeans_is_within_six_percent_of_the_reference() {
     let wcss = |f: &ParticleFilter, c: &ClusteredBelief| {
         let prior = f.config().prior;
-        let a = estimator::kmeans::assign_to_centroids(f.particles(), &c.centroids, &prior);
-        estimator::kmeans::within_cluster_sum_of_squares(f.particles(), f.weights(), &a, c.centroids.len(), &prior)
+        let a = estimator::kmeans::assign_to_centroids(f.particles(), &c.centroids, &prior, f.config().cluster_features);
+        estimator::kmeans::within_cluster_sum_of_squares(f.particles(), f.weights(), &a, c.centroids.len(), &prior, f.config().cluster_features)
     };
     let mut worst: f64 = 0.0;
     for seed in [1u64, 2, 3] {
