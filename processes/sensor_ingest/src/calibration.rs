@@ -15,7 +15,19 @@ pub enum CalibrationError {
 
 /// `concentration = gain · (raw − offset)^exponent`, with the power law applied to
 /// `max(raw − offset, 0)` when `exponent ≠ 1` (a MOX sensor's Rs/R0 law, He et al. 2019); with
-/// `exponent = 1` it is linear and noise below the offset stays signed (unbiased).
+/// `exponent = 1` it is linear and noise below the offset stays signed.
+///
+/// # Physical range
+///
+/// A reading is accepted when `raw_min ≤ raw ≤ raw_max` and its concentration lies in
+/// `[min_concentration, max_concentration]`; anything else is a sensor fault and the sample is
+/// **rejected** (counted `out_of_range`): a value far outside what the sensor can read says
+/// nothing about the gas. Concentration itself cannot be negative, so `min_concentration` is a
+/// small negative tolerance for noise around clean air (a few noise standard deviations), not a
+/// physical value. What sensor ingest publishes is then **clamped** at zero (counted
+/// `clamped_to_zero`): a value slightly below zero, from reading noise or from the lag
+/// compensation's undershoot after a fall, is zero concentration, which is what the estimator
+/// needs (its eq 12 count of a negative value is zero anyway, and a value ≤ −1 it would reject).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Calibration {
@@ -29,15 +41,21 @@ pub struct Calibration {
     pub gain: f64,
     /// Power-law exponent (1 = linear).
     pub exponent: f64,
-    /// Largest plausible |concentration| (calibrated unit); beyond it the sample is rejected.
+    /// Smallest accepted concentration (calibrated unit, ≤ 0): the noise tolerance below clean
+    /// air; below it the sample is rejected as a fault.
+    pub min_concentration: f64,
+    /// Largest plausible concentration (calibrated unit); above it the sample is rejected.
     pub max_concentration: f64,
 }
 
 impl Default for Calibration {
-    /// Identity: the simulator publishes readings already in concentration units. The ranges
-    /// are wide sanity bounds (±10^6), not physics; set them per sensor from its data sheet.
+    /// Identity: the simulator publishes readings already in concentration units (encounters
+    /// per sample). The native range is a wide sanity bound (±10^6); the concentration range is
+    /// [−1, 10^6]: −1 is 20 noise standard deviations of the simulated MOX (0.05) and 50 of the
+    /// MPS (0.02) below clean air, and the estimator itself rejects values ≤ −1. Set all of them
+    /// per sensor from its data sheet.
     fn default() -> Self {
-        Self { raw_min: -1e6, raw_max: 1e6, offset: 0.0, gain: 1.0, exponent: 1.0, max_concentration: 1e6 }
+        Self { raw_min: -1e6, raw_max: 1e6, offset: 0.0, gain: 1.0, exponent: 1.0, min_concentration: -1.0, max_concentration: 1e6 }
     }
 }
 
@@ -56,7 +74,7 @@ impl Calibration {
         if !value.is_finite() {
             return Err(CalibrationError::NonFinite);
         }
-        if !(value.abs() <= self.max_concentration) {
+        if !(value >= self.min_concentration && value <= self.max_concentration) {
             return Err(CalibrationError::OutOfRange);
         }
         Ok(value)
@@ -79,5 +97,14 @@ mod tests {
         assert_eq!(lin.apply(2e6), Err(CalibrationError::OutOfRange));
         let tight = Calibration { max_concentration: 1.0, ..lin };
         assert_eq!(tight.apply(1.0), Err(CalibrationError::OutOfRange));
+    }
+
+    #[test]
+    fn a_concentration_below_the_noise_tolerance_is_out_of_range() {
+        let identity = Calibration::default();
+        assert_eq!(identity.apply(-0.2), Ok(-0.2));
+        assert_eq!(identity.apply(-5.0), Err(CalibrationError::OutOfRange));
+        let strict = Calibration { min_concentration: 0.0, ..identity };
+        assert_eq!(strict.apply(-0.2), Err(CalibrationError::OutOfRange));
     }
 }

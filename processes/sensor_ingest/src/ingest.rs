@@ -16,10 +16,12 @@ pub struct Measurement {
     pub sensor_kind: SensorKind,
     /// Its published rate f_s (Hz).
     pub sample_rate_hz: f64,
-    /// Concentration compensated for the eq 10 lag (calibrated unit). Noise can make it
-    /// slightly negative; it is not clipped so that it stays unbiased.
+    /// Concentration compensated for the eq 10 lag (calibrated unit), in
+    /// `[0, max_concentration]`: a compensated value below zero is clamped to zero (see
+    /// [`crate::calibration::Calibration`], "Physical range").
     pub concentration: f64,
-    /// Calibrated concentration before compensation (what the sensor reads).
+    /// Calibrated concentration before compensation (what the sensor reads), clamped at zero
+    /// in the same way.
     pub concentration_uncompensated: f64,
     /// Native reading before calibration.
     pub raw_reading: f64,
@@ -65,8 +67,12 @@ pub struct IngestCounters {
     pub unknown_sensor: u64,
     /// Samples flagged faulty by the sensor.
     pub sensor_fault: u64,
-    /// Samples out of range.
+    /// Samples rejected outside the calibration's physical range (a sensor fault), or whose
+    /// compensated value exceeds `max_concentration`.
     pub out_of_range: u64,
+    /// Published samples whose compensated or uncompensated concentration was below zero and
+    /// was clamped to zero.
+    pub clamped_to_zero: u64,
     /// Non-finite samples.
     pub non_finite: u64,
     /// Samples out of order.
@@ -298,6 +304,11 @@ impl SensorIngest {
             self.counters.compensator_restarts += 1;
         }
         channel.last_stamp_ns = Some(stamp_ns);
+        // a rising overshoot past the sensor's range cannot be trusted (the filter was fed)
+        if compensated.value > channel.config.calibration.max_concentration {
+            self.counters.out_of_range += 1;
+            return Err(SampleRejected::OutOfRange);
+        }
         if stamp_ns < channel.warm_until_ns.unwrap_or(0) {
             self.counters.warming_up += 1;
             return Err(SampleRejected::WarmingUp);
@@ -323,12 +334,16 @@ impl SensorIngest {
         // after a gap the schedule restarts from this sample instead of bursting to catch up
         channel.next_due_ns = Some(if next + tolerance_ns < stamp_ns { stamp_ns.saturating_add(period_ns) } else { next });
         self.counters.published += 1;
+        // below zero is zero concentration (noise, or the compensation's undershoot after a fall)
+        if compensated.value < 0.0 || concentration_uncompensated < 0.0 {
+            self.counters.clamped_to_zero += 1;
+        }
         Ok(Measurement {
             stamp_ns,
             sensor_kind: channel.kind,
             sample_rate_hz: channel.config.sample_rate_hz,
-            concentration: compensated.value,
-            concentration_uncompensated,
+            concentration: compensated.value.max(0.0),
+            concentration_uncompensated: concentration_uncompensated.max(0.0),
             raw_reading,
             position_m,
         })

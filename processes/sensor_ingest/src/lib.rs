@@ -113,7 +113,9 @@ pub struct SensorConfig {
     pub sample_rate_hz: f64,
     /// Warm-up after power-up (s) during which nothing is published.
     pub warm_up_s: f64,
-    /// Native reading → concentration.
+    /// Native reading → concentration, and the sensor's physical range: a reading outside it is
+    /// a fault and rejected; a published concentration below zero (noise, compensation
+    /// undershoot) is clamped to zero ([`Calibration`], "Physical range").
     pub calibration: Calibration,
     /// Rise / recovery time constants of eq 10 (s).
     pub lag: SensorLag,

@@ -253,6 +253,8 @@ impl Stage for SensorIngestStage {
         out("warming_up", c.warming_up);
         out("decimated", c.decimated);
         out("no_position", c.no_position);
+        out("clamped_to_zero", c.clamped_to_zero);
+        out("out_of_range", c.out_of_range);
         out("rejected_samples", c.unknown_sensor + c.sensor_fault + c.out_of_range + c.non_finite + c.out_of_order + self.counters.unknown_kind);
         out("vehicle_states_rejected", c.vehicle_states_rejected);
         out("sensor_restarts", c.sensor_restarts);

@@ -66,6 +66,32 @@ fn bad_samples_are_counted_never_published() {
     assert_eq!((c.published, c.unknown_sensor, c.sensor_fault, c.out_of_range, c.non_finite, c.out_of_order, c.no_position), (1, 1, 1, 1, 1, 1, 1));
 }
 
+/// The calibration's physical range: a reading far below clean air (−5 encounters per sample,
+/// 100 noise σ) is a fault and rejected; the compensation's undershoot below zero after a fast
+/// fall is zero concentration, published as 0 and counted.
+#[test]
+fn a_reading_far_below_zero_is_rejected_and_an_undershoot_is_published_as_zero() {
+    let mut s = stage();
+    assert_eq!(s.on_stamped_sample(SensorKind::Mps, 100 * S, 1000 * S, -5.0, 0), Err(SampleRejected::OutOfRange));
+    assert_eq!(s.counters().out_of_range, 1);
+    assert_eq!(s.counters().published, 0);
+    // MOX past its warm-up: 3 encounters per sample for 20 s, then a drop to 0 faster than the
+    // sensor's 30 s recovery allows
+    let mut published = Vec::new();
+    for k in 0..120u64 {
+        let stamp = 150 * S + k * S / 2;
+        let reading = if k < 40 { 3.0 } else { 0.0 };
+        if let Ok(m) = s.on_stamped_sample(SensorKind::Mox, stamp, 1000 * S + k * S / 2, reading, 0) {
+            published.push(m);
+        }
+    }
+    assert_eq!(published.len(), 120);
+    assert!(published.iter().all(|m| m.concentration >= 0.0 && m.concentration_uncompensated >= 0.0));
+    let clamped = published.iter().filter(|m| m.concentration == 0.0).count() as u64;
+    assert!(clamped > 0, "the undershoot after the fall reaches zero");
+    assert_eq!(s.counters().clamped_to_zero, clamped);
+}
+
 #[test]
 fn sensor_restart_restarts_warm_up() {
     let mut s = stage();
