@@ -23,8 +23,10 @@ pub const MAX_POLY_COEFFS: usize = 12;
 /// observations and the window of evidence a collapsed belief is rebuilt from): 8 KiB plus
 /// 1,024 evidence records of 88 bytes.
 pub const BELIEF_STATE_BYTES: usize = 8192 + 1024 * 88;
-/// Named counters in a [`Health`] message.
-pub const HEALTH_COUNTERS: usize = 16;
+/// Named counters in a [`Health`] message: the host's own (at most 4) and every counter of the
+/// stage with the most (the radio gateway's 25 on an XBee), with room to spare. A host refuses
+/// to run a stage whose counters do not fit (`runtime::health::check_counters`).
+pub const HEALTH_COUNTERS: usize = 32;
 /// Latency histograms summarised in a [`Health`] message: enough for the estimator's 4 input
 /// hops, 4 output ages, its compute time and its own stage-recorded figures, with room to spare.
 pub const HEALTH_LATENCIES: usize = 24;
@@ -481,7 +483,7 @@ pub mod health_state {
 /// A stage's heartbeat with counters and latency summaries.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, Zeroable, PlainOldDataWithoutPadding)]
 #[repr(C)]
-#[type_name("demait::Health::v2")]
+#[type_name("demait::Health::v3")]
 pub struct Health {
     /// Common header; `epoch` is the publishing instance's epoch.
     pub header: Header,
@@ -635,7 +637,9 @@ mod tests {
         assert!(core::mem::size_of::<Belief>() >= 700_000);
         assert_eq!(core::mem::align_of::<Belief>(), 8);
         assert_eq!(core::mem::size_of::<LatencySummary>(), 64);
-        assert_eq!(core::mem::size_of::<Health>(), 40 + 24 + 16 * 32 + HEALTH_LATENCIES * 64);
+        assert_eq!(core::mem::size_of::<NamedCounter>(), NAME_BYTES + 8);
+        assert_eq!(core::mem::size_of::<Health>(), 40 + 24 + HEALTH_COUNTERS * 32 + HEALTH_LATENCIES * 64);
+        assert_eq!(core::mem::size_of::<Health>(), 2624);
     }
 
     #[test]

@@ -16,6 +16,61 @@ use ipc_types::{
     fixed_name, latency_clock, latency_kind, Health, LatencySummary, NamedCounter, HEALTH_COUNTERS, HEALTH_LATENCIES,
 };
 
+/// Every counter a host keeps for a stage (in `Health` before the stage's own): iceoryx2 borrow
+/// limit reached, samples of a superseded publisher epoch dropped, activations that failed to
+/// publish, activations.
+pub const HOST_COUNTERS: [&str; 4] = ["receive_deferred", "stale_epoch_dropped", "publish_failures", "activations"];
+
+/// Counters a stage may export: what [`HEALTH_COUNTERS`] leaves after the host's.
+pub const STAGE_COUNTER_CAPACITY: usize = HEALTH_COUNTERS - HOST_COUNTERS.len();
+
+/// Name of the last `Health` slot when counters did not fit: how many were left out.
+pub const COUNTERS_DROPPED: &str = "counters_dropped";
+
+/// Why a stage's counters cannot all be exported in `Health`.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum CounterError {
+    /// More counters than [`STAGE_COUNTER_CAPACITY`].
+    #[error("the stage exports {count} counters; Health holds {capacity} besides the host's (raise ipc_types::HEALTH_COUNTERS)")]
+    TooMany {
+        /// Counters the stage exports.
+        count: usize,
+        /// [`STAGE_COUNTER_CAPACITY`].
+        capacity: usize,
+    },
+    /// Two counters, or a counter and a host counter, share a name (one would hide the other).
+    #[error("counter name {0:?} is used twice (the stage's or the host's)")]
+    Duplicate(&'static str),
+    /// A name longer than `ipc_types::NAME_BYTES` (it would be truncated).
+    #[error("counter name {0:?} is longer than {max} bytes", max = ipc_types::NAME_BYTES)]
+    NameTooLong(&'static str),
+}
+
+/// Checks that `stage_counters` (a stage's [`crate::Stage::counters`] as called now) fit in
+/// `Health` next to [`HOST_COUNTERS`], with distinct names that are not truncated. The hosts run
+/// it when a stage is added; each stage's tests run it on every configuration they build.
+pub fn check_counters(stage_counters: &[(&'static str, u64)]) -> Result<(), CounterError> {
+    if stage_counters.len() > STAGE_COUNTER_CAPACITY {
+        return Err(CounterError::TooMany { count: stage_counters.len(), capacity: STAGE_COUNTER_CAPACITY });
+    }
+    for (i, &(name, _)) in stage_counters.iter().enumerate() {
+        if name.len() > ipc_types::NAME_BYTES {
+            return Err(CounterError::NameTooLong(name));
+        }
+        if HOST_COUNTERS.contains(&name) || stage_counters.iter().take(i).any(|&(earlier, _)| earlier == name) {
+            return Err(CounterError::Duplicate(name));
+        }
+    }
+    Ok(())
+}
+
+/// The counters `stage` exports now, checked with [`check_counters`].
+pub fn check_stage_counters(stage: &dyn crate::Stage) -> Result<(), CounterError> {
+    let mut counters = Vec::new();
+    stage.counters(&mut |name, value| counters.push((name, value)));
+    check_counters(&counters)
+}
+
 /// Largest latency a histogram tracks (ns): 1000 s; larger samples are clamped to it.
 pub const MAX_TRACKED_NS: u64 = 1_000_000_000_000;
 /// Significant decimal digits of every histogram: values are exact to 1 part in 1000.
@@ -97,7 +152,7 @@ impl HealthRecorder {
         self.record_kind(latency_kind::OUTPUT_AGE, self.host_clock, topic, age_ns);
     }
 
-    /// Adds to a host-side counter (received, rejected, publish failures, …).
+    /// Adds to a host-side counter (one of [`HOST_COUNTERS`]).
     pub fn count(&mut self, name: &'static str, delta: u64) {
         match self.host_counters.iter_mut().find(|(n, _)| *n == name) {
             Some((_, value)) => *value += delta,
@@ -137,17 +192,22 @@ impl HealthRecorder {
     }
 
     /// Writes counters (host's, then the stage's) and latency summaries (the first
-    /// [`HEALTH_LATENCIES`]) into `health`.
-    pub fn fill(&self, health: &mut Health, stage_counters: &[(&'static str, u64)]) {
+    /// [`HEALTH_LATENCIES`]) into `health`. Counters that do not fit (a stage that passed
+    /// [`check_counters`] always fits) are never dropped silently: the last slot becomes
+    /// [`COUNTERS_DROPPED`] with how many were left out, and that number is returned.
+    pub fn fill(&self, health: &mut Health, stage_counters: &[(&'static str, u64)]) -> usize {
         let mut counters = [NamedCounter::default(); HEALTH_COUNTERS];
-        let all = self.host_counters.iter().chain(stage_counters.iter());
-        let mut n = 0;
+        let total = self.host_counters.len() + stage_counters.len();
+        let (kept, dropped) = if total > HEALTH_COUNTERS { (HEALTH_COUNTERS - 1, total - (HEALTH_COUNTERS - 1)) } else { (total, 0) };
+        let all = self.host_counters.iter().chain(stage_counters.iter()).take(kept);
         for ((name, value), slot) in all.zip(counters.iter_mut()) {
             *slot = NamedCounter { name: fixed_name(name), value: *value };
-            n += 1;
+        }
+        if dropped > 0 {
+            counters[HEALTH_COUNTERS - 1] = NamedCounter { name: fixed_name(COUNTERS_DROPPED), value: dropped as u64 };
         }
         health.counters = counters;
-        health.counter_count = n as u32;
+        health.counter_count = (kept + usize::from(dropped > 0)) as u32;
         let mut latencies = [LatencySummary::default(); HEALTH_LATENCIES];
         let mut m = 0;
         for (summary, slot) in self.summaries().into_iter().zip(latencies.iter_mut()) {
@@ -156,6 +216,7 @@ impl HealthRecorder {
         }
         health.latencies = latencies;
         health.latency_count = m as u32;
+        dropped
     }
 }
 
@@ -194,6 +255,36 @@ mod tests {
         assert_eq!(s.count, 100);
         assert!(within_precision(s.p50_ns, 50_000), "{}", s.p50_ns);
         assert!(within_precision(s.max_ns, 100_000), "{}", s.max_ns);
+    }
+
+    /// Every counter reaches `Health`: 28 stage counters next to the 4 host counters fill it
+    /// exactly; one more is refused by the check and, if filled anyway, reported in the last slot.
+    #[test]
+    fn every_counter_fits_or_the_overflow_is_reported() {
+        const NAMES: [&str; STAGE_COUNTER_CAPACITY + 1] = [
+            "c00", "c01", "c02", "c03", "c04", "c05", "c06", "c07", "c08", "c09", "c10", "c11", "c12", "c13", "c14",
+            "c15", "c16", "c17", "c18", "c19", "c20", "c21", "c22", "c23", "c24", "c25", "c26", "c27", "c28",
+        ];
+        let mut r = HealthRecorder::default();
+        for (i, name) in HOST_COUNTERS.iter().enumerate() {
+            r.count(name, i as u64 + 1);
+        }
+        let stage: Vec<(&'static str, u64)> = NAMES.iter().enumerate().map(|(i, n)| (*n, 100 + i as u64)).collect();
+        let fitting = &stage[..STAGE_COUNTER_CAPACITY];
+        assert_eq!(check_counters(fitting), Ok(()));
+        let mut h: Health = *ipc_types::boxed_zeroed::<Health>();
+        assert_eq!(r.fill(&mut h, fitting), 0);
+        assert_eq!(h.counter_count as usize, HEALTH_COUNTERS);
+        let last = h.counters[HEALTH_COUNTERS - 1];
+        assert_eq!((ipc_types::name_str(&last.name), last.value), ("c27", 127));
+        // a gateway's publish_failures was the 17th counter with 16 slots: it must now arrive
+        assert!(HEALTH_COUNTERS >= HOST_COUNTERS.len() + 25);
+        assert_eq!(check_counters(&stage), Err(CounterError::TooMany { count: STAGE_COUNTER_CAPACITY + 1, capacity: STAGE_COUNTER_CAPACITY }));
+        assert_eq!(r.fill(&mut h, &stage), 2);
+        let last = h.counters[HEALTH_COUNTERS - 1];
+        assert_eq!((ipc_types::name_str(&last.name), last.value), (COUNTERS_DROPPED, 2));
+        assert_eq!(check_counters(&[("publish_failures", 0)]), Err(CounterError::Duplicate("publish_failures")));
+        assert_eq!(check_counters(&[("a", 0), ("a", 1)]), Err(CounterError::Duplicate("a")));
     }
 
     #[test]

@@ -60,6 +60,14 @@ pub enum HostError {
     /// The stage failed fatally.
     #[error(transparent)]
     Stage(#[from] StageError),
+    /// The stage's counters do not fit in `Health` (or hide one another).
+    #[error("{stage} counters: {error}")]
+    Counters {
+        /// The stage.
+        stage: &'static str,
+        /// What is wrong.
+        error: crate::health::CounterError,
+    },
 }
 
 fn port_error(service: &str, reason: impl core::fmt::Debug) -> HostError {
@@ -337,6 +345,7 @@ pub struct IpcHost {
     recorder: HealthRecorder,
     next_health_ns: u64,
     health_seq: u64,
+    counters_dropped_logged: bool,
 }
 
 impl core::fmt::Debug for IpcHost {
@@ -346,8 +355,10 @@ impl core::fmt::Debug for IpcHost {
 }
 
 impl IpcHost {
-    /// Creates the node and every declared port.
+    /// Creates the node and every declared port, after checking that every counter of the
+    /// stage fits in its `Health` ([`crate::health::check_stage_counters`]).
     pub fn new(stage: Box<dyn Stage>, ports: PortDeclarations, options: HostOptions) -> Result<Self, HostError> {
+        crate::health::check_stage_counters(stage.as_ref()).map_err(|error| HostError::Counters { stage: stage.kind().name(), error })?;
         let config = crate::iox::config(options.iox_prefix.as_deref())?;
         let node_name = format!("a{}_{}", options.agent, stage.kind().name());
         let node = NodeBuilder::new()
@@ -379,6 +390,7 @@ impl IpcHost {
             recorder: HealthRecorder::new(host_clock),
             next_health_ns: 0,
             health_seq: 0,
+            counters_dropped_logged: false,
         })
     }
 
@@ -440,6 +452,7 @@ impl IpcHost {
         self.stage.counters(&mut |name, value| stage_counters.push((name, value)));
         self.health_seq += 1;
         let (agent, seq, kind, recorder) = (self.options.agent, self.health_seq, self.stage.kind(), &self.recorder);
+        let mut dropped = 0;
         let result = self.health_out.publish(now_ns, self.options.epoch, &mut |any| {
             if let Some(h) = any.downcast_mut::<Health>() {
                 h.header.agent = agent;
@@ -448,9 +461,14 @@ impl IpcHost {
                 h.stage = kind.code();
                 h.state = state;
                 h.process_id = std::process::id();
-                recorder.fill(h, &stage_counters);
+                dropped = recorder.fill(h, &stage_counters);
             }
         });
+        if dropped > 0 && !self.counters_dropped_logged {
+            // only a stage whose counters grew after the start check gets here
+            tracing::error!(dropped, stage = %kind.name(), "Health holds too few counters: the last slot counts those left out");
+            self.counters_dropped_logged = true;
+        }
         if let Err(e) = result {
             tracing::debug!(error = %e, "health publish failed");
         }

@@ -259,7 +259,7 @@ impl Stage for SensorIngestStage {
         out("vehicle_states_rejected", c.vehicle_states_rejected);
         out("sensor_restarts", c.sensor_restarts);
         out("compensator_restarts", c.compensator_restarts);
-        out("publish_failures", self.counters.publish_failures);
+        out("unpublished_measurements", self.counters.publish_failures);
         if let SampleSource::Serial(channels) = &self.source {
             let (mut opens, mut lost, mut silences, mut bad_lines) = (0, 0, 0, 0);
             for ch in channels {
@@ -273,6 +273,27 @@ impl Stage for SensorIngestStage {
             out("port_failures", lost);
             out("sensor_silences", silences);
             out("bad_lines", bad_lines);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every counter, with both serial ports (the most counters), reaches `Health`.
+    #[test]
+    fn every_counter_fits_in_health() {
+        let mut config = Config { source: Source::Serial, ..Config::default() };
+        config.mox.serial_port = "/nonexistent/demait-mox".into();
+        config.mps.serial_port = "/nonexistent/demait-mps".into();
+        for lockstep in [false, true] {
+            let mut ports = PortDeclarations::new();
+            let stage = SensorIngestStage::new(config.clone(), 0, lockstep, &mut ports).expect("stage");
+            let mut names = Vec::new();
+            stage.counters(&mut |name, _| names.push(name));
+            assert!(names.contains(&"clamped_to_zero") && names.contains(&"out_of_range"), "{names:?}");
+            runtime::health::check_stage_counters(&stage).expect("counters fit");
         }
     }
 }

@@ -454,7 +454,7 @@ impl Stage for SimStage {
         out("radio_frames_in", c.radio_frames_in);
         out("radio_frames_out", c.radio_frames_out);
         out("link_errors", c.link_errors);
-        out("publish_failures", c.publish_failures);
+        out("unpublished_messages", c.publish_failures);
         let r = self.world.radio_counters();
         out("radio_copies_lost", r.copies_lost_range + r.copies_lost_blackout);
         out("radio_frames_dropped", r.frames_dropped_congestion + r.frames_dropped_oversized + r.frames_rejected_sender);
