@@ -202,13 +202,21 @@ impl<L: Link> DatagramLink for LinkAdapter<L> {
     fn raw_fd(&self) -> Option<i32> {
         self.fd
     }
+    fn take_send_failures(&mut self) -> runtime::link::SendFailures {
+        self.inner.take_send_failures()
+    }
+    fn counters(&self, out: &mut dyn FnMut(&'static str, u64)) {
+        self.inner.counters(out)
+    }
 }
 
 fn address(text: &str) -> Result<SocketAddr, BuildError> {
     text.parse().map_err(|_| BuildError::Address(text.to_string()))
 }
 
-/// Opens the transport of `config` for robot `agent`.
+/// Opens the transport of `config` for robot `agent`. An XBee is asked for its settings first
+/// ([`XbeeLink::check_module`]): a module that does not answer, is not in API mode 2, or sends
+/// payloads smaller than `mtu_bytes` is refused with an error saying what to change.
 pub fn open_link(config: &LinkConfig, agent: u32, mtu_bytes: usize) -> Result<Box<dyn DatagramLink>, BuildError> {
     Ok(match config {
         LinkConfig::Simulator { base_port } => {
@@ -238,7 +246,9 @@ pub fn open_link(config: &LinkConfig, agent: u32, mtu_bytes: usize) -> Result<Bo
             let port = open_serial_native(device, *baud_rate).map_err(|e| BuildError::Link(e.to_string()))?;
             let fd = port.as_raw_fd();
             let timeout_ns = if inter_byte_timeout_s.is_finite() && *inter_byte_timeout_s > 0.0 { (inter_byte_timeout_s * 1e9) as u64 } else { 0 };
-            Box::new(LinkAdapter::new(XbeeLink::new(port, mtu_bytes, timeout_ns), Some(fd)))
+            let mut link = XbeeLink::new(port, mtu_bytes, timeout_ns);
+            link.check_module(crate::link::AT_RESPONSE_TIMEOUT).map_err(|e| BuildError::Link(format!("{device}: {e}")))?;
+            Box::new(LinkAdapter::new(link, Some(fd)))
         }
     })
 }
@@ -250,6 +260,11 @@ pub struct AdapterCounters {
     pub link_receive_errors: u64,
     /// Link send errors (the frame is lost, as on a radio).
     pub link_send_errors: u64,
+    /// Frames the gateway produced that were not sent: a send error, or the transport
+    /// reported them failed afterwards (an XBee transmit status).
+    pub frames_failed: u64,
+    /// Bytes in them.
+    pub bytes_failed: u64,
     /// Own measurements with an unknown sensor code.
     pub unknown_sensor_kind: u64,
     /// Own values the gateway refused (non-finite, queue full).
@@ -476,9 +491,14 @@ impl Stage for RadioGatewayStage {
         for frame in self.gateway.poll_transmit(now) {
             if let Err(error) = self.link.send(&frame) {
                 self.counters.link_send_errors += 1;
+                self.counters.frames_failed += 1;
+                self.counters.bytes_failed += frame.len() as u64;
                 tracing::debug!(%error, "radio link send failed");
             }
         }
+        let failed = self.link.take_send_failures();
+        self.counters.frames_failed += failed.datagrams;
+        self.counters.bytes_failed += failed.bytes;
         self.state_expected = self.last_state_stamp_ns.is_some_and(|t| now.saturating_sub(t) <= STATE_EXPECTED_WITHIN_NS);
         let transmit = self.gateway.earliest_transmit_ns(now, self.state_expected);
         // the datagram cap reached: more may wait on the link, run again at the next tick
@@ -505,8 +525,10 @@ impl Stage for RadioGatewayStage {
 
     fn counters(&self, out: &mut dyn FnMut(&'static str, u64)) {
         let c = self.gateway.counters();
-        out("frames_sent", c.frames_sent);
-        out("bytes_sent", c.bytes_sent);
+        // sent = produced and neither refused by the link nor reported failed by it
+        out("frames_sent", c.frames_sent.saturating_sub(self.counters.frames_failed));
+        out("bytes_sent", c.bytes_sent.saturating_sub(self.counters.bytes_failed));
+        out("frames_failed", self.counters.frames_failed);
         out("frames_accepted", c.frames_accepted);
         out("frames_rejected", c.frames_rejected());
         out("rejected_bad_tag", c.rejected_bad_tag);
@@ -519,6 +541,7 @@ impl Stage for RadioGatewayStage {
         out("link_errors", self.counters.link_receive_errors + self.counters.link_send_errors);
         out("own_rejected", self.counters.own_rejected + self.counters.unknown_sensor_kind);
         out("history_skipped", self.counters.history_skipped);
-        out("publish_failures", self.counters.publish_failures);
+        out("unpublished_team_records", self.counters.publish_failures);
+        self.link.counters(out);
     }
 }

@@ -11,7 +11,13 @@
 //! byte is later than the inter-byte timeout is dropped as well.
 //!
 //! Frames used: Transmit Request 0x10 (broadcast 0x000000000000FFFF / 0xFFFE), Transmit Status
-//! 0x8B, Receive Packet 0x90.
+//! 0x8B, Receive Packet 0x90, and at start the local AT Command 0x08 with its response 0x88
+//! (the module's API mode `AP` and maximum payload `NP`).
+//!
+//! ```text
+//! AT Command          0x08 | frame id | command (2 ASCII) | parameter (none: a query)
+//! AT Command Response 0x88 | frame id | command (2 ASCII) | status (0 = OK) | value
+//! ```
 
 use serde::{Deserialize, Serialize};
 
@@ -29,6 +35,30 @@ pub const API_TRANSMIT_REQUEST: u8 = 0x10;
 pub const API_TRANSMIT_STATUS: u8 = 0x8B;
 /// Receive Packet API id.
 pub const API_RECEIVE_PACKET: u8 = 0x90;
+/// Local AT Command API id.
+pub const API_AT_COMMAND: u8 = 0x08;
+/// Local AT Command Response API id.
+pub const API_AT_COMMAND_RESPONSE: u8 = 0x88;
+/// Transmit Status delivery status: the RF payload is larger than the module accepts (its `NP`).
+pub const DELIVERY_PAYLOAD_TOO_LARGE: u8 = 0x74;
+
+/// What a Transmit Status delivery status means (Digi's table, the codes a broadcasting 900HP
+/// or XBee 3 reports).
+pub fn delivery_status_text(status: u8) -> &'static str {
+    match status {
+        0x00 => "success",
+        0x01 => "MAC ACK failure",
+        0x02 => "CCA / LBT failure",
+        0x03 => "indirect message unrequested",
+        0x15 => "invalid destination endpoint",
+        0x21 => "network ACK failure",
+        0x22 => "not joined to network",
+        0x31 => "internal resource error",
+        0x32 => "resource error (lack of free buffers, timers, …)",
+        DELIVERY_PAYLOAD_TOO_LARGE => "data payload too large",
+        _ => "other delivery failure",
+    }
+}
 /// 64-bit broadcast address.
 pub const BROADCAST_64: u64 = 0x0000_0000_0000_FFFF;
 /// 16-bit "unknown / broadcast" address.
@@ -111,6 +141,11 @@ pub fn encode_transmit_request(frame_id: u8, rf_data: &[u8], out: &mut Vec<u8>) 
     encode_api_frame_parts(&[&header, rf_data], out)
 }
 
+/// Append a local AT Command (0x08) `command` with `parameter` (empty: a query) to `out`.
+pub fn encode_at_command(frame_id: u8, command: [u8; 2], parameter: &[u8], out: &mut Vec<u8>) -> Result<(), XbeeEncodeError> {
+    encode_api_frame_parts(&[&[API_AT_COMMAND, frame_id, command[0], command[1]], parameter], out)
+}
+
 /// A decoded API frame.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum XbeeFrame {
@@ -153,6 +188,17 @@ pub enum XbeeFrame {
         /// Payload.
         rf_data: Vec<u8>,
     },
+    /// 0x88: the answer to a local AT command.
+    AtCommandResponse {
+        /// Frame id of the command.
+        frame_id: u8,
+        /// The two-letter command.
+        command: [u8; 2],
+        /// 0 = OK, 1 = error, 2 = invalid command, 3 = invalid parameter.
+        status: u8,
+        /// The value read (big-endian for numbers), empty for a set.
+        value: Vec<u8>,
+    },
     /// Any other API id (valid checksum), passed through.
     Other {
         /// API id.
@@ -193,6 +239,12 @@ pub fn parse_frame_data(data: &[u8]) -> Option<XbeeFrame> {
             source_16: u16_at(rest, 8)?,
             options: *rest.get(10)?,
             rf_data: rest.get(11..)?.to_vec(),
+        },
+        API_AT_COMMAND_RESPONSE => XbeeFrame::AtCommandResponse {
+            frame_id: *rest.first()?,
+            command: [*rest.get(1)?, *rest.get(2)?],
+            status: *rest.get(3)?,
+            value: rest.get(4..)?.to_vec(),
         },
         _ => XbeeFrame::Other { api_id, data: rest.to_vec() },
     })
@@ -410,6 +462,25 @@ mod tests {
                 rf_data: b"TxData0A".to_vec()
             }]
         );
+    }
+
+    #[test]
+    fn digi_reference_at_command_and_response() {
+        // Digi's documented local AT Command example (query NJ, frame id 1):
+        // 7E 00 04 08 01 4E 4A 5E
+        let mut out = Vec::new();
+        encode_at_command(1, *b"NJ", &[], &mut out).unwrap();
+        assert_eq!(out, [0x7E, 0x00, 0x04, 0x08, 0x01, 0x4E, 0x4A, 0x5E]);
+        // its response (status OK, value 0xFF): 7E 00 06 88 01 4E 4A 00 FF checksum
+        let data = [0x88, 0x01, 0x4E, 0x4A, 0x00, 0xFF];
+        let mut frame = Vec::new();
+        encode_api_frame(&data, &mut frame).unwrap();
+        assert_eq!(frame.last(), Some(&(0xFF - data.iter().fold(0u8, |s, &b| s.wrapping_add(b)))));
+        let mut d = XbeeDecoder::new(300, u64::MAX);
+        let mut frames = Vec::new();
+        d.push(&frame, 0, &mut frames);
+        assert_eq!(frames, vec![XbeeFrame::AtCommandResponse { frame_id: 1, command: *b"NJ", status: 0, value: vec![0xFF] }]);
+        assert_eq!(parse_frame_data(&[0x88, 0x01, 0x4E]), None, "too short for a response");
     }
 
     #[test]

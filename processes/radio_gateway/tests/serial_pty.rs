@@ -81,6 +81,6 @@ fn two_gateways_over_a_pty_pair() {
     assert_eq!(meas.len(), 20);
     assert!(states.len() >= 19);
     assert_eq!(states[0].state.position_m[0], f64::from(f32::from_le_bytes([0x7E, 0x7D, 0x11, 0x13])));
-    assert_eq!(link_b.counters().checksum_errors, 0);
+    assert_eq!(link_b.decoder_counters().checksum_errors, 0);
     assert_eq!(gb.counters().frames_rejected(), 0);
 }

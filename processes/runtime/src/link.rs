@@ -7,6 +7,16 @@ use std::io;
 use std::net::{SocketAddr, UdpSocket};
 use std::rc::Rc;
 
+/// Datagrams that a link accepted earlier and has since learned were not sent (a radio
+/// module's transmit status), with their bytes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SendFailures {
+    /// Datagrams.
+    pub datagrams: u64,
+    /// Their bytes.
+    pub bytes: u64,
+}
+
 /// A datagram link. Receiving never blocks.
 pub trait DatagramLink {
     /// Sends one datagram.
@@ -17,6 +27,14 @@ pub trait DatagramLink {
     fn raw_fd(&self) -> Option<i32> {
         None
     }
+    /// The datagrams reported as not sent since the last call (each is reported once). A link
+    /// that learns nothing after `send` returned reports none.
+    fn take_send_failures(&mut self) -> SendFailures {
+        SendFailures::default()
+    }
+    /// The transport's own counters (framing errors, module reports) for the stage's `Health`:
+    /// `out(name, value)` for each.
+    fn counters(&self, _out: &mut dyn FnMut(&'static str, u64)) {}
 }
 
 /// UDP: bound locally; sends to a fixed peer, or to whoever sent last when no peer is set
