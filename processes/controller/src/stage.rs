@@ -214,29 +214,72 @@ pub fn open_transport(config: &TransportConfig) -> Result<Box<dyn DatagramLink>,
     })
 }
 
+/// Everything built from a validated config before any transport is opened.
+struct Validated {
+    controller: Controller,
+    mavlink: MavlinkLink,
+    period_ns: u64,
+}
+
+/// Validates the whole config for robot `agent` (control law, MAVLink, system ids) without
+/// opening anything.
+fn validate(mut config: StageConfig, agent: u32) -> Result<Validated, StageBuildError> {
+    if config.control.agent_id != 0 && config.control.agent_id != agent {
+        tracing::warn!(config = config.control.agent_id, agent, "control.agent_id differs from --agent: using --agent");
+    }
+    config.control.agent_id = agent;
+    config.mavlink.setpoint_mode = config.control.mode;
+    if config.system_id_from_agent {
+        let id = u8::try_from(agent.saturating_add(1)).map_err(|_| StageBuildError::SystemId(agent))?;
+        config.mavlink.system_id = id;
+        config.mavlink.target_system = id;
+    }
+    // saturates for a rate the controller's validation then refuses
+    let period_ns = ((1e9 / config.control.rate_hz).round() as u64).max(1);
+    let controller = Controller::new(config.control)?;
+    let mavlink = MavlinkLink::new(config.mavlink, 0)?;
+    Ok(Validated { controller, mavlink, period_ns })
+}
+
+/// Checks the transport's settings (addresses parse, a serial path is given) without opening it.
+fn validate_transport(config: &TransportConfig) -> Result<(), StageBuildError> {
+    match config.kind {
+        TransportKind::Udp => {
+            parse_address(&config.udp_local_address)?;
+            if !config.udp_autopilot_address.trim().is_empty() {
+                parse_address(&config.udp_autopilot_address)?;
+            }
+        }
+        TransportKind::Serial => {
+            if config.serial_path.trim().is_empty() {
+                return Err(StageBuildError::Address { address: String::new(), reason: "transport.serial_path is empty".into() });
+            }
+        }
+    }
+    Ok(())
+}
+
 impl ControllerStage {
-    /// Builds the stage with the configured transport (UDP or serial).
+    /// Builds the stage with the configured transport (UDP or serial). The whole config is
+    /// validated first: a config error never leaves a port or socket opened (a serial port
+    /// held open by a failing start would be busy for the next one).
     pub fn new(config: StageConfig, agent: u32, ports: &mut PortDeclarations) -> Result<Self, StageBuildError> {
-        let link = open_transport(&config.transport)?;
-        Self::new_with_link(config, agent, ports, link)
+        validate_transport(&config.transport)?;
+        let transport = config.transport.clone();
+        let validated = validate(config, agent)?;
+        let link = open_transport(&transport)?;
+        Ok(Self::assemble(validated, agent, ports, link))
     }
 
     /// Builds the stage over an injected link (an in-memory one in the in-process host and tests).
-    pub fn new_with_link(mut config: StageConfig, agent: u32, ports: &mut PortDeclarations, link: Box<dyn DatagramLink>) -> Result<Self, StageBuildError> {
-        if config.control.agent_id != 0 && config.control.agent_id != agent {
-            tracing::warn!(config = config.control.agent_id, agent, "control.agent_id differs from --agent: using --agent");
-        }
-        config.control.agent_id = agent;
-        config.mavlink.setpoint_mode = config.control.mode;
-        if config.system_id_from_agent {
-            let id = u8::try_from(agent.saturating_add(1)).map_err(|_| StageBuildError::SystemId(agent))?;
-            config.mavlink.system_id = id;
-            config.mavlink.target_system = id;
-        }
-        let period_ns = ((1e9 / config.control.rate_hz).round() as u64).max(1);
-        let controller = Controller::new(config.control)?;
-        let mavlink = MavlinkLink::new(config.mavlink, 0)?;
-        Ok(Self {
+    pub fn new_with_link(config: StageConfig, agent: u32, ports: &mut PortDeclarations, link: Box<dyn DatagramLink>) -> Result<Self, StageBuildError> {
+        let validated = validate(config, agent)?;
+        Ok(Self::assemble(validated, agent, ports, link))
+    }
+
+    fn assemble(validated: Validated, agent: u32, ports: &mut PortDeclarations, link: Box<dyn DatagramLink>) -> Self {
+        let Validated { controller, mavlink, period_ns } = validated;
+        Self {
             agent,
             trajectory_in: ports.input::<TrajectoryTopic>(agent),
             neighbours_in: ports.input::<NeighborStateTopic>(agent),
@@ -251,7 +294,7 @@ impl ControllerStage {
             period_ns,
             next_control_ns: 0,
             counters: StageCounters::default(),
-        })
+        }
     }
 
     /// Every counter, the safety mode and the offboard phase.
@@ -509,5 +552,19 @@ mod tests {
         assert_eq!(stage.wake_descriptors().len(), 1);
         let bad = TransportConfig { udp_local_address: "127.0.0.1:0".into(), udp_autopilot_address: "not an address".into(), ..TransportConfig::default() };
         assert!(matches!(ControllerStage::new(StageConfig { transport: bad, ..StageConfig::default() }, 0, &mut PortDeclarations::new()), Err(StageBuildError::Address { .. })));
+    }
+
+    /// The whole config is checked before the transport is opened: an invalid control law on a
+    /// serial port that does not exist is reported as the config error, not as a failed open
+    /// (an open port would have been held, and a real one left busy, by a start that fails).
+    #[test]
+    fn the_config_is_validated_before_the_transport_is_opened() {
+        let broken = crate::Config { rate_hz: 0.0, ..crate::Config::default() };
+        let serial = TransportConfig { kind: TransportKind::Serial, serial_path: "/nonexistent/demait-px4".into(), ..TransportConfig::default() };
+        let result = ControllerStage::new(StageConfig { control: broken, transport: serial.clone(), ..StageConfig::default() }, 0, &mut PortDeclarations::new());
+        assert!(matches!(result, Err(StageBuildError::Config(_))), "{:?}", result.err());
+        let bad_mavlink = StageConfig { transport: serial, system_id_from_agent: true, ..StageConfig::default() };
+        let result = ControllerStage::new(bad_mavlink, 255, &mut PortDeclarations::new());
+        assert!(matches!(result, Err(StageBuildError::SystemId(255))), "{:?}", result.err());
     }
 }
