@@ -430,6 +430,10 @@ impl IpcHost {
         }
         self.recorder.record_compute(crate::clock::monotonic_ns().saturating_sub(started));
         self.recorder.count("activations", 1);
+        if matches!(self.options.time, TimeSource::Lockstep) {
+            // lockstep watches no stage descriptor: replaced ones may be closed at once
+            self.stage.release_descriptors();
+        }
         Ok((published, published_outputs))
     }
 
@@ -483,15 +487,31 @@ impl IpcHost {
     }
 
     fn run_wall(&mut self, clock: WallClock) -> Result<(), HostError> {
+        self.publish_health(clock.now_ns(), health_state::READY);
+        loop {
+            let watched = self.stage.wake_descriptors();
+            let outcome = self.wait_and_activate(clock, &watched)?;
+            // The WaitSet and its attachments are gone: the stage may close replaced descriptors.
+            self.stage.release_descriptors();
+            if outcome == WallOutcome::Terminated {
+                break;
+            }
+        }
+        self.publish_health(clock.now_ns(), health_state::STOPPING);
+        tracing::info!(stage = self.stage.kind().name(), "terminated cleanly");
+        Ok(())
+    }
+
+    /// Waits on the inputs, the descriptors `watched` and the timers, and activates the stage,
+    /// until termination or until the stage's descriptors differ from `watched` (a reopened
+    /// port): then the WaitSet is dropped, detaching the old descriptors while they are still
+    /// open, and the caller builds a new one for the new set.
+    fn wait_and_activate(&mut self, clock: WallClock, watched: &[i32]) -> Result<WallOutcome, HostError> {
         let waitset = WaitSetBuilder::new()
             .create::<Ipc>()
             .map_err(|e| HostError::WaitSet(format!("{e:?}")))?;
-        let descriptors: Vec<DescriptorAttachment> = self
-            .stage
-            .wake_descriptors()
-            .into_iter()
-            .filter_map(|fd| FileDescriptor::non_owning_new(fd).map(DescriptorAttachment))
-            .collect();
+        let descriptors: Vec<DescriptorAttachment> =
+            watched.iter().filter_map(|&fd| FileDescriptor::non_owning_new(fd).map(DescriptorAttachment)).collect();
         // The guards borrow the listeners; the listeners live in `self.inputs`, which the loop
         // below also needs mutably, so attach raw-descriptor views of them instead.
         let listener_views: Vec<DescriptorAttachment> = self
@@ -513,8 +533,7 @@ impl IpcHost {
         let health_tick = waitset
             .attach_interval(Duration::from_nanos(self.options.health_period_ns.max(1_000_000)))
             .map_err(|e| HostError::WaitSet(format!("{e:?}")))?;
-        self.publish_health(clock.now_ns(), health_state::READY);
-        loop {
+        let outcome = loop {
             let now = clock.now_ns();
             // in flight a soft timer is a timer at least 1 ms ahead (one already past cannot spin)
             let soft = self.stage.soft_wakeup_ns().map(|t| t.max(now.saturating_add(SOFT_TIMER_MIN_DELAY_NS)));
@@ -524,7 +543,7 @@ impl IpcHost {
                 .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
                 .map_err(|e| HostError::WaitSet(format!("{e:?}")))?;
             if matches!(result, WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) {
-                break;
+                break WallOutcome::Terminated;
             }
             for input in &self.inputs {
                 let _ = input.listener().try_wait(|_| {});
@@ -532,12 +551,15 @@ impl IpcHost {
             let now = clock.now_ns();
             self.activate(now, None)?;
             self.publish_health(now, health_state::READY);
-        }
+            if self.stage.wake_descriptors() != watched {
+                break WallOutcome::DescriptorsChanged;
+            }
+        };
+        // detach everything before the WaitSet goes
         drop(health_tick);
         drop(guards);
-        self.publish_health(clock.now_ns(), health_state::STOPPING);
-        tracing::info!(stage = self.stage.kind().name(), "terminated cleanly");
-        Ok(())
+        drop(waitset);
+        Ok(outcome)
     }
 
     fn run_lockstep(&mut self) -> Result<(), HostError> {
@@ -725,6 +747,15 @@ impl IpcHost {
         }
         Ok(MasterReport { ticks: master.next_seq(), end_ns: now, slow_ticks: master.slow_ticks, terminated })
     }
+}
+
+/// Why [`IpcHost::wait_and_activate`] returned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum WallOutcome {
+    /// SIGTERM / SIGINT.
+    Terminated,
+    /// The stage's wake descriptors changed: watch the new set.
+    DescriptorsChanged,
 }
 
 /// A raw descriptor attached to a WaitSet without owning it.

@@ -350,6 +350,8 @@ impl InProcess {
                 }
                 Err(e) => return Err(e),
             }
+            // this host watches no stage descriptor: replaced ones may be closed at once
+            hosted.stage.release_descriptors();
             hosted.recorder.record_compute(crate::clock::monotonic_ns().saturating_sub(started));
             hosted.cpu_ns += crate::clock::thread_cpu_ns().saturating_sub(cpu_started);
             outcome.published += published;

@@ -284,9 +284,16 @@ pub trait Stage {
         None
     }
     /// Raw descriptors (sockets, serial ports) whose readability should wake the stage in flight.
+    /// Asked after every activation: the host watches the new set from then on.
     fn wake_descriptors(&self) -> Vec<i32> {
         Vec::new()
     }
+    /// The host watches no descriptor that the last [`wake_descriptors`](Self::wake_descriptors)
+    /// left out any more: a stage that replaced a port (a reopen) keeps the old one open until
+    /// this call and closes it here. A descriptor closed while still registered in the host's
+    /// WaitSet leaves a registration iceoryx2 cannot remove (`epoll` ENOENT), and its number may
+    /// be reused by the new port, which would then never wake the stage.
+    fn release_descriptors(&mut self) {}
     /// Counters for the health message: call `out(name, value)` for each.
     fn counters(&self, _out: &mut dyn FnMut(&'static str, u64)) {}
     /// Whether the stage reads an external link (MAVLink, radio) the message bus cannot see. In

@@ -195,8 +195,9 @@ pub struct Config {
     /// (the device paths and baud rates of the sensors below). Lockstep runs force the simulator.
     pub source: Source,
     /// How often the serial ports are polled (s) when `source = "serial"`, besides waking on
-    /// their descriptors. 0.05 s: 10 polls per MOX sample at 2 Hz, so a line waits ≤ 50 ms even
-    /// after a reopen (whose new descriptor the host does not watch), at negligible CPU.
+    /// their descriptors (a reopened port's new one included). 0.05 s: 10 polls per MOX sample
+    /// at 2 Hz, so a line waits ≤ 50 ms even while a port is closed and retried, at negligible
+    /// CPU.
     pub serial_poll_interval_s: f64,
     /// The MOX sensor.
     pub mox: SensorConfig,

@@ -57,7 +57,9 @@ impl SerialSource {
 }
 
 /// One turn of a serial sensor: apply the driver's decision to `port`, read once, decode.
-/// Returns whether the port was (re)opened in this turn.
+/// Returns whether the port was (re)opened in this turn. A port that is closed or replaced is
+/// moved to `retired`, still open: the host may still watch its descriptor, and the caller
+/// closes it once the host stopped (`runtime::Stage::release_descriptors`).
 pub fn service_port(
     driver: &mut PortDriver,
     port: &mut Option<SerialSource>,
@@ -65,34 +67,46 @@ pub fn service_port(
     baud_rate: u32,
     now_ns: u64,
     out: &mut Vec<SensorLine>,
+    retired: &mut Vec<SerialSource>,
 ) -> bool {
     let mut reopened = false;
+    let mut retire = |port: &mut Option<SerialSource>| {
+        if let Some(old) = port.take() {
+            retired.push(old);
+        }
+    };
     match driver.poll(now_ns) {
-        PortAction::Open => match SerialSource::open(path, baud_rate, Duration::from_millis(10)) {
-            Ok(p) => {
-                *port = Some(p);
-                driver.on_opened(now_ns);
-                reopened = true;
+        PortAction::Open => {
+            retire(port);
+            match SerialSource::open(path, baud_rate, Duration::from_millis(10)) {
+                Ok(p) => {
+                    *port = Some(p);
+                    driver.on_opened(now_ns);
+                    reopened = true;
+                }
+                Err(error) => {
+                    tracing::warn!(%error, "sensor port open failed");
+                    driver.on_open_failed(now_ns);
+                }
             }
-            Err(error) => {
-                tracing::warn!(%error, "sensor port open failed");
-                *port = None;
-                driver.on_open_failed(now_ns);
-            }
-        },
-        PortAction::Close => *port = None,
+        }
+        PortAction::Close => retire(port),
         PortAction::None => {}
     }
+    let mut failed = false;
     if let Some(p) = port.as_mut() {
         let mut buffer = [0u8; 512];
         match p.read_available(&mut buffer) {
             Ok(n) => driver.on_bytes(buffer.get(..n).unwrap_or_default(), now_ns, out),
             Err(error) => {
                 tracing::warn!(%error, "sensor port read failed");
-                *port = None;
+                failed = true;
                 driver.on_port_error(now_ns);
             }
         }
+    }
+    if failed {
+        retire(port);
     }
     reopened
 }

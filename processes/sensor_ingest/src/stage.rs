@@ -74,6 +74,8 @@ pub struct SensorIngestStage {
     last_seq: [u64; 2],
     poll_interval_ns: u64,
     next_poll_ns: Option<u64>,
+    /// Closed or replaced ports, kept open until the host no longer watches their descriptors.
+    retired_ports: Vec<SerialSource>,
     counters: AdapterCounters,
 }
 
@@ -123,8 +125,10 @@ impl SensorIngestStage {
                 channels.push(SerialChannel { kind, path: c.serial_port.clone(), baud_rate: c.baud_rate, driver: PortDriver::new(config.driver), port: None });
             }
             let mut lines = Vec::new();
+            // nothing watches a descriptor yet: a port replaced here may close at once
+            let mut retired = Vec::new();
             for ch in &mut channels {
-                service_port(&mut ch.driver, &mut ch.port, &ch.path, ch.baud_rate, 0, &mut lines);
+                service_port(&mut ch.driver, &mut ch.port, &ch.path, ch.baud_rate, 0, &mut lines, &mut retired);
             }
             // lines read before the first activation have no mission time yet: dropped
             SampleSource::Serial(channels)
@@ -132,7 +136,18 @@ impl SensorIngestStage {
         let measurement = ports.output::<MeasurementTopic>(agent);
         let poll_s = config.serial_poll_interval_s;
         let poll_interval_ns = if poll_s.is_finite() && poll_s > 0.0 { (poll_s * 1e9) as u64 } else { 50_000_000 };
-        Ok(Self { agent, ingest, source, vehicle_state, measurement, last_seq: [0; 2], poll_interval_ns, next_poll_ns: None, counters: AdapterCounters::default() })
+        Ok(Self {
+            agent,
+            ingest,
+            source,
+            vehicle_state,
+            measurement,
+            last_seq: [0; 2],
+            poll_interval_ns,
+            next_poll_ns: None,
+            retired_ports: Vec::new(),
+            counters: AdapterCounters::default(),
+        })
     }
 
     /// The algorithm (counters, for tests and reports).
@@ -213,7 +228,7 @@ impl Stage for SensorIngestStage {
                 let mut lines: Vec<SensorLine> = Vec::new();
                 for ch in channels.iter_mut() {
                     lines.clear();
-                    if service_port(&mut ch.driver, &mut ch.port, &ch.path, ch.baud_rate, now, &mut lines) {
+                    if service_port(&mut ch.driver, &mut ch.port, &ch.path, ch.baud_rate, now, &mut lines, &mut self.retired_ports) {
                         self.ingest.on_port_reopened(ch.kind);
                     }
                     for line in &lines {
@@ -245,6 +260,11 @@ impl Stage for SensorIngestStage {
             SampleSource::Simulator(_) => Vec::new(),
             SampleSource::Serial(channels) => channels.iter().filter_map(|c| c.port.as_ref().map(SerialSource::raw_fd)).collect(),
         }
+    }
+
+    fn release_descriptors(&mut self) {
+        // the host no longer watches them: close
+        self.retired_ports.clear();
     }
 
     fn counters(&self, out: &mut dyn FnMut(&'static str, u64)) {

@@ -86,6 +86,66 @@ fn measurements_come_back_and_sigterm_exits_cleanly() {
     assert_eq!(wait_exit(&mut child, Duration::from_secs(5)), Some(0), "exit code on SIGTERM");
 }
 
+/// socat's pty pair ("N PTY is /dev/pts/X" twice on its stderr).
+fn pty_pair() -> (Child, String, String) {
+    use std::io::BufRead;
+    let mut child = Command::new("socat")
+        .args(["-d", "-d", "pty,raw,echo=0", "pty,raw,echo=0"])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("this test needs socat (apt-get install socat): {e}"));
+    let stderr = child.stderr.take().expect("piped stderr");
+    let mut paths = Vec::new();
+    for line in std::io::BufReader::new(stderr).lines() {
+        if let Some(p) = line.expect("socat stderr").split("PTY is ").nth(1) {
+            paths.push(p.trim().to_string());
+        }
+        if paths.len() == 2 {
+            break;
+        }
+    }
+    assert_eq!(paths.len(), 2, "socat did not report two ptys");
+    let b = paths.pop().expect("two paths");
+    let a = paths.pop().expect("two paths");
+    (child, a, b)
+}
+
+/// A silent sensor port is closed and reopened again and again (silence timeout 0.3 s): the
+/// host stops watching each old descriptor before the stage closes it, so iceoryx2 never fails
+/// to detach one (`Failed to detach ... (ENOENT)`), and SIGTERM still ends the process cleanly.
+#[test]
+fn reopened_serial_ports_are_detached_from_the_waitset_before_they_close() {
+    let (mut socat, stage_side, _sensor_side) = pty_pair();
+    let dir = std::env::temp_dir().join(format!("si_reopen_{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let config = dir.join("serial.toml");
+    let text = format!(
+        "source = \"serial\"\n[mox]\nserial_port = \"{stage_side}\"\nbaud_rate = 115200\n[mps]\nenabled = false\n\
+         [driver]\nsilence_timeout_s = 0.3\ninitial_retry_s = 0.05\nmax_retry_s = 0.1\n"
+    );
+    std::fs::write(&config, text).unwrap();
+    let prefix = runtime::iox::unique_prefix("sireopen");
+    let child = Command::new(env!("CARGO_BIN_EXE_demait-sensor-ingest"))
+        .args(["--agent", "5", "--config", config.to_str().unwrap(), "--iox-prefix", &prefix])
+        .env("RUST_LOG", "warn")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn demait-sensor-ingest");
+    // about 6 silences and reopens
+    std::thread::sleep(Duration::from_millis(2500));
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let output = child.wait_with_output().expect("the process output");
+    let _ = socat.kill();
+    let _ = socat.wait();
+    let _ = std::fs::remove_dir_all(&dir);
+    let log = format!("{}{}", String::from_utf8_lossy(&output.stdout), String::from_utf8_lossy(&output.stderr));
+    assert_eq!(output.status.code(), Some(0), "exit code on SIGTERM; log:\n{log}");
+    assert!(log.matches("sensor silent: reopening port").count() >= 2, "the port was reopened; log:\n{log}");
+    assert!(!log.contains("Failed to detach") && !log.contains("ENOENT"), "log:\n{log}");
+}
+
 #[test]
 fn an_unknown_config_key_exits_with_code_2() {
     let dir = std::env::temp_dir().join(format!("si_cfg_{}", std::process::id()));
