@@ -87,7 +87,8 @@ mod tests {
 
     #[test]
     fn linear_and_power() {
-        let lin = Calibration { offset: 0.5, gain: 4.0, ..Calibration::default() };
+        // below the offset the linear law stays signed, within the noise tolerance
+        let lin = Calibration { offset: 0.5, gain: 4.0, min_concentration: -3.0, ..Calibration::default() };
         assert_eq!(lin.apply(1.0), Ok(2.0));
         assert_eq!(lin.apply(0.0), Ok(-2.0));
         let pow = Calibration { offset: 1.0, gain: 2.0, exponent: 2.0, ..Calibration::default() };
