@@ -60,6 +60,14 @@ pub enum HostError {
     /// The stage failed fatally.
     #[error(transparent)]
     Stage(#[from] StageError),
+    /// The stage's counters do not fit in `Health` (or hide one another).
+    #[error("{stage} counters: {error}")]
+    Counters {
+        /// The stage.
+        stage: &'static str,
+        /// What is wrong.
+        error: crate::health::CounterError,
+    },
 }
 
 fn port_error(service: &str, reason: impl core::fmt::Debug) -> HostError {
@@ -337,6 +345,7 @@ pub struct IpcHost {
     recorder: HealthRecorder,
     next_health_ns: u64,
     health_seq: u64,
+    counters_dropped_logged: bool,
 }
 
 impl core::fmt::Debug for IpcHost {
@@ -346,8 +355,10 @@ impl core::fmt::Debug for IpcHost {
 }
 
 impl IpcHost {
-    /// Creates the node and every declared port.
+    /// Creates the node and every declared port, after checking that every counter of the
+    /// stage fits in its `Health` ([`crate::health::check_stage_counters`]).
     pub fn new(stage: Box<dyn Stage>, ports: PortDeclarations, options: HostOptions) -> Result<Self, HostError> {
+        crate::health::check_stage_counters(stage.as_ref()).map_err(|error| HostError::Counters { stage: stage.kind().name(), error })?;
         let config = crate::iox::config(options.iox_prefix.as_deref())?;
         let node_name = format!("a{}_{}", options.agent, stage.kind().name());
         let node = NodeBuilder::new()
@@ -379,6 +390,7 @@ impl IpcHost {
             recorder: HealthRecorder::new(host_clock),
             next_health_ns: 0,
             health_seq: 0,
+            counters_dropped_logged: false,
         })
     }
 
@@ -418,6 +430,10 @@ impl IpcHost {
         }
         self.recorder.record_compute(crate::clock::monotonic_ns().saturating_sub(started));
         self.recorder.count("activations", 1);
+        if matches!(self.options.time, TimeSource::Lockstep) {
+            // lockstep watches no stage descriptor: replaced ones may be closed at once
+            self.stage.release_descriptors();
+        }
         Ok((published, published_outputs))
     }
 
@@ -440,6 +456,7 @@ impl IpcHost {
         self.stage.counters(&mut |name, value| stage_counters.push((name, value)));
         self.health_seq += 1;
         let (agent, seq, kind, recorder) = (self.options.agent, self.health_seq, self.stage.kind(), &self.recorder);
+        let mut dropped = 0;
         let result = self.health_out.publish(now_ns, self.options.epoch, &mut |any| {
             if let Some(h) = any.downcast_mut::<Health>() {
                 h.header.agent = agent;
@@ -448,9 +465,14 @@ impl IpcHost {
                 h.stage = kind.code();
                 h.state = state;
                 h.process_id = std::process::id();
-                recorder.fill(h, &stage_counters);
+                dropped = recorder.fill(h, &stage_counters);
             }
         });
+        if dropped > 0 && !self.counters_dropped_logged {
+            // only a stage whose counters grew after the start check gets here
+            tracing::error!(dropped, stage = %kind.name(), "Health holds too few counters: the last slot counts those left out");
+            self.counters_dropped_logged = true;
+        }
         if let Err(e) = result {
             tracing::debug!(error = %e, "health publish failed");
         }
@@ -465,15 +487,31 @@ impl IpcHost {
     }
 
     fn run_wall(&mut self, clock: WallClock) -> Result<(), HostError> {
+        self.publish_health(clock.now_ns(), health_state::READY);
+        loop {
+            let watched = self.stage.wake_descriptors();
+            let outcome = self.wait_and_activate(clock, &watched)?;
+            // The WaitSet and its attachments are gone: the stage may close replaced descriptors.
+            self.stage.release_descriptors();
+            if outcome == WallOutcome::Terminated {
+                break;
+            }
+        }
+        self.publish_health(clock.now_ns(), health_state::STOPPING);
+        tracing::info!(stage = self.stage.kind().name(), "terminated cleanly");
+        Ok(())
+    }
+
+    /// Waits on the inputs, the descriptors `watched` and the timers, and activates the stage,
+    /// until termination or until the stage's descriptors differ from `watched` (a reopened
+    /// port): then the WaitSet is dropped, detaching the old descriptors while they are still
+    /// open, and the caller builds a new one for the new set.
+    fn wait_and_activate(&mut self, clock: WallClock, watched: &[i32]) -> Result<WallOutcome, HostError> {
         let waitset = WaitSetBuilder::new()
             .create::<Ipc>()
             .map_err(|e| HostError::WaitSet(format!("{e:?}")))?;
-        let descriptors: Vec<DescriptorAttachment> = self
-            .stage
-            .wake_descriptors()
-            .into_iter()
-            .filter_map(|fd| FileDescriptor::non_owning_new(fd).map(DescriptorAttachment))
-            .collect();
+        let descriptors: Vec<DescriptorAttachment> =
+            watched.iter().filter_map(|&fd| FileDescriptor::non_owning_new(fd).map(DescriptorAttachment)).collect();
         // The guards borrow the listeners; the listeners live in `self.inputs`, which the loop
         // below also needs mutably, so attach raw-descriptor views of them instead.
         let listener_views: Vec<DescriptorAttachment> = self
@@ -495,8 +533,7 @@ impl IpcHost {
         let health_tick = waitset
             .attach_interval(Duration::from_nanos(self.options.health_period_ns.max(1_000_000)))
             .map_err(|e| HostError::WaitSet(format!("{e:?}")))?;
-        self.publish_health(clock.now_ns(), health_state::READY);
-        loop {
+        let outcome = loop {
             let now = clock.now_ns();
             // in flight a soft timer is a timer at least 1 ms ahead (one already past cannot spin)
             let soft = self.stage.soft_wakeup_ns().map(|t| t.max(now.saturating_add(SOFT_TIMER_MIN_DELAY_NS)));
@@ -506,7 +543,7 @@ impl IpcHost {
                 .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
                 .map_err(|e| HostError::WaitSet(format!("{e:?}")))?;
             if matches!(result, WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) {
-                break;
+                break WallOutcome::Terminated;
             }
             for input in &self.inputs {
                 let _ = input.listener().try_wait(|_| {});
@@ -514,12 +551,15 @@ impl IpcHost {
             let now = clock.now_ns();
             self.activate(now, None)?;
             self.publish_health(now, health_state::READY);
-        }
+            if self.stage.wake_descriptors() != watched {
+                break WallOutcome::DescriptorsChanged;
+            }
+        };
+        // detach everything before the WaitSet goes
         drop(health_tick);
         drop(guards);
-        self.publish_health(clock.now_ns(), health_state::STOPPING);
-        tracing::info!(stage = self.stage.kind().name(), "terminated cleanly");
-        Ok(())
+        drop(waitset);
+        Ok(outcome)
     }
 
     fn run_lockstep(&mut self) -> Result<(), HostError> {
@@ -707,6 +747,15 @@ impl IpcHost {
         }
         Ok(MasterReport { ticks: master.next_seq(), end_ns: now, slow_ticks: master.slow_ticks, terminated })
     }
+}
+
+/// Why [`IpcHost::wait_and_activate`] returned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum WallOutcome {
+    /// SIGTERM / SIGINT.
+    Terminated,
+    /// The stage's wake descriptors changed: watch the new set.
+    DescriptorsChanged,
 }
 
 /// A raw descriptor attached to a WaitSet without owning it.

@@ -113,7 +113,9 @@ pub struct SensorConfig {
     pub sample_rate_hz: f64,
     /// Warm-up after power-up (s) during which nothing is published.
     pub warm_up_s: f64,
-    /// Native reading → concentration.
+    /// Native reading → concentration, and the sensor's physical range: a reading outside it is
+    /// a fault and rejected; a published concentration below zero (noise, compensation
+    /// undershoot) is clamped to zero ([`Calibration`], "Physical range").
     pub calibration: Calibration,
     /// Rise / recovery time constants of eq 10 (s).
     pub lag: SensorLag,
@@ -193,8 +195,9 @@ pub struct Config {
     /// (the device paths and baud rates of the sensors below). Lockstep runs force the simulator.
     pub source: Source,
     /// How often the serial ports are polled (s) when `source = "serial"`, besides waking on
-    /// their descriptors. 0.05 s: 10 polls per MOX sample at 2 Hz, so a line waits ≤ 50 ms even
-    /// after a reopen (whose new descriptor the host does not watch), at negligible CPU.
+    /// their descriptors (a reopened port's new one included). 0.05 s: 10 polls per MOX sample
+    /// at 2 Hz, so a line waits ≤ 50 ms even while a port is closed and retried, at negligible
+    /// CPU.
     pub serial_poll_interval_s: f64,
     /// The MOX sensor.
     pub mox: SensorConfig,
