@@ -1,47 +1,14 @@
 //! Serial end to end: two gateways through XBee API-mode-2 framing over a pseudo-terminal pair
 //! made by `socat -d -d pty,raw,echo=0 pty,raw,echo=0`.
 
+mod common;
+use common::pty_pair;
 use radio_gateway::link::{open_serial, Link, XbeeLink};
 use radio_gateway::wire::{MeasurementRecord, StateRecord};
 use radio_gateway::{Config, Gateway};
 use sensor_ingest::SensorKind;
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-struct Socat(Child);
-
-impl Drop for Socat {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// Start socat and read the two pty paths it prints ("N PTY is /dev/pts/X").
-fn pty_pair() -> (Socat, String, String) {
-    let child = Command::new("socat")
-        .args(["-d", "-d", "pty,raw,echo=0", "pty,raw,echo=0"])
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap_or_else(|e| panic!("this test needs socat (apt-get install socat): cannot run it: {e}"));
-    let mut socat = Socat(child);
-    let stderr = socat.0.stderr.take().expect("piped stderr");
-    let mut paths = Vec::new();
-    for line in BufReader::new(stderr).lines() {
-        let line = line.expect("socat stderr");
-        if let Some(p) = line.split("PTY is ").nth(1) {
-            paths.push(p.trim().to_string());
-        }
-        if paths.len() == 2 {
-            break;
-        }
-    }
-    assert_eq!(paths.len(), 2, "socat did not report two ptys");
-    let b = paths.pop().unwrap();
-    let a = paths.pop().unwrap();
-    (socat, a, b)
-}
 
 #[test]
 fn two_gateways_over_a_pty_pair() {

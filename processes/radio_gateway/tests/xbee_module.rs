@@ -8,6 +8,8 @@
 //! status, discovery status), escaping in API mode 2, none in API mode 1, and nothing at all in
 //! transparent mode (AP=0), where API frames are only data to send.
 
+mod common;
+use common::pty_pair;
 use ipc_types::{MeasurementTopic, StageKind, VehicleStateTopic, MEASUREMENT_COMPENSATED};
 use radio_gateway::link::{open_serial, LinkError, XbeeLink};
 use radio_gateway::stage::{open_link, LinkAdapter, LinkConfig, RadioGatewayStage};
@@ -261,37 +263,3 @@ fn frames_the_module_refuses_as_too_large_are_counted_and_not_counted_as_sent() 
     }
 }
 
-struct Socat(std::process::Child);
-
-impl Drop for Socat {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// socat's pty pair ("N PTY is /dev/pts/X" twice on its stderr).
-fn pty_pair() -> (Socat, String, String) {
-    use std::io::BufRead;
-    let child = std::process::Command::new("socat")
-        .args(["-d", "-d", "pty,raw,echo=0", "pty,raw,echo=0"])
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap_or_else(|e| panic!("this test needs socat (apt-get install socat): cannot run it: {e}"));
-    let mut socat = Socat(child);
-    let stderr = socat.0.stderr.take().expect("piped stderr");
-    let mut paths = Vec::new();
-    for line in std::io::BufReader::new(stderr).lines() {
-        let line = line.expect("socat stderr");
-        if let Some(p) = line.split("PTY is ").nth(1) {
-            paths.push(p.trim().to_string());
-        }
-        if paths.len() == 2 {
-            break;
-        }
-    }
-    assert_eq!(paths.len(), 2, "socat did not report two ptys");
-    let b = paths.pop().expect("two paths");
-    let a = paths.pop().expect("two paths");
-    (socat, a, b)
-}
