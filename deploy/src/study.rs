@@ -11,10 +11,12 @@
 //!   `timing.json`, `success.svg`, `box.svg`);
 //! - for a whole study (no `--shard`, or after `merge`): `study.json` (one row per cell and
 //!   planner: every scalar of the campaign summary with 95 % intervals of the found rates),
+//!   `study.md` (the same table in Markdown, a row per cell, every planner's figure side by side),
 //!   `team-size.svg` (found rate vs team size, Table 2(c), as Fig 7 and 10(b)) and `area.svg`
 //!   (found rate vs the side of the search area, Table 2(d), as Fig 8 and 10(c)).
 
 mod pictures;
+mod table;
 
 use crate::campaign::confidence::rate_interval_95;
 use crate::campaign::summary::PlannerSummary;
@@ -242,6 +244,8 @@ fn write_study(out: &Path, done: &[(StudyCell, Summary)]) -> Result<()> {
     let table = json!({ "commit": campaign::COMMIT, "cells": cells, "rows": rows });
     let path = out.join("study.json");
     std::fs::write(&path, serde_json::to_string_pretty(&table)? + "\n").with_context(|| format!("cannot write {}", path.display()))?;
+    let markdown_path = out.join("study.md");
+    std::fs::write(&markdown_path, table::markdown(done)).with_context(|| format!("cannot write {}", markdown_path.display()))?;
     let points = |x: &dyn Fn(&StudyCell, &campaign::CampaignInfo) -> Option<f64>| -> Vec<pictures::SweepPoint> {
         done.iter()
             .filter_map(|(c, s)| x(c, &s.campaign).map(|x| (c, s, x)))
@@ -267,7 +271,7 @@ fn write_study(out: &Path, done: &[(StudyCell, Summary)]) -> Result<()> {
         pictures::SweepAxis { description: "side of the square search area (m)", span: [50.0, 150.0], legend: SeriesLabelPosition::UpperRight };
     pictures::write_sweep(&out.join("team-size.svg"), "Found rate vs team size (Table 2(c))", &team_axis, &team, duration_s)?;
     pictures::write_sweep(&out.join("area.svg"), "Found rate vs search area (Table 2(d))", &area_axis, &area, duration_s)?;
-    println!("wrote {}, team-size.svg, area.svg ({} cells)", path.display(), done.len());
+    println!("wrote {}, study.md, team-size.svg, area.svg ({} cells)", path.display(), done.len());
     Ok(())
 }
 

@@ -1,5 +1,5 @@
 //! `demait study` end to end on a tiny study (cells rate-a and rate-c2, planners mi and raster,
-//! 2 trials, 20 s, 200 particles): every cell's folder, study.json and the figures are written,
+//! 2 trials, 20 s, 200 particles): every cell's folder, study.json, study.md and the figures are written,
 //! and two shards merged with `demait study merge` give the unsharded study.json byte for byte.
 
 mod common;
@@ -62,6 +62,9 @@ fn tiny_study_writes_every_output_and_its_shards_merge_to_it() {
     assert!(row.get("results").is_none() && row.get("success_curve").is_none(), "per-trial data stays in the cell");
     assert_svg(&whole.join("team-size.svg"), "team size (robots)");
     assert_svg(&whole.join("area.svg"), "side of the square search area (m)");
+    let table = read(&whole.join("study.md"));
+    assert!(table.lines().any(|l| l.starts_with("| rate-c2 | 2 | 100 × 100 |")), "study.md has a row per cell:\n{table}");
+    assert!(table.contains("mi · raster"), "study.md names the planners' order:\n{table}");
 
     let (s0, s1, merged) = (base.join("s0"), base.join("s1"), base.join("merged"));
     demait(&[&TINY[..], &["--shard", "0/2", "--jobs", "1"]].concat(), &s0);
@@ -70,6 +73,7 @@ fn tiny_study_writes_every_output_and_its_shards_merge_to_it() {
     assert!(s1.join("rate-c2").join("trials-1-of-2.json").exists());
     demait(&["study", "merge", s0.to_str().expect("a UTF-8 path"), s1.to_str().expect("a UTF-8 path")], &merged);
     assert_eq!(read(&merged.join("study.json")), study_json, "2 shards merged differ from the unsharded study");
+    assert_eq!(read(&merged.join("study.md")), table, "the merged table differs from the unsharded one");
     for cell in ["rate-a", "rate-c2"] {
         assert_eq!(read(&merged.join(cell).join("summary.json")), read(&whole.join(cell).join("summary.json")), "{cell}");
     }
