@@ -53,4 +53,4 @@ pub mod team;
 pub use clock::{monotonic_ns, Clock, LockstepClock, WallClock};
 pub use config::{load_config, ConfigError, CONFIG_EXIT_CODE};
 pub use health::HealthRecorder;
-pub use stage::{Context, Input, Output, PortDeclarations, PublishError, Stage, StageError};
+pub use stage::{Context, Input, Output, PortDeclarations, PortInfo, PublishError, Stage, StageError};

@@ -91,6 +91,28 @@ pub(crate) struct PortSpec {
     pub(crate) new_message: fn() -> Box<dyn AnyMessage>,
     /// An arrival on this input wakes the stage (false: a [`PortDeclarations::sampled_input`]).
     pub(crate) wakes: bool,
+    /// The robot of a per-robot topic; `None` for a team-wide one.
+    pub(crate) agent: Option<u32>,
+}
+
+/// One declared port as a tool sees it (a stage graph, a listing): no iceoryx2 behind it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PortInfo<'a> {
+    /// The full service name (`demait/<agent>/<topic>`, or `demait/<topic>` when team-wide).
+    pub service_name: &'a str,
+    /// The topic part of the service name ([`Topic::NAME`]).
+    pub topic_name: &'static str,
+    /// The robot of a per-robot topic; `None` for a team-wide one.
+    pub agent: Option<u32>,
+    /// Whether an arrival wakes the stage: false for a [`PortDeclarations::sampled_input`],
+    /// true for every other input and every output.
+    pub wakes: bool,
+}
+
+impl PortSpec {
+    fn info(&self) -> PortInfo<'_> {
+        PortInfo { service_name: &self.service_name, topic_name: self.topic_name, agent: self.agent, wakes: self.wakes }
+    }
 }
 
 fn new_boxed<T: Message>() -> Box<dyn AnyMessage> {
@@ -139,7 +161,21 @@ impl PortDeclarations {
             opener: Box::new(crate::ipc::TypedOpener::<T>::new(agent)),
             new_message: new_boxed::<T::Msg>,
             wakes: true,
+            agent: match T::SCOPE {
+                ipc_types::Scope::Agent => Some(agent),
+                ipc_types::Scope::Team => None,
+            },
         }
+    }
+
+    /// The declared inputs, in declaration order.
+    pub fn inputs(&self) -> impl Iterator<Item = PortInfo<'_>> {
+        self.inputs.iter().map(PortSpec::info)
+    }
+
+    /// The declared outputs, in declaration order.
+    pub fn outputs(&self) -> impl Iterator<Item = PortInfo<'_>> {
+        self.outputs.iter().map(PortSpec::info)
     }
 
     /// Service names of the declared inputs, in declaration order.
