@@ -88,14 +88,34 @@ impl core::fmt::Debug for RasterStage {
     }
 }
 
+/// The ports of the raster stage, in the order [`RasterStage::new`] declares them.
+struct RasterPorts {
+    vehicle_in: Input<VehicleStateTopic>,
+    waypoints_out: Output<WaypointsTopic>,
+}
+
+impl RasterPorts {
+    fn declare(agent: u32, ports: &mut PortDeclarations) -> Self {
+        Self { vehicle_in: ports.input::<VehicleStateTopic>(agent), waypoints_out: ports.output::<WaypointsTopic>(agent) }
+    }
+}
+
 impl RasterStage {
+    /// Declares into `ports` the ports the stage of robot `agent` has, as [`new`](Self::new)
+    /// does, without building the stage: for tools that check a launch's stage graph.
+    pub fn declare_ports(agent: u32, ports: &mut PortDeclarations) {
+        RasterPorts::declare(agent, ports);
+    }
+
     /// Builds the stage of robot `agent` (its strip is `config.robot_index`) and declares its ports.
     pub fn new(config: raster::Config, agent: u32, ports: &mut PortDeclarations) -> Result<Self, raster::ConfigError> {
+        let planner = RasterPlanner::new(config)?;
+        let RasterPorts { vehicle_in, waypoints_out } = RasterPorts::declare(agent, ports);
         Ok(Self {
             agent,
-            planner: RasterPlanner::new(config)?,
-            vehicle_in: ports.input::<VehicleStateTopic>(agent),
-            waypoints_out: ports.output::<WaypointsTopic>(agent),
+            planner,
+            vehicle_in,
+            waypoints_out,
             own: None,
             seq: 0,
             counters: RasterCounters::default(),
@@ -198,18 +218,50 @@ impl core::fmt::Debug for ClusteringStage {
     }
 }
 
-impl ClusteringStage {
-    /// Builds the stage of robot `agent` and declares its ports.
-    pub fn new(config: clustering::Config, agent: u32, ports: &mut PortDeclarations) -> Result<Self, clustering::ConfigError> {
-        Ok(Self {
-            agent,
-            planner: ClusteringPlanner::new(config)?,
+/// The ports of the clustering stage, in the order [`ClusteringStage::new`] declares them.
+struct ClusteringPorts {
+    belief_in: Input<ClusteredBeliefTopic>,
+    vehicle_in: Input<VehicleStateTopic>,
+    neighbors_in: Input<NeighborStateTopic>,
+    measurement_in: Input<MeasurementTopic>,
+    estimate_in: Input<EstimateTopic>,
+    waypoints_out: Output<WaypointsTopic>,
+}
+
+impl ClusteringPorts {
+    fn declare(agent: u32, ports: &mut PortDeclarations) -> Self {
+        Self {
             belief_in: ports.input::<ClusteredBeliefTopic>(agent),
             vehicle_in: ports.input::<VehicleStateTopic>(agent),
             neighbors_in: ports.input::<NeighborStateTopic>(agent),
             measurement_in: ports.input::<MeasurementTopic>(agent),
             estimate_in: ports.input::<EstimateTopic>(agent),
             waypoints_out: ports.output::<WaypointsTopic>(agent),
+        }
+    }
+}
+
+impl ClusteringStage {
+    /// Declares into `ports` the ports the stage of robot `agent` has, as [`new`](Self::new)
+    /// does, without building the stage: for tools that check a launch's stage graph.
+    pub fn declare_ports(agent: u32, ports: &mut PortDeclarations) {
+        ClusteringPorts::declare(agent, ports);
+    }
+
+    /// Builds the stage of robot `agent` and declares its ports.
+    pub fn new(config: clustering::Config, agent: u32, ports: &mut PortDeclarations) -> Result<Self, clustering::ConfigError> {
+        let planner = ClusteringPlanner::new(config)?;
+        let ClusteringPorts { belief_in, vehicle_in, neighbors_in, measurement_in, estimate_in, waypoints_out } =
+            ClusteringPorts::declare(agent, ports);
+        Ok(Self {
+            agent,
+            planner,
+            belief_in,
+            vehicle_in,
+            neighbors_in,
+            measurement_in,
+            estimate_in,
+            waypoints_out,
             belief_stamp: None,
             estimate_stamp_ns: None,
             own: None,

@@ -259,7 +259,31 @@ fn validate_transport(config: &TransportConfig) -> Result<(), StageBuildError> {
     Ok(())
 }
 
+/// The ports of the stage, in the order [`ControllerStage::new`] declares them.
+struct Ports {
+    trajectory_in: Input<TrajectoryTopic>,
+    neighbours_in: Input<NeighborStateTopic>,
+    vehicle_state_out: Output<VehicleStateTopic>,
+}
+
+impl Ports {
+    fn declare(agent: u32, ports: &mut PortDeclarations) -> Self {
+        Self {
+            trajectory_in: ports.input::<TrajectoryTopic>(agent),
+            neighbours_in: ports.input::<NeighborStateTopic>(agent),
+            vehicle_state_out: ports.output::<VehicleStateTopic>(agent),
+        }
+    }
+}
+
 impl ControllerStage {
+    /// Declares into `ports` the ports the stage of robot `agent` has, as [`new`](Self::new)
+    /// does, without building the stage or opening its MAVLink transport: for tools that check
+    /// a launch's stage graph.
+    pub fn declare_ports(agent: u32, ports: &mut PortDeclarations) {
+        Ports::declare(agent, ports);
+    }
+
     /// Builds the stage with the configured transport (UDP or serial). The whole config is
     /// validated first: a config error never leaves a port or socket opened (a serial port
     /// held open by a failing start would be busy for the next one).
@@ -279,11 +303,12 @@ impl ControllerStage {
 
     fn assemble(validated: Validated, agent: u32, ports: &mut PortDeclarations, link: Box<dyn DatagramLink>) -> Self {
         let Validated { controller, mavlink, period_ns } = validated;
+        let Ports { trajectory_in, neighbours_in, vehicle_state_out } = Ports::declare(agent, ports);
         Self {
             agent,
-            trajectory_in: ports.input::<TrajectoryTopic>(agent),
-            neighbours_in: ports.input::<NeighborStateTopic>(agent),
-            vehicle_state_out: ports.output::<VehicleStateTopic>(agent),
+            trajectory_in,
+            neighbours_in,
+            vehicle_state_out,
             controller,
             mavlink,
             link,

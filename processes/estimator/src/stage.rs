@@ -178,7 +178,41 @@ impl core::fmt::Debug for EstimatorStage {
     }
 }
 
+/// The ports of an estimator stage, in the order [`EstimatorStage::new`] declares them.
+struct Ports {
+    measurement_in: Input<MeasurementTopic>,
+    team_measurement_in: Input<TeamMeasurementTopic>,
+    mle_in: Input<MleInTopic>,
+    belief_in: Input<BeliefTopic>,
+    belief_out: Output<BeliefTopic>,
+    clustered_out: Output<ClusteredBeliefTopic>,
+    estimate_out: Output<EstimateTopic>,
+    mle_out: Output<MleOutTopic>,
+}
+
+impl Ports {
+    fn declare(agent: u32, ports: &mut PortDeclarations) -> Self {
+        Self {
+            measurement_in: ports.input::<MeasurementTopic>(agent),
+            team_measurement_in: ports.input::<TeamMeasurementTopic>(agent),
+            mle_in: ports.input::<MleInTopic>(agent),
+            // its own last belief, from the service's history: the restart snapshot
+            belief_in: ports.input::<BeliefTopic>(agent),
+            belief_out: ports.output::<BeliefTopic>(agent),
+            clustered_out: ports.output::<ClusteredBeliefTopic>(agent),
+            estimate_out: ports.output::<EstimateTopic>(agent),
+            mle_out: ports.output::<MleOutTopic>(agent),
+        }
+    }
+}
+
 impl EstimatorStage {
+    /// Declares into `ports` the ports the stage of robot `agent` has, as [`new`](Self::new)
+    /// does, without building a filter: for tools that check a launch's stage graph.
+    pub fn declare_ports(agent: u32, ports: &mut PortDeclarations) {
+        Ports::declare(agent, ports);
+    }
+
     /// Declares the ports of robot `agent` and draws the prior with `seed` (else the config's).
     pub fn new(
         mut config: StageConfig,
@@ -201,18 +235,20 @@ impl EstimatorStage {
         }
         config.filter.agent_id = agent;
         let filter = ParticleFilter::new(config.filter, seed.unwrap_or(config.filter.seed))?;
+        let Ports { measurement_in, team_measurement_in, mle_in, belief_in, belief_out, clustered_out, estimate_out, mle_out } =
+            Ports::declare(agent, ports);
         Ok(Self {
             agent,
             config,
             filter,
-            measurement_in: ports.input::<MeasurementTopic>(agent),
-            team_measurement_in: ports.input::<TeamMeasurementTopic>(agent),
-            mle_in: ports.input::<MleInTopic>(agent),
-            belief_in: ports.input::<BeliefTopic>(agent),
-            belief_out: ports.output::<BeliefTopic>(agent),
-            clustered_out: ports.output::<ClusteredBeliefTopic>(agent),
-            estimate_out: ports.output::<EstimateTopic>(agent),
-            mle_out: ports.output::<MleOutTopic>(agent),
+            measurement_in,
+            team_measurement_in,
+            mle_in,
+            belief_in,
+            belief_out,
+            clustered_out,
+            estimate_out,
+            mle_out,
             started_ns: None,
             awaiting_restore: true,
             held: Vec::new(),

@@ -340,7 +340,37 @@ pub fn measurement_record(m: &ipc_types::Measurement) -> Option<MeasurementRecor
     })
 }
 
+/// The ports of the stage, in the order [`RadioGatewayStage::new_with_link`] declares them.
+struct Ports {
+    own_measurement: Input<MeasurementTopic>,
+    own_state: Input<VehicleStateTopic>,
+    mle_out: Input<MleOutTopic>,
+    team_measurement: Output<TeamMeasurementTopic>,
+    neighbor_state: Output<NeighborStateTopic>,
+    mle_in: Output<MleInTopic>,
+}
+
+impl Ports {
+    fn declare(agent: u32, ports: &mut PortDeclarations) -> Self {
+        Self {
+            own_measurement: ports.input::<MeasurementTopic>(agent),
+            own_state: ports.sampled_input::<VehicleStateTopic>(agent),
+            mle_out: ports.input::<MleOutTopic>(agent),
+            team_measurement: ports.output::<TeamMeasurementTopic>(agent),
+            neighbor_state: ports.output::<NeighborStateTopic>(agent),
+            mle_in: ports.output::<MleInTopic>(agent),
+        }
+    }
+}
+
 impl RadioGatewayStage {
+    /// Declares into `ports` the ports the stage of robot `agent` has, as [`new`](Self::new)
+    /// does, without building the stage or opening its radio link: for tools that check a
+    /// launch's stage graph.
+    pub fn declare_ports(agent: u32, ports: &mut PortDeclarations) {
+        Ports::declare(agent, ports);
+    }
+
     /// The stage of robot `agent` on the transport of `config.link`.
     pub fn new(config: StageConfig, agent: u32, ports: &mut PortDeclarations) -> Result<Self, BuildError> {
         let link = open_link(&config.link, agent, config.gateway.mtu_bytes)?;
@@ -361,16 +391,18 @@ impl RadioGatewayStage {
         link: Box<dyn DatagramLink>,
     ) -> Result<Self, BuildError> {
         config.agent_id = u8::try_from(agent).map_err(|_| BuildError::Agent(agent))?;
+        let gateway = Gateway::new(config, team_key);
+        let Ports { own_measurement, own_state, mle_out, team_measurement, neighbor_state, mle_in } = Ports::declare(agent, ports);
         Ok(Self {
             agent,
-            gateway: Gateway::new(config, team_key),
+            gateway,
             link,
-            own_measurement: ports.input::<MeasurementTopic>(agent),
-            own_state: ports.sampled_input::<VehicleStateTopic>(agent),
-            mle_out: ports.input::<MleOutTopic>(agent),
-            team_measurement: ports.output::<TeamMeasurementTopic>(agent),
-            neighbor_state: ports.output::<NeighborStateTopic>(agent),
-            mle_in: ports.output::<MleInTopic>(agent),
+            own_measurement,
+            own_state,
+            mle_out,
+            team_measurement,
+            neighbor_state,
+            mle_in,
             next_transmit_ns: None,
             last_state_stamp_ns: None,
             state_expected: false,

@@ -100,17 +100,41 @@ pub fn fill_measurement(message: &mut ipc_types::Measurement, agent: u32, seq: u
     message.sample_rate_hz = m.sample_rate_hz;
 }
 
+/// The ports of the stage, in the order [`SensorIngestStage::new`] declares them.
+struct Ports {
+    vehicle_state: Input<VehicleStateTopic>,
+    /// The simulator's samples; `None` with the serial source.
+    raw_sensor: Option<Input<RawSensorTopic>>,
+    measurement: Output<MeasurementTopic>,
+}
+
+impl Ports {
+    fn declare(config: &Config, agent: u32, lockstep: bool, ports: &mut PortDeclarations) -> Self {
+        // sampled: the poses are read, in order, when a sample arrives (2.5 Hz; the port buffers
+        // 64 states, 1.3 s of 50 Hz telemetry)
+        let vehicle_state = ports.sampled_input::<VehicleStateTopic>(agent);
+        let raw_sensor = (lockstep || config.source == Source::Simulator).then(|| ports.input::<RawSensorTopic>(agent));
+        let measurement = ports.output::<MeasurementTopic>(agent);
+        Self { vehicle_state, raw_sensor, measurement }
+    }
+}
+
 impl SensorIngestStage {
+    /// Declares into `ports` the ports the stage of robot `agent` has, as [`new`](Self::new)
+    /// does, without building the stage or opening a serial port: for tools that check a
+    /// launch's stage graph. `raw_sensor` is an input only with the simulator source.
+    pub fn declare_ports(config: &Config, agent: u32, lockstep: bool, ports: &mut PortDeclarations) {
+        Ports::declare(config, agent, lockstep, ports);
+    }
+
     /// The stage of robot `agent`. `lockstep` forces the simulator source (simulated time has
     /// no serial ports). With the serial source the ports are opened now (a failure is retried
     /// by the driver), so their descriptors can be watched from the start.
     pub fn new(config: Config, agent: u32, lockstep: bool, ports: &mut PortDeclarations) -> Result<Self, BuildError> {
         let ingest = SensorIngest::new(&config)?;
-        // sampled: the poses are read, in order, when a sample arrives (2.5 Hz; the port buffers
-        // 64 states, 1.3 s of 50 Hz telemetry)
-        let vehicle_state = ports.sampled_input::<VehicleStateTopic>(agent);
-        let source = if lockstep || config.source == Source::Simulator {
-            SampleSource::Simulator(ports.input::<RawSensorTopic>(agent))
+        let Ports { vehicle_state, raw_sensor, measurement } = Ports::declare(&config, agent, lockstep, ports);
+        let source = if let Some(raw_sensor) = raw_sensor {
+            SampleSource::Simulator(raw_sensor)
         } else {
             let mut channels = Vec::new();
             for kind in SensorKind::ALL {
@@ -133,7 +157,6 @@ impl SensorIngestStage {
             // lines read before the first activation have no mission time yet: dropped
             SampleSource::Serial(channels)
         };
-        let measurement = ports.output::<MeasurementTopic>(agent);
         let poll_s = config.serial_poll_interval_s;
         let poll_interval_ns = if poll_s.is_finite() && poll_s > 0.0 { (poll_s * 1e9) as u64 } else { 50_000_000 };
         Ok(Self {

@@ -222,7 +222,29 @@ pub fn fill_ground_truth(message: &mut ipc_types::GroundTruth, truth: &crate::wo
     }
 }
 
+/// The ports of the simulator, in the order [`SimStage::new`] declares them.
+struct Ports {
+    raw_out: Vec<Output<RawSensorTopic>>,
+    truth_out: Output<GroundTruthTopic>,
+}
+
+impl Ports {
+    fn declare(agents: usize, ports: &mut PortDeclarations) -> Self {
+        // agents ≤ MAX_AGENTS (validated), so the casts are exact.
+        let raw_out = (0..agents).map(|a| ports.output::<RawSensorTopic>(a as u32)).collect();
+        let truth_out = ports.output::<GroundTruthTopic>(0);
+        Self { raw_out, truth_out }
+    }
+}
+
 impl SimStage {
+    /// Declares into `ports` the ports the simulator of a team of `agents` robots has, as
+    /// [`new`](Self::new) does, without building the world or its links: for tools that check a
+    /// launch's stage graph.
+    pub fn declare_ports(agents: usize, ports: &mut PortDeclarations) {
+        Ports::declare(agents, ports);
+    }
+
     /// The world of `scenario` with randomness from `seed`, one MAVLink and one radio link per
     /// agent (in agent order). Declares `raw_sensor` of every agent and the team's ground truth.
     /// The run lasts `scenario.duration_s`.
@@ -242,9 +264,7 @@ impl SimStage {
         if radio_links.len() != n {
             return Err(SimStageError::LinkCount { what: "radio", expected: n, got: radio_links.len() });
         }
-        // n ≤ MAX_AGENTS (validated), so the casts are exact.
-        let raw_out = (0..n).map(|a| ports.output::<RawSensorTopic>(a as u32)).collect();
-        let truth_out = ports.output::<GroundTruthTopic>(0);
+        let Ports { raw_out, truth_out } = Ports::declare(n, ports);
         Ok(Self {
             world,
             mavlink: mavlink_links,

@@ -124,14 +124,17 @@ fn norm(v: [f64; 3]) -> f64 {
     (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
 }
 
-impl TrajectoryPlannerStage {
-    /// Validates `config` and declares the ports of robot `agent`: inputs `waypoints`,
-    /// `vehicle_state` and its own `trajectory` (restart), output `trajectory`.
-    pub fn new(config: Config, agent: u32, ports: &mut PortDeclarations) -> Result<Self, PlanError> {
-        let planner = TrajectoryPlanner::new(config)?;
-        Ok(Self {
-            agent,
-            planner,
+/// The ports of the stage, in the order [`TrajectoryPlannerStage::new`] declares them.
+struct Ports {
+    own_trajectory_in: Input<TrajectoryTopic>,
+    vehicle_in: Input<VehicleStateTopic>,
+    waypoints_in: Input<WaypointsTopic>,
+    trajectory_out: Output<TrajectoryTopic>,
+}
+
+impl Ports {
+    fn declare(agent: u32, ports: &mut PortDeclarations) -> Self {
+        Self {
             // own trajectory first: after a restart it must be restored before the first plan
             own_trajectory_in: ports.input::<TrajectoryTopic>(agent),
             // sampled: the 50 Hz telemetry is read when waypoints arrive (a plan needs the
@@ -139,6 +142,29 @@ impl TrajectoryPlannerStage {
             vehicle_in: ports.sampled_input::<VehicleStateTopic>(agent),
             waypoints_in: ports.input::<WaypointsTopic>(agent),
             trajectory_out: ports.output::<TrajectoryTopic>(agent),
+        }
+    }
+}
+
+impl TrajectoryPlannerStage {
+    /// Declares into `ports` the ports the stage of robot `agent` has, as [`new`](Self::new)
+    /// does, without building the stage: for tools that check a launch's stage graph.
+    pub fn declare_ports(agent: u32, ports: &mut PortDeclarations) {
+        Ports::declare(agent, ports);
+    }
+
+    /// Validates `config` and declares the ports of robot `agent`: inputs `waypoints`,
+    /// `vehicle_state` and its own `trajectory` (restart), output `trajectory`.
+    pub fn new(config: Config, agent: u32, ports: &mut PortDeclarations) -> Result<Self, PlanError> {
+        let planner = TrajectoryPlanner::new(config)?;
+        let Ports { own_trajectory_in, vehicle_in, waypoints_in, trajectory_out } = Ports::declare(agent, ports);
+        Ok(Self {
+            agent,
+            planner,
+            own_trajectory_in,
+            vehicle_in,
+            waypoints_in,
+            trajectory_out,
             vehicle: None,
             pending: None,
             previous: None,

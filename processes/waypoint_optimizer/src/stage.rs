@@ -146,7 +146,33 @@ fn finite3(p: [f64; 3]) -> bool {
     p.iter().all(|v| v.is_finite())
 }
 
+/// The ports of the stage, in the order [`WaypointOptimizerStage::new`] declares them.
+struct Ports {
+    belief_in: Input<ClusteredBeliefTopic>,
+    vehicle_in: Input<VehicleStateTopic>,
+    neighbors_in: Input<NeighborStateTopic>,
+    waypoints_out: Output<WaypointsTopic>,
+}
+
+impl Ports {
+    fn declare(agent: AgentId, ports: &mut PortDeclarations) -> Self {
+        Self {
+            belief_in: ports.input::<ClusteredBeliefTopic>(agent),
+            // sampled: the replan (f_p timer, or a new belief) reads the newest state of each
+            vehicle_in: ports.sampled_input::<VehicleStateTopic>(agent),
+            neighbors_in: ports.sampled_input::<NeighborStateTopic>(agent),
+            waypoints_out: ports.output::<WaypointsTopic>(agent),
+        }
+    }
+}
+
 impl WaypointOptimizerStage {
+    /// Declares into `ports` the ports the stage of robot `agent` has, as [`new`](Self::new)
+    /// does, without building the stage: for tools that check a launch's stage graph.
+    pub fn declare_ports(agent: AgentId, ports: &mut PortDeclarations) {
+        Ports::declare(agent, ports);
+    }
+
     /// Builds the stage for robot `agent` and declares its ports (all of robot `agent`).
     /// The optimizer is deterministic and draws no random numbers: it takes no seed.
     pub fn new(config: StageConfig, agent: AgentId, ports: &mut PortDeclarations) -> Result<Self, StageBuildError> {
@@ -159,15 +185,15 @@ impl WaypointOptimizerStage {
             optimizer_config.max_time_s = 0.0;
         }
         let optimizer = WaypointOptimizer::new(optimizer_config)?;
+        let Ports { belief_in, vehicle_in, neighbors_in, waypoints_out } = Ports::declare(agent, ports);
         Ok(Self {
             agent,
             optimizer,
             compute_time_model: config.compute_time_model,
-            belief_in: ports.input::<ClusteredBeliefTopic>(agent),
-            // sampled: the replan (f_p timer, or a new belief) reads the newest state of each
-            vehicle_in: ports.sampled_input::<VehicleStateTopic>(agent),
-            neighbors_in: ports.sampled_input::<NeighborStateTopic>(agent),
-            waypoints_out: ports.output::<WaypointsTopic>(agent),
+            belief_in,
+            vehicle_in,
+            neighbors_in,
+            waypoints_out,
             belief: None,
             own: None,
             teammates: runtime::team::TeammateTable::new(agent, TEAMMATE_TABLE_CAPACITY),
