@@ -404,35 +404,70 @@ pub fn swap_config(agent: u32, binary: &str) -> Option<PathBuf> {
     Some(PathBuf::from("config").join(format!("a{agent}_planner_{planner}.toml")))
 }
 
+/// A multi-process mission's launch file and every file it names, before anything is written.
+#[derive(Debug, Clone)]
+pub struct LaunchPlan {
+    /// The launch file; its config paths are relative to the mission folder.
+    pub launch: crate::launch::LaunchFile,
+    /// Every other file of the mission folder (the scenario and one TOML config per stage and
+    /// waypoint planner): its path (the mission folder joined) and its TOML text.
+    pub files: Vec<(PathBuf, String)>,
+}
+
+fn toml_text<T: Serialize>(path: &Path, value: &T) -> Result<String> {
+    toml::to_string(value).with_context(|| format!("cannot serialize {}", path.display()))
+}
+
 /// Writes configs and the launch file of a multi-process mission; returns the launch file.
 fn write_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs, prefix: &str, ports: Ports) -> Result<crate::launch::LaunchFile> {
+    let plan = plan_launch(out, scenario, args, prefix, ports)?;
+    std::fs::create_dir_all(out.join("config"))?;
+    for (path, text) in &plan.files {
+        std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    write_toml(&out.join("launch.toml"), &plan.launch)?;
+    Ok(plan.launch)
+}
+
+/// The launch file and configs of a multi-process mission with its output in `out`, iceoryx2
+/// prefix `prefix` and UDP base ports `ports`. Writes nothing, except the trace folder
+/// `out/trace` with `--trace`.
+pub fn plan_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs, prefix: &str, ports: Ports) -> Result<LaunchPlan> {
     use crate::launch::{LaunchFile, ProcessSpec, RestartPolicy, SupervisorSection};
-    let config_dir = out.join("config");
-    std::fs::create_dir_all(&config_dir)?;
-    write_toml(&out.join("scenario.toml"), scenario)?;
+    let mut files = Vec::new();
+    let mut add = |path: PathBuf, text: Result<String>| -> Result<()> {
+        files.push((path, text?));
+        Ok(())
+    };
+    let scenario_path = out.join("scenario.toml");
+    add(scenario_path.clone(), toml_text(&scenario_path, scenario))?;
     let mut processes = Vec::new();
     let env: BTreeMap<String, String> = [("RUST_LOG".to_string(), std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()))].into();
     for agent in 0..scenario.agents.len() as u32 {
         let c = robot_configs(scenario, agent, ports, args.stage_overrides());
-        let files: [(StageKind, Box<dyn Fn(&Path) -> Result<()>>); 6] = [
-            (StageKind::SensorIngest, Box::new({ let v = c.ingest.clone(); move |p: &Path| write_toml(p, &v) })),
-            (StageKind::Estimator, Box::new({ let v = c.estimator.clone(); move |p: &Path| write_toml(p, &v) })),
+        let configs: [(StageKind, Box<dyn Fn(&Path) -> Result<String>>); 6] = [
+            (StageKind::SensorIngest, Box::new({ let v = c.ingest.clone(); move |p: &Path| toml_text(p, &v) })),
+            (StageKind::Estimator, Box::new({ let v = c.estimator.clone(); move |p: &Path| toml_text(p, &v) })),
             (StageKind::WaypointOptimizer, match args.planner.as_str() {
-                "raster" => Box::new({ let v = c.raster.clone(); move |p: &Path| write_toml(p, &v) }),
-                "clustering" => Box::new({ let v = c.clustering.clone(); move |p: &Path| write_toml(p, &v) }),
-                _ => Box::new({ let v = c.waypoints.clone(); move |p: &Path| write_toml(p, &v) }),
+                "raster" => Box::new({ let v = c.raster.clone(); move |p: &Path| toml_text(p, &v) }),
+                "clustering" => Box::new({ let v = c.clustering.clone(); move |p: &Path| toml_text(p, &v) }),
+                _ => Box::new({ let v = c.waypoints.clone(); move |p: &Path| toml_text(p, &v) }),
             }),
-            (StageKind::TrajectoryPlanner, Box::new({ let v = c.trajectory.clone(); move |p: &Path| write_toml(p, &v) })),
-            (StageKind::Controller, Box::new({ let v = c.controller.clone(); move |p: &Path| write_toml(p, &v) })),
-            (StageKind::RadioGateway, Box::new({ let v = c.radio.clone(); move |p: &Path| write_toml(p, &v) })),
+            (StageKind::TrajectoryPlanner, Box::new({ let v = c.trajectory.clone(); move |p: &Path| toml_text(p, &v) })),
+            (StageKind::Controller, Box::new({ let v = c.controller.clone(); move |p: &Path| toml_text(p, &v) })),
+            (StageKind::RadioGateway, Box::new({ let v = c.radio.clone(); move |p: &Path| toml_text(p, &v) })),
         ];
         // Every waypoint planner's config, for a hot swap to another planner (--swap-at).
-        write_toml(&out.join(swap_config(agent, "demait-waypoint-optimizer").unwrap_or_default()), &c.waypoints)?;
-        write_toml(&out.join(swap_config(agent, "demait-raster-planner").unwrap_or_default()), &c.raster)?;
-        write_toml(&out.join(swap_config(agent, "demait-clustering-planner").unwrap_or_default()), &c.clustering)?;
-        for (stage, write) in files {
+        let path = out.join(swap_config(agent, "demait-waypoint-optimizer").unwrap_or_default());
+        add(path.clone(), toml_text(&path, &c.waypoints))?;
+        let path = out.join(swap_config(agent, "demait-raster-planner").unwrap_or_default());
+        add(path.clone(), toml_text(&path, &c.raster))?;
+        let path = out.join(swap_config(agent, "demait-clustering-planner").unwrap_or_default());
+        add(path.clone(), toml_text(&path, &c.clustering))?;
+        for (stage, text) in configs {
             let file = PathBuf::from("config").join(format!("a{agent}_{}.toml", stage.name()));
-            write(&out.join(&file))?;
+            let path = out.join(&file);
+            add(path.clone(), text(&path))?;
             processes.push(ProcessSpec {
                 name: format!("a{agent}_{}", stage.name()),
                 binary: binary_for(stage, &args.planner).into(),
@@ -505,8 +540,7 @@ fn write_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs,
             event_log: Some(PathBuf::from("supervisor-events.jsonl")),
             ..SupervisorSection::default()
         }, processes };
-    write_toml(&out.join("launch.toml"), &launch)?;
-    Ok(launch)
+    Ok(LaunchPlan { launch, files })
 }
 
 fn record_estimate(outcome: &mut Outcome, e: &ipc_types::Estimate) {
