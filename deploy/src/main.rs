@@ -10,6 +10,7 @@ mod bench_ipc;
 mod campaign;
 mod chaos;
 mod control;
+mod graph;
 mod keeper;
 mod latency;
 mod launch;
@@ -49,6 +50,11 @@ enum Command {
     Swap(swap::SwapArgs),
     /// Print per-hop latency of a running pipeline (p50 / p99 / max, from its stages' health).
     Latency(latency::LatencyArgs),
+    /// Print the stage graph of a launch file as Mermaid, after checking it: every process's
+    /// inputs and outputs from its stage's port declarations (nothing is started or opened); an
+    /// input no process publishes is an error, an output no process reads a warning. Default
+    /// launch: the one `demait mission` writes for its defaults (case (a), 5 robots).
+    Graph(graph::GraphArgs),
     /// Run a benchmark and print its figures.
     Bench {
         /// ipc | estimator | mi | trajectory | controller | radio | sensor | sim
@@ -205,6 +211,7 @@ fn main() -> ExitCode {
         Command::Campaign(args) => campaign::run(args),
         Command::Study(args) => study::run(args),
         Command::Swap(args) => swap::swap_cli(args),
+        Command::Graph(args) => graph::run(&args),
         Command::Latency(args) => latency::run(&args),
         Command::Bench { which, json: _, quick } => run_bench(&which, quick),
         Command::Tool(tool) => run_tool(tool),
