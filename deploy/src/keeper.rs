@@ -1,8 +1,8 @@
 //! The belief keeper: the supervisor's copy of each robot's last `Belief`.
 //!
 //! iceoryx2 0.10 keeps a service's history in the *publisher's* memory, so when the estimator is
-//! killed its last belief (what a restarted estimator resumes from, ARCHITECTURE §5) vanishes with
-//! it. The keeper subscribes to every robot's `belief` service and republishes the newest belief
+//! killed its last belief (what a restarted estimator resumes from, docs/ARCHITECTURE.md
+//! section 5) vanishes with it. The keeper subscribes to every robot's `belief` service and republishes the newest belief
 //! it has seen, unchanged (same header, same `sent_ns`), as a second publisher with a history of
 //! one: a restarted estimator's subscriber then receives it from the keeper's history. The
 //! estimator only reads its `belief` input during its restore window after start, so the copies

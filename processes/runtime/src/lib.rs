@@ -22,10 +22,10 @@
 //! one seed gives one result in either host. Tick 0 is a start barrier: stages attach all ports
 //! and acknowledge without running, so no early message can miss a late subscriber.
 //!
-//! A tick runs only the stages with something to do (ARCHITECTURE.md 4): every stage at its
-//! first tick; a stage whose [`Stage::needs_every_tick`] is true (any stage not written for
-//! event-driven running) at every tick; the others only when a *waking* input holds a message
-//! sent before the tick or their timer is due. A stage that polls an external link
+//! A tick runs only the stages with something to do (docs/ARCHITECTURE.md section 4): every
+//! stage at its first tick; a stage whose [`Stage::needs_every_tick`] is true (any stage not
+//! written for event-driven running) at every tick; the others only when a *waking* input holds
+//! a message sent before the tick or their timer is due. A stage that polls an external link
 //! ([`Stage::polls_links`]: the controller's MAVLink, the radio gateway's radio) also runs at
 //! every tick, unless the master's own stage writes that link and reports it
 //! ([`Stage::link_peers`]); it then runs, in addition, at the ticks where the master wrote to it

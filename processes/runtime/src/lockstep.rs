@@ -144,9 +144,9 @@ impl Schedule {
 }
 
 /// Publishes ticks and collects acknowledgements. A tick runs only the participants with
-/// something to do (ARCHITECTURE.md 4): those that run at every tick, those with a timer or a
-/// soft timer due (only the timers make ticks), and those subscribed to a service published on
-/// since they last ran. The others are not woken, which is what lets a 31-process mission run
+/// something to do (docs/ARCHITECTURE.md section 4): those that run at every tick, those with a
+/// timer or a soft timer due (only the timers make ticks), and those subscribed to a service
+/// published on since they last ran. The others are not woken, which is what lets a 31-process mission run
 /// far faster than real time.
 pub struct LockstepMaster {
     tick_out: TopicPublisher<ClockTickTopic>,
