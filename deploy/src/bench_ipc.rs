@@ -50,7 +50,7 @@ fn runtime_peer<T: ipc_types::Topic>(prefix: &str, origin: u64) -> Result<()> {
         agent: 1,
         epoch: 0,
         iox_prefix: Some(prefix.to_string()),
-        time: runtime::ipc::TimeSource::Wall(runtime::WallClock { epoch_monotonic_ns: origin }),
+        time: runtime::ipc::TimeSource::Wall(runtime::WallClock::from_monotonic_origin(origin)),
         health_period_ns: 1_000_000_000,
     };
     runtime::ipc::IpcHost::new(Box::new(stage), ports, options)?.run()?;

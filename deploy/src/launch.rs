@@ -10,6 +10,7 @@
 //! iox_prefix = "demait_"      # iceoryx2 prefix of the processes (also given to them as $DEMAIT_IOX_PREFIX)
 //! agents = [0]                # robots whose services are pre-created (omit: every `--agent N` in args)
 //! event_log = "events.jsonl"  # every event as a JSON line (relative to the launch file)
+//! mission_epoch = "2025-06-01T00:00:00Z"  # flight: the team's time base (below)
 //!
 //! [[process]]
 //! name = "a0_estimator"       # unique
@@ -33,6 +34,14 @@
 //! also owns an iceoryx2 node that pre-creates every service of its robots (so services outlive
 //! stage restarts), watches the `health` services, removes dead nodes' iceoryx2 resources after
 //! every reaped child and periodically, and serves the control service ([`crate::control`]).
+//!
+//! **Time base.** With `mission_epoch` (RFC 3339 UTC, the same in every robot's launch file) every
+//! child is given it as `$DEMAIT_MISSION_EPOCH` and counts mission time on the real-time clock
+//! from it, so robots and processes started at different times share stamps (the clocks must be
+//! on GPS time: README, "Flying it"); the supervisor refuses to start on a clock that reads before
+//! the epoch. Without it the children are given the supervisor's start on `CLOCK_MONOTONIC`
+//! (`$DEMAIT_EPOCH_ORIGIN_NS`): one time base on this host across restarts, none across robots.
+//! A child's own `--mission-epoch` / `--epoch-origin-ns` argument wins.
 
 use crate::control::{self, ControlRequest, ControlResponse, ProcessStatus};
 use iceoryx2::node::NodeView;
@@ -90,6 +99,45 @@ pub struct SupervisorSection {
     /// File every event is appended to as a JSON line (relative to the launch file); `None`: the
     /// tracing log only.
     pub event_log: Option<PathBuf>,
+    /// The team's mission epoch (RFC 3339 UTC, e.g. `"2025-06-01T00:00:00Z"`, the same for every
+    /// robot): the children's mission time is the real-time clock minus it. `None`: the
+    /// supervisor's start on this host's monotonic clock (not shared with other robots).
+    pub mission_epoch: Option<MissionEpoch>,
+}
+
+/// A mission epoch as written in a launch file, checked when the file is read (a malformed one is
+/// a config error naming its line).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub struct MissionEpoch {
+    text: String,
+    unix_ns: u64,
+}
+
+impl MissionEpoch {
+    /// The epoch as written (what the children are given).
+    pub fn as_str(&self) -> &str {
+        &self.text
+    }
+
+    /// Nanoseconds since the Unix epoch.
+    pub fn unix_ns(&self) -> u64 {
+        self.unix_ns
+    }
+}
+
+impl TryFrom<String> for MissionEpoch {
+    type Error = runtime::EpochError;
+    fn try_from(text: String) -> Result<Self, Self::Error> {
+        let unix_ns = runtime::parse_mission_epoch(&text)?;
+        Ok(Self { text, unix_ns })
+    }
+}
+
+impl From<MissionEpoch> for String {
+    fn from(epoch: MissionEpoch) -> Self {
+        epoch.text
+    }
 }
 
 impl Default for SupervisorSection {
@@ -103,6 +151,7 @@ impl Default for SupervisorSection {
             poll_period_ms: 10,
             dead_node_scan_ms: 1000,
             event_log: None,
+            mission_epoch: None,
         }
     }
 }
@@ -397,6 +446,14 @@ pub enum SupervisorError {
         /// The cause.
         source: std::io::Error,
     },
+    /// The real-time clock reads before the launch file's mission epoch (not synchronised).
+    #[error("launch file mission_epoch {epoch}: {source}")]
+    Clock {
+        /// The epoch as written.
+        epoch: String,
+        /// What the clock reads.
+        source: runtime::EpochError,
+    },
 }
 
 /// What to do once a process we signalled is gone.
@@ -587,6 +644,8 @@ pub struct Supervisor {
     pub restarts: u64,
     /// When the children's peak memory was last sampled.
     memory_sampled: Option<Instant>,
+    /// `CLOCK_MONOTONIC` at the supervisor's start (ns): the children's epoch without a mission epoch.
+    origin_monotonic_ns: u64,
 }
 
 /// How often [`Supervisor::poll`] reads the children's peak memory (`VmHWM`).
@@ -605,7 +664,7 @@ impl Supervisor {
     /// runs until [`Supervisor::start_all`].
     pub fn new(launch: LaunchFile, base_dir: PathBuf) -> Self {
         let running = launch.processes.iter().cloned().map(Managed::new).collect();
-        Self { base_dir, launch, running, started: Instant::now(), ipc: None, event_log: None, events: Vec::new(), restarts: 0, memory_sampled: None }
+        Self { base_dir, launch, running, started: Instant::now(), ipc: None, event_log: None, events: Vec::new(), restarts: 0, memory_sampled: None, origin_monotonic_ns: runtime::monotonic_ns() }
     }
 
     fn log(&mut self, process: &str, what: &str, cause: String) {
@@ -642,6 +701,10 @@ impl Supervisor {
         if let Some(prefix) = &self.launch.supervisor.iox_prefix {
             cmd.env(runtime::iox::PREFIX_ENV, prefix);
         }
+        match &self.launch.supervisor.mission_epoch {
+            Some(epoch) => cmd.env(runtime::clock::MISSION_EPOCH_ENV, epoch.as_str()).env_remove(runtime::clock::EPOCH_ORIGIN_ENV),
+            None => cmd.env(runtime::clock::EPOCH_ORIGIN_ENV, self.origin_monotonic_ns.to_string()).env_remove(runtime::clock::MISSION_EPOCH_ENV),
+        };
         cmd.envs(&spec.env).stdin(Stdio::null());
         cmd.spawn().map_err(|source| SupervisorError::Spawn {
             process: spec.name.clone(),
@@ -654,6 +717,16 @@ impl Supervisor {
     /// exists), opens the event log, and starts every process in order.
     pub fn start_all(&mut self) -> Result<(), SupervisorError> {
         self.launch.validate()?;
+        let time_base = match &self.launch.supervisor.mission_epoch {
+            Some(epoch) => {
+                let anchor = runtime::ClockReading::now();
+                runtime::WallClock::from_mission_epoch(epoch.unix_ns(), anchor)
+                    .map_err(|source| SupervisorError::Clock { epoch: epoch.as_str().to_string(), source })?;
+                let mission_time_s = (anchor.realtime_unix_ns - epoch.unix_ns()) as f64 * 1e-9;
+                format!("time base: CLOCK_REALTIME minus mission epoch {} (mission time {mission_time_s:.3} s)", epoch.as_str())
+            }
+            None => "time base: the supervisor's start on CLOCK_MONOTONIC (no mission_epoch: not shared with other robots)".to_string(),
+        };
         if let Some(path) = &self.launch.supervisor.event_log {
             let path = self.base_dir.join(path);
             let file = std::fs::OpenOptions::new()
@@ -663,6 +736,7 @@ impl Supervisor {
                 .map_err(|source| SupervisorError::EventLog { path: path.clone(), source })?;
             self.event_log = Some(file);
         }
+        self.log("supervisor", "attached", time_base);
         if self.launch.supervisor.ipc && self.ipc.is_none() {
             let side = IpcSide::attach(&self.launch)?;
             let agents = self.launch.agents();
@@ -1416,6 +1490,50 @@ mod tests {
         assert!(sup.pid("sleeper").is_none());
         assert!(sup.events.iter().any(|e| e.what == "exited" && e.cause.starts_with("signal 15")));
         assert_eq!(sup.running[0].state, control::state::STOPPED);
+    }
+
+    /// The mission epoch is checked when the launch file is read (a malformed one names its
+    /// line, exit code 2) and every child is given it, or else the supervisor's monotonic start.
+    #[test]
+    fn children_get_the_time_base() {
+        let launch: LaunchFile = toml::from_str("[supervisor]\nmission_epoch = \"2025-06-01T08:00:00Z\"\n").unwrap();
+        let epoch = launch.supervisor.mission_epoch.as_ref().unwrap();
+        assert_eq!(epoch.unix_ns(), 1_748_764_800_000_000_000);
+        for bad in ["\"2025-06-01T08:00:00\"", "\"2025-06-01T08:00:00+02:00\"", "1748764800"] {
+            let text = format!("[supervisor]\nipc = false\nmission_epoch = {bad}\n");
+            let error = runtime::config::parse_config::<LaunchFile>(Path::new("drone.toml"), &text).unwrap_err();
+            assert!(matches!(error, runtime::ConfigError::Invalid { line: 3, .. }), "{bad}: {error}");
+        }
+
+        let dir = std::env::temp_dir().join(format!("demait-time-base-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let out = dir.join("env.txt");
+        let print_env = |out: &Path| ProcessSpec {
+            args: vec!["-c".into(), format!("echo \"$DEMAIT_MISSION_EPOCH|$DEMAIT_EPOCH_ORIGIN_NS\" > {}", out.display())],
+            restart: RestartPolicy::Never,
+            ..ProcessSpec::new("print_env", "sh")
+        };
+        let run = |section: SupervisorSection| {
+            let _ = std::fs::remove_file(&out);
+            let mut sup = Supervisor::new(LaunchFile { supervisor: section, processes: vec![print_env(&out)] }, dir.clone());
+            sup.start_all().unwrap();
+            let deadline = Instant::now() + Duration::from_secs(5);
+            while Instant::now() < deadline && sup.pid("print_env").is_some() {
+                sup.poll();
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            sup.stop_all();
+            (std::fs::read_to_string(&out).unwrap(), sup.origin_monotonic_ns)
+        };
+        let (with_epoch, _) = run(SupervisorSection { mission_epoch: launch.supervisor.mission_epoch.clone(), ..no_ipc() });
+        assert_eq!(with_epoch.trim(), "2025-06-01T08:00:00Z|");
+        let (without, origin) = run(no_ipc());
+        assert_eq!(without.trim(), format!("|{origin}"));
+
+        let future = MissionEpoch::try_from("2500-01-01T00:00:00Z".to_string()).unwrap();
+        let mut sup = Supervisor::new(LaunchFile { supervisor: SupervisorSection { mission_epoch: Some(future), ..no_ipc() }, processes: vec![] }, dir.clone());
+        assert!(matches!(sup.start_all(), Err(SupervisorError::Clock { .. })));
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     /// The real drone's launch file and every config it references stay valid (strict parse

@@ -9,8 +9,10 @@
 //! * **Frame:** a local East-North-Up (ENU) frame in metres, its origin at the mission's geodetic
 //!   reference (WGS-84 latitude, longitude, height). PX4 speaks NED; the controller converts at the
 //!   MAVLink boundary and nowhere else.
-//! * **Time:** `u64` nanoseconds since the mission epoch (`*_ns`). In flight the epoch is the
-//!   supervisor's start on the monotonic clock; in simulation it is simulated time 0.
+//! * **Time:** `u64` nanoseconds since the mission epoch (`*_ns`). In flight the epoch is a UTC
+//!   instant agreed in the team's launch files (`mission_epoch`) and every process of every robot
+//!   counts from it on the GPS-disciplined real-time clock (`runtime::clock`); without one, the
+//!   supervisor's start on the host's monotonic clock. In simulation it is simulated time 0.
 //! * **Angles:** radians. **Wind direction θ** is the direction the wind blows *toward*,
 //!   measured counter-clockwise from +x (east). The paper's θ = 270° blows toward −y (south).
 //! * **Source terms** α = [x_s, y_s, z_s, Q, v, θ, D, τ] in that order ([`SOURCE_TERMS`]).

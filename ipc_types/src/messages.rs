@@ -30,6 +30,9 @@ pub const HEALTH_COUNTERS: usize = 32;
 /// Latency histograms summarised in a [`Health`] message: enough for the estimator's 4 input
 /// hops, 4 output ages, its compute time and its own stage-recorded figures, with room to spare.
 pub const HEALTH_LATENCIES: usize = 24;
+/// Teammates whose clock offset a [`Health`] message reports (the radio gateway's): every other
+/// robot of the largest team.
+pub const HEALTH_TEAMMATE_CLOCKS: usize = MAX_AGENTS;
 /// Bytes of a fixed-size ASCII name (counters, latency hops), NUL-padded.
 pub const NAME_BYTES: usize = 24;
 /// `next_wakeup_ns` value meaning "no timer pending".
@@ -468,6 +471,26 @@ pub struct LatencySummary {
     pub max_ns: u64,
 }
 
+/// A teammate's clock as the radio gateway measures it from the teammate's authenticated frames.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq, ZeroCopySend, Zeroable, PlainOldDataWithoutPadding)]
+#[repr(C)]
+#[type_name("demait::TeammateClock::v1")]
+pub struct TeammateClock {
+    /// The teammate's agent id.
+    pub agent: u32,
+    /// 1 while the offset is beyond the radio's tolerance (`max_frame_age_s`): its frames are
+    /// dropped for clock skew; 0 otherwise.
+    pub beyond_tolerance: u32,
+    /// The teammate's mission time minus ours (ns, positive when its clock is ahead): the
+    /// largest send stamp − receive time over its recent frames, so radio and queueing delays,
+    /// which only make frames look older, do not enter it (it reads a few ms low on the air).
+    pub offset_ns: i64,
+    /// Frames whose send stamp was measured (authenticated, not replayed).
+    pub frames_measured: u64,
+    /// Of those, frames dropped for clock skew.
+    pub frames_dropped_clock_skew: u64,
+}
+
 /// Stage health state codes.
 pub mod health_state {
     /// Starting, not yet ready.
@@ -483,7 +506,7 @@ pub mod health_state {
 /// A stage's heartbeat with counters and latency summaries.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend, Zeroable, PlainOldDataWithoutPadding)]
 #[repr(C)]
-#[type_name("demait::Health::v3")]
+#[type_name("demait::Health::v4")]
 pub struct Health {
     /// Common header; `epoch` is the publishing instance's epoch.
     pub header: Header,
@@ -497,13 +520,15 @@ pub struct Health {
     pub counter_count: u32,
     /// Valid entries in `latencies`.
     pub latency_count: u32,
-    /// Reserved, zero.
-    pub reserved: u32,
+    /// Valid entries in `teammate_clocks`.
+    pub teammate_clock_count: u32,
     /// Counters (received, rejected, dropped, restarts, degraded modes, …).
     pub counters: [NamedCounter; HEALTH_COUNTERS],
     /// Latency per input hop, own compute time, output ages and stage-recorded figures, in
     /// first-recorded order (at most [`HEALTH_LATENCIES`]; later hops are left out).
     pub latencies: [LatencySummary; HEALTH_LATENCIES],
+    /// The teammates' clock offsets, in agent order (the radio gateway's; empty for other stages).
+    pub teammate_clocks: [TeammateClock; HEALTH_TEAMMATE_CLOCKS],
 }
 message!(Health);
 
@@ -638,8 +663,12 @@ mod tests {
         assert_eq!(core::mem::align_of::<Belief>(), 8);
         assert_eq!(core::mem::size_of::<LatencySummary>(), 64);
         assert_eq!(core::mem::size_of::<NamedCounter>(), NAME_BYTES + 8);
-        assert_eq!(core::mem::size_of::<Health>(), 40 + 24 + HEALTH_COUNTERS * 32 + HEALTH_LATENCIES * 64);
-        assert_eq!(core::mem::size_of::<Health>(), 2624);
+        assert_eq!(core::mem::size_of::<TeammateClock>(), 32);
+        assert_eq!(
+            core::mem::size_of::<Health>(),
+            40 + 24 + HEALTH_COUNTERS * 32 + HEALTH_LATENCIES * 64 + HEALTH_TEAMMATE_CLOCKS * 32
+        );
+        assert_eq!(core::mem::size_of::<Health>(), 2944);
     }
 
     #[test]

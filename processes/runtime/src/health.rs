@@ -220,6 +220,17 @@ impl HealthRecorder {
     }
 }
 
+/// Writes a stage's teammate clocks ([`crate::Stage::teammate_clocks`]) into `health`: the first
+/// [`ipc_types::HEALTH_TEAMMATE_CLOCKS`] (a team holds at most that many robots, so none is left
+/// out in a valid team), the rest zeroed.
+pub fn fill_teammate_clocks(health: &mut Health, clocks: &[ipc_types::TeammateClock]) {
+    let mut slots = [ipc_types::TeammateClock::default(); ipc_types::HEALTH_TEAMMATE_CLOCKS];
+    let kept = clocks.len().min(slots.len());
+    slots[..kept].copy_from_slice(&clocks[..kept]);
+    health.teammate_clocks = slots;
+    health.teammate_clock_count = kept as u32;
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

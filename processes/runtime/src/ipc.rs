@@ -346,7 +346,14 @@ pub struct IpcHost {
     next_health_ns: u64,
     health_seq: u64,
     counters_dropped_logged: bool,
+    /// On the real-time base: the real-time clock's divergence from this process's clock last
+    /// reported (ns), so that each step is logged once.
+    clock_step_reported_ns: i128,
 }
+
+/// A step of the real-time clock after a stage started that is worth a warning (ns): 100 ms,
+/// far beyond chrony's slewing between two heartbeats, far below the radio's tolerance.
+const CLOCK_STEP_WARN_NS: i128 = 100_000_000;
 
 impl core::fmt::Debug for IpcHost {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
@@ -391,6 +398,7 @@ impl IpcHost {
             next_health_ns: 0,
             health_seq: 0,
             counters_dropped_logged: false,
+            clock_step_reported_ns: 0,
         })
     }
 
@@ -447,13 +455,33 @@ impl IpcHost {
             .collect()
     }
 
+    /// On the real-time base, warns once per step when the system clock has moved away from
+    /// this process's mission time (it keeps counting on the monotonic clock: restart the
+    /// supervisor to follow a clock that was set after it started).
+    fn check_clock_step(&mut self) {
+        let TimeSource::Wall(clock) = self.options.time else { return };
+        let Some(divergence_ns) = clock.realtime_divergence_ns(crate::clock::ClockReading::now()) else { return };
+        if (divergence_ns - self.clock_step_reported_ns).abs() > CLOCK_STEP_WARN_NS {
+            self.clock_step_reported_ns = divergence_ns;
+            tracing::warn!(
+                stage = self.stage.kind().name(),
+                step_s = divergence_ns as f64 * 1e-9,
+                "the system clock stepped since this stage started; its mission time does not follow \
+                 (restart the supervisor once the clock is synchronised, see chronyc tracking)"
+            );
+        }
+    }
+
     fn publish_health(&mut self, now_ns: u64, state: u32) {
         if now_ns < self.next_health_ns && state == health_state::READY {
             return;
         }
         self.next_health_ns = now_ns.saturating_add(self.options.health_period_ns);
+        self.check_clock_step();
         let mut stage_counters = Vec::new();
         self.stage.counters(&mut |name, value| stage_counters.push((name, value)));
+        let mut teammate_clocks = Vec::new();
+        self.stage.teammate_clocks(&mut |clock| teammate_clocks.push(clock));
         self.health_seq += 1;
         let (agent, seq, kind, recorder) = (self.options.agent, self.health_seq, self.stage.kind(), &self.recorder);
         let mut dropped = 0;
@@ -466,6 +494,7 @@ impl IpcHost {
                 h.state = state;
                 h.process_id = std::process::id();
                 dropped = recorder.fill(h, &stage_counters);
+                crate::health::fill_teammate_clocks(h, &teammate_clocks);
             }
         });
         if dropped > 0 && !self.counters_dropped_logged {

@@ -50,7 +50,7 @@ pub mod process;
 pub mod stage;
 pub mod team;
 
-pub use clock::{monotonic_ns, Clock, LockstepClock, WallClock};
+pub use clock::{monotonic_ns, parse_mission_epoch, realtime_unix_ns, Clock, ClockReading, EpochError, LockstepClock, WallClock};
 pub use config::{load_config, ConfigError, CONFIG_EXIT_CODE};
 pub use health::HealthRecorder;
 pub use stage::{Context, Input, Output, PortDeclarations, PublishError, Stage, StageError};

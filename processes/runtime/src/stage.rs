@@ -296,6 +296,9 @@ pub trait Stage {
     fn release_descriptors(&mut self) {}
     /// Counters for the health message: call `out(name, value)` for each.
     fn counters(&self, _out: &mut dyn FnMut(&'static str, u64)) {}
+    /// Teammates' clocks as measured from their messages, for the health message (the radio
+    /// gateway's): call `out` for each, in agent order.
+    fn teammate_clocks(&self, _out: &mut dyn FnMut(ipc_types::TeammateClock)) {}
     /// Whether the stage reads an external link (MAVLink, radio) the message bus cannot see. In
     /// flight its [`wake_descriptors`](Self::wake_descriptors) wake it. In lockstep it runs at
     /// every tick, as if [`needs_every_tick`](Self::needs_every_tick), unless the lockstep
