@@ -7,7 +7,7 @@ use crate::wire::{
 };
 use crate::Config;
 use serde::{Deserialize, Serialize};
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 
 /// A team member's measurement (maps onto `ipc_types::Measurement` with the sender's agent id).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -117,8 +117,12 @@ pub struct GatewayCounters {
     pub rejected_non_finite: u64,
     /// Rejected: replayed.
     pub rejected_replayed: u64,
-    /// Rejected: counter too far from mission time.
+    /// Rejected: counter too far from mission time, the sender's clock otherwise within the
+    /// tolerance (an old frame).
     pub rejected_stale: u64,
+    /// Rejected: counter too far from mission time because the sender's clock is beyond the
+    /// tolerance (see [`Gateway::teammate_clocks`]).
+    pub rejected_clock_skew: u64,
     /// Rejected: our own frame.
     pub rejected_own_echo: u64,
 }
@@ -134,6 +138,7 @@ impl GatewayCounters {
             + self.rejected_non_finite
             + self.rejected_replayed
             + self.rejected_stale
+            + self.rejected_clock_skew
             + self.rejected_own_echo
     }
 
@@ -152,6 +157,7 @@ impl GatewayCounters {
             FrameError::NonFinite => self.rejected_non_finite += 1,
             FrameError::Replayed => self.rejected_replayed += 1,
             FrameError::Stale => self.rejected_stale += 1,
+            FrameError::ClockSkew => self.rejected_clock_skew += 1,
             FrameError::OwnEcho => self.rejected_own_echo += 1,
         }
     }
@@ -161,6 +167,59 @@ impl GatewayCounters {
 /// when two frames fall in the same unit. Time-derived counters stay monotonic across a restart
 /// of the gateway without storing anything, and let a receiver reject stale frames.
 const COUNTER_SHIFT: u32 = 10;
+
+/// Send-stamp samples a teammate's clock offset is estimated over: 32 frames, ~6 s of its 5 Hz
+/// states, so a step of its clock shows within seconds.
+const CLOCK_SAMPLES: usize = 32;
+/// Samples needed before frames beyond the tolerance are put down to the sender's clock rather
+/// than to their age: one old frame from a sender not heard before is a stale (replayed) frame.
+const MIN_CLOCK_SAMPLES_FOR_SKEW: u64 = 4;
+/// Shortest interval between two warnings about one teammate's clock (ns of mission time): 10 s.
+const CLOCK_WARN_INTERVAL_NS: u64 = 10_000_000_000;
+
+/// One teammate's clock as measured from its authenticated, not replayed frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TeammateClock {
+    /// The teammate.
+    pub agent: u8,
+    /// Its mission time minus ours (ns, positive when it is ahead): the largest send stamp −
+    /// receive time of its last 32 frames. Radio and queueing delays only make a frame look
+    /// older, so the largest is the least delayed; the estimate reads low by the shortest delay.
+    pub offset_ns: i64,
+    /// Whether `|offset_ns|` is beyond the tolerance (`Config::max_frame_age_s`).
+    pub beyond_tolerance: bool,
+    /// Frames measured.
+    pub frames_measured: u64,
+    /// Frames dropped for clock skew.
+    pub frames_dropped_clock_skew: u64,
+}
+
+/// The running offset estimate of one teammate (a ring of recent samples).
+#[derive(Debug, Clone)]
+struct ClockEstimate {
+    samples_ns: [i64; CLOCK_SAMPLES],
+    next: usize,
+    measured: u64,
+    dropped_clock_skew: u64,
+    last_warned_ns: Option<u64>,
+}
+
+impl ClockEstimate {
+    fn new() -> Self {
+        Self { samples_ns: [0; CLOCK_SAMPLES], next: 0, measured: 0, dropped_clock_skew: 0, last_warned_ns: None }
+    }
+
+    fn record(&mut self, sample_ns: i64) {
+        self.samples_ns[self.next] = sample_ns;
+        self.next = (self.next + 1) % CLOCK_SAMPLES;
+        self.measured += 1;
+    }
+
+    fn offset_ns(&self) -> i64 {
+        let valid = (self.measured as usize).min(CLOCK_SAMPLES);
+        self.samples_ns[..valid].iter().copied().max().unwrap_or(0)
+    }
+}
 
 /// The radio gateway (pure; time injected).
 #[derive(Debug)]
@@ -174,6 +233,7 @@ pub struct Gateway {
     measurements: VecDeque<MeasurementRecord>,
     last_counter: u64,
     windows: Vec<Option<ReplayWindow>>,
+    clocks: BTreeMap<u8, ClockEstimate>,
     counters: GatewayCounters,
     encode_buffer: Vec<u8>,
 }
@@ -196,6 +256,7 @@ impl Gateway {
             measurements: VecDeque::with_capacity(config.measurement_queue_capacity),
             last_counter: 0,
             windows: vec![None; 256],
+            clocks: BTreeMap::new(),
             counters: GatewayCounters::default(),
             encode_buffer: Vec::with_capacity(config.mtu_bytes),
             config,
@@ -205,6 +266,29 @@ impl Gateway {
     /// Counters so far.
     pub fn counters(&self) -> GatewayCounters {
         self.counters
+    }
+
+    /// The clock of every teammate heard from (authenticated frames), in agent order.
+    pub fn teammate_clocks(&self) -> Vec<TeammateClock> {
+        let tolerance_ns = self.tolerance_ns();
+        self.clocks
+            .iter()
+            .map(|(&agent, e)| {
+                let offset_ns = e.offset_ns();
+                TeammateClock {
+                    agent,
+                    offset_ns,
+                    beyond_tolerance: tolerance_ns.is_some_and(|t| i128::from(offset_ns).abs() > t),
+                    frames_measured: e.measured,
+                    frames_dropped_clock_skew: e.dropped_clock_skew,
+                }
+            })
+            .collect()
+    }
+
+    /// The radio's clock tolerance (ns): `max_frame_age_s`, `None` when disabled.
+    fn tolerance_ns(&self) -> Option<i128> {
+        (self.config.max_frame_age_s > 0.0).then(|| (self.config.max_frame_age_s * 1e9) as i128)
     }
 
     /// Measurements waiting to be sent.
@@ -428,16 +512,38 @@ impl Gateway {
         if frame.sender == self.config.agent_id {
             return Err(FrameError::OwnEcho);
         }
-        if self.config.max_frame_age_s > 0.0 {
-            let sent_ns = u128::from(frame.counter) << COUNTER_SHIFT;
-            let age_ns = (i128::try_from(now_ns).unwrap_or(i128::MAX) - i128::try_from(sent_ns).unwrap_or(i128::MAX)).unsigned_abs();
-            if age_ns as f64 > self.config.max_frame_age_s * 1e9 {
-                return Err(FrameError::Stale);
+        let slot = self.windows.get_mut(usize::from(frame.sender)).ok_or(FrameError::Malformed)?;
+        if slot.as_ref().is_some_and(|w| !w.check(frame.counter)) {
+            return Err(FrameError::Replayed);
+        }
+        // An authenticated frame not seen before: its send stamp measures the sender's clock.
+        let sent_ns = i128::from(frame.counter) << COUNTER_SHIFT;
+        let lead_ns = sent_ns - i128::from(now_ns);
+        let estimate = self.clocks.entry(frame.sender).or_insert_with(ClockEstimate::new);
+        estimate.record(i64::try_from(lead_ns).unwrap_or(if lead_ns < 0 { i64::MIN } else { i64::MAX }));
+        let tolerance_ns = (self.config.max_frame_age_s > 0.0).then(|| (self.config.max_frame_age_s * 1e9) as i128);
+        if let Some(tolerance_ns) = tolerance_ns {
+            if lead_ns.abs() > tolerance_ns {
+                let offset_ns = estimate.offset_ns();
+                if estimate.measured < MIN_CLOCK_SAMPLES_FOR_SKEW || i128::from(offset_ns).abs() <= tolerance_ns {
+                    return Err(FrameError::Stale);
+                }
+                estimate.dropped_clock_skew += 1;
+                if estimate.last_warned_ns.is_none_or(|t| now_ns.saturating_sub(t) >= CLOCK_WARN_INTERVAL_NS) {
+                    estimate.last_warned_ns = Some(now_ns);
+                    tracing::warn!(
+                        teammate = frame.sender,
+                        offset_s = offset_ns as f64 * 1e-9,
+                        tolerance_s = self.config.max_frame_age_s,
+                        dropped = estimate.dropped_clock_skew,
+                        "dropping the teammate's radio frames: its clock is off by more than the tolerance \
+                         (check both robots' chronyc tracking and the launch files' mission_epoch)"
+                    );
+                }
+                return Err(FrameError::ClockSkew);
             }
         }
-        let slot = self.windows.get_mut(usize::from(frame.sender)).ok_or(FrameError::Malformed)?;
         match slot {
-            Some(w) if !w.check(frame.counter) => return Err(FrameError::Replayed),
             Some(w) => w.accept(frame.counter),
             None => *slot = Some(ReplayWindow::new(frame.counter, self.config.replay_window)),
         }

@@ -31,9 +31,21 @@
 //! the MTU, other versions, record lengths that do not add up (truncated or trailing bytes),
 //! unknown record types or sensor kinds, a tag that does not verify (spoofed or tampered),
 //! non-finite values, its own frames, counters already seen or left of the per-sender 64-frame
-//! window (replayed), and counters more than `max_frame_age_s` from its mission time (stale:
-//! this bounds replays to a receiver that restarted and lost its windows). Nothing from a
-//! rejected frame is delivered.
+//! window (replayed), and counters more than `max_frame_age_s` from its mission time: stale
+//! (this bounds replays to a receiver that restarted and lost its windows), or, when the sender's
+//! clock is off, clock skew. Nothing from a rejected frame is delivered.
+//!
+//! # Clocks
+//!
+//! The counter is the sender's mission time, on the team's time base (the system clocks on GPS
+//! time, minus the launch files' mission epoch: `runtime::clock`). Every authenticated frame not
+//! replayed measures the sender's clock: send stamp − receive time. The largest over the
+//! sender's last 32 frames is its offset estimate ([`Gateway::teammate_clocks`]; radio delays
+//! only lower a sample). `max_frame_age_s` is the stack's clock tolerance: a frame further than
+//! that from our time is dropped, counted as `rejected_clock_skew` (with a warning at most every
+//! 10 s naming the teammate, its offset and the tolerance) when the sender's offset estimate is
+//! beyond the tolerance too, after 4 frames, otherwise as `rejected_stale`. The offsets are in the
+//! gateway's `Health` (`teammate_clocks`) and in `demait status`.
 //!
 //! # Modules
 //!
@@ -54,7 +66,7 @@ pub mod stage;
 pub mod wire;
 pub mod xbee;
 
-pub use gateway::{DropPolicy, Gateway, GatewayCounters, MleShare, NeighborState, PushError, Received, TeamMeasurement};
+pub use gateway::{DropPolicy, Gateway, GatewayCounters, MleShare, NeighborState, PushError, Received, TeamMeasurement, TeammateClock};
 
 use serde::{Deserialize, Serialize};
 
@@ -91,8 +103,12 @@ pub struct Config {
     /// Per-sender replay window (frames, 1–64). 64: XBee broadcasts are not reordered by more
     /// than a few frames; UDP on one Wi-Fi hop neither.
     pub replay_window: u32,
-    /// Frames whose counter is further than this from our mission time are rejected (s); 0
-    /// disables. 30 s: team clocks agree to GPS time (µs); radio delays are < 1 s.
+    /// The clock tolerance (s): frames whose counter is further than this from our mission time
+    /// are rejected, as clock skew when the sender's measured offset is beyond it too; 0
+    /// disables. 30 s: GPS-disciplined clocks agree to well under 1 ms and radio delays (the
+    /// simulated channel queues up to 2 s) stay far below it, while a replay to a receiver that
+    /// lost its windows is confined to the last 30 s. The controller's `neighbour_max_age_s` (2 s)
+    /// is the tighter requirement on the clocks: see the README's "Flying it".
     pub max_frame_age_s: f64,
     /// Most frames produced per `poll_transmit` call. 8 bounds the work of one call.
     pub max_frames_per_poll: usize,

@@ -533,6 +533,8 @@ impl Stage for RadioGatewayStage {
         out("frames_rejected", c.frames_rejected());
         out("rejected_bad_tag", c.rejected_bad_tag);
         out("rejected_replayed", c.rejected_replayed);
+        out("rejected_stale", c.rejected_stale);
+        out("rejected_clock_skew", c.rejected_clock_skew);
         out("measurements_sent", c.measurements_sent);
         out("measurements_received", c.measurements_received);
         out("states_received", c.states_received);
@@ -543,5 +545,17 @@ impl Stage for RadioGatewayStage {
         out("history_skipped", self.counters.history_skipped);
         out("unpublished_team_records", self.counters.publish_failures);
         self.link.counters(out);
+    }
+
+    fn teammate_clocks(&self, out: &mut dyn FnMut(ipc_types::TeammateClock)) {
+        for c in self.gateway.teammate_clocks() {
+            out(ipc_types::TeammateClock {
+                agent: u32::from(c.agent),
+                beyond_tolerance: u32::from(c.beyond_tolerance),
+                offset_ns: c.offset_ns,
+                frames_measured: c.frames_measured,
+                frames_dropped_clock_skew: c.frames_dropped_clock_skew,
+            });
+        }
     }
 }

@@ -129,9 +129,14 @@ pub enum FrameError {
     /// Counter already seen or left of the replay window.
     #[error("replayed frame")]
     Replayed,
-    /// Counter too far from the current mission time.
+    /// Counter too far from the current mission time, from a sender whose clock otherwise
+    /// agrees with ours (an old frame: delayed, or replayed to a receiver that lost its windows).
     #[error("stale frame")]
     Stale,
+    /// Counter too far from the current mission time because the sender's clock is off: its
+    /// recent frames' measured offset is beyond the tolerance too.
+    #[error("frame from a teammate whose clock is beyond the tolerance")]
+    ClockSkew,
     /// Our own frame echoed back (multicast loop, broadcast).
     #[error("own frame")]
     OwnEcho,
