@@ -159,10 +159,13 @@ impl Default for ProcessStatus {
     }
 }
 
+/// Teammate clocks one status answer carries: every robot's view of every other.
+pub const MAX_TEAMMATE_CLOCKS: usize = ipc_types::MAX_AGENTS * ipc_types::HEALTH_TEAMMATE_CLOCKS;
+
 /// The answer to every request.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
-#[type_name("demait::ControlResponse::v1")]
+#[type_name("demait::ControlResponse::v2")]
 pub struct ControlResponse {
     /// A [`result`] code.
     pub result: u32,
@@ -172,12 +175,46 @@ pub struct ControlResponse {
     pub message: [u8; TEXT_BYTES],
     /// Status of every process, in launch-file order.
     pub processes: [ProcessStatus; MAX_PROCESSES],
+    /// Valid entries in `teammate_clocks` and `teammate_clock_observers`.
+    pub teammate_clock_count: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+    /// The robot whose radio gateway measured each entry of `teammate_clocks`.
+    pub teammate_clock_observers: [u32; MAX_TEAMMATE_CLOCKS],
+    /// The teammates' clocks from the newest radio gateway `Health` of each supervised robot.
+    pub teammate_clocks: [ipc_types::TeammateClock; MAX_TEAMMATE_CLOCKS],
 }
 
 impl Default for ControlResponse {
     fn default() -> Self {
-        Self { result: result::OK, process_count: 0, message: [0; TEXT_BYTES], processes: [ProcessStatus::default(); MAX_PROCESSES] }
+        Self {
+            result: result::OK,
+            process_count: 0,
+            message: [0; TEXT_BYTES],
+            processes: [ProcessStatus::default(); MAX_PROCESSES],
+            teammate_clock_count: 0,
+            reserved: 0,
+            teammate_clock_observers: [0; MAX_TEAMMATE_CLOCKS],
+            teammate_clocks: [ipc_types::TeammateClock::default(); MAX_TEAMMATE_CLOCKS],
+        }
     }
+}
+
+/// A teammate's clock as one robot's radio gateway measures it.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct TeammateClockReport {
+    /// The robot that measured.
+    pub observer: u32,
+    /// The teammate measured.
+    pub teammate: u32,
+    /// The teammate's mission time minus the observer's (ms), low by the radio delay.
+    pub offset_ms: f64,
+    /// Beyond the radio's tolerance (`max_frame_age_s`): its frames are dropped.
+    pub beyond_tolerance: bool,
+    /// Frames measured.
+    pub frames_measured: u64,
+    /// Frames dropped for clock skew.
+    pub frames_dropped_clock_skew: u64,
 }
 
 /// The control service's port factory.
@@ -249,6 +286,8 @@ pub struct Report {
     pub message: String,
     /// Every process.
     pub processes: Vec<ProcessReport>,
+    /// Every teammate clock the supervised radio gateways measure.
+    pub teammate_clocks: Vec<TeammateClockReport>,
 }
 
 impl From<&ControlResponse> for Report {
@@ -273,7 +312,20 @@ impl From<&ControlResponse> for Report {
                 state_age_ms: p.state_age_ms,
             })
             .collect();
-        Self { result: result.to_string(), message: text_of(&r.message), processes }
+        let m = (r.teammate_clock_count as usize).min(MAX_TEAMMATE_CLOCKS);
+        let teammate_clocks = r.teammate_clock_observers[..m]
+            .iter()
+            .zip(&r.teammate_clocks[..m])
+            .map(|(&observer, c)| TeammateClockReport {
+                observer,
+                teammate: c.agent,
+                offset_ms: c.offset_ns as f64 * 1e-6,
+                beyond_tolerance: c.beyond_tolerance != 0,
+                frames_measured: c.frames_measured,
+                frames_dropped_clock_skew: c.frames_dropped_clock_skew,
+            })
+            .collect();
+        Self { result: result.to_string(), message: text_of(&r.message), processes, teammate_clocks }
     }
 }
 
@@ -384,6 +436,18 @@ fn print_report(report: &Report, json: bool) -> anyhow::Result<()> {
     for p in &report.processes {
         let beat = p.heartbeat_age_ms.map_or("-".to_string(), |ms| ms.to_string());
         println!("{:<28} {:>8} {:<12} {:>8} {:>10}  {}", p.name, p.pid, p.state, p.restarts, beat, p.last_cause);
+    }
+    if !report.teammate_clocks.is_empty() {
+        println!();
+        println!("teammate clocks (radio gateway: teammate's mission time minus ours, low by the radio delay)");
+        println!("{:>8} {:>8} {:>14} {:>10} {:>14}  ", "robot", "teammate", "offset_ms", "frames", "dropped_skew");
+        for c in &report.teammate_clocks {
+            let flag = if c.beyond_tolerance { "BEYOND TOLERANCE: frames dropped" } else { "" };
+            println!(
+                "{:>8} {:>8} {:>14.3} {:>10} {:>14}  {flag}",
+                c.observer, c.teammate, c.offset_ms, c.frames_measured, c.frames_dropped_clock_skew
+            );
+        }
     }
     Ok(())
 }

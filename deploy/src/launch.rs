@@ -646,6 +646,9 @@ pub struct Supervisor {
     memory_sampled: Option<Instant>,
     /// `CLOCK_MONOTONIC` at the supervisor's start (ns): the children's epoch without a mission epoch.
     origin_monotonic_ns: u64,
+    /// Per supervised robot, the teammate clocks of its newest `Health` that carried any (the
+    /// radio gateway's).
+    teammate_clocks: BTreeMap<u32, Vec<ipc_types::TeammateClock>>,
 }
 
 /// How often [`Supervisor::poll`] reads the children's peak memory (`VmHWM`).
@@ -664,7 +667,7 @@ impl Supervisor {
     /// runs until [`Supervisor::start_all`].
     pub fn new(launch: LaunchFile, base_dir: PathBuf) -> Self {
         let running = launch.processes.iter().cloned().map(Managed::new).collect();
-        Self { base_dir, launch, running, started: Instant::now(), ipc: None, event_log: None, events: Vec::new(), restarts: 0, memory_sampled: None, origin_monotonic_ns: runtime::monotonic_ns() }
+        Self { base_dir, launch, running, started: Instant::now(), ipc: None, event_log: None, events: Vec::new(), restarts: 0, memory_sampled: None, origin_monotonic_ns: runtime::monotonic_ns(), teammate_clocks: BTreeMap::new() }
     }
 
     fn log(&mut self, process: &str, what: &str, cause: String) {
@@ -962,12 +965,17 @@ impl Supervisor {
     fn watch_heartbeats(&mut self) {
         let Some(ipc) = &self.ipc else { return };
         let now = Instant::now();
-        for (_agent, subscriber) in &ipc.health {
+        for (agent, subscriber) in &ipc.health {
             // Bounded: the buffer holds at most 64 samples, and a bad sample is skipped.
             for _ in 0..ipc_types::HealthTopic::QOS.buffer * 2 {
                 match subscriber.receive() {
                     Ok(Some(sample)) => {
-                        let pid = sample.payload().process_id;
+                        let health = sample.payload();
+                        let clocks = (health.teammate_clock_count as usize).min(ipc_types::HEALTH_TEAMMATE_CLOCKS);
+                        if clocks > 0 {
+                            self.teammate_clocks.insert(*agent, health.teammate_clocks[..clocks].to_vec());
+                        }
+                        let pid = health.process_id;
                         if let Some(entry) = self.running.iter_mut().find(|r| r.child.as_ref().is_some_and(|c| c.id() == pid)) {
                             entry.last_heartbeat = Some(now);
                         } else if let Some(pending) = self.running.iter_mut().find_map(|r| r.swap.as_mut().filter(|p| p.child.id() == pid)) {
@@ -1201,6 +1209,16 @@ impl Supervisor {
             for (slot, s) in response.processes.iter_mut().zip(status) {
                 *slot = s;
             }
+            let clocks = self.teammate_clocks.iter().flat_map(|(&observer, clocks)| clocks.iter().map(move |c| (observer, *c)));
+            let mut count = 0;
+            for ((observer_slot, clock_slot), (observer, clock)) in
+                response.teammate_clock_observers.iter_mut().zip(response.teammate_clocks.iter_mut()).zip(clocks)
+            {
+                *observer_slot = observer;
+                *clock_slot = clock;
+                count += 1;
+            }
+            response.teammate_clock_count = count;
             if let Err(e) = active.send_copy(*response) {
                 tracing::warn!(error = ?e, "control response failed");
             }

@@ -84,7 +84,7 @@ impl ClockReading {
 }
 
 /// Why a mission epoch cannot be used.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum EpochError {
     /// Not an RFC 3339 UTC instant of the accepted form.
     #[error("mission epoch {0:?} is not an RFC 3339 UTC instant such as \"2025-06-01T00:00:00Z\" (seconds, optional fraction, the Z suffix)")]

@@ -106,7 +106,7 @@ pub fn init_tracing(process_name: &str, trace: Option<&Path>) -> Result<Option<T
 }
 
 /// Why a stage's clock cannot be set up (exit code 2, like a config error).
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ClockSetupError {
     /// Both a mission epoch and a monotonic origin were given.
     #[error("--mission-epoch and --epoch-origin-ns are two different time bases: give one")]
@@ -196,7 +196,7 @@ where
         TimeSource::Lockstep
     } else {
         let environment = |name: &str| std::env::var(name).ok().filter(|v| !v.is_empty());
-        match wall_clock(args, environment, ClockReading::now()) {
+        match wall_clock(&args, environment, ClockReading::now()) {
             Ok(clock) => {
                 match clock.mission_epoch_unix_ns() {
                     Some(epoch_unix_ns) => tracing::info!(epoch_unix_ns, mission_time_ns = clock.now_ns(), "time base: CLOCK_REALTIME minus the mission epoch"),
