@@ -381,7 +381,10 @@ mod tests {
         assert_eq!(core::mem::size_of::<ProcessStatus>(), NAME_BYTES + TEXT_BYTES + 16 + 8);
         assert_eq!(
             core::mem::size_of::<ControlResponse>(),
-            8 + TEXT_BYTES + MAX_PROCESSES * core::mem::size_of::<ProcessStatus>()
+            8 + TEXT_BYTES
+                + MAX_PROCESSES * core::mem::size_of::<ProcessStatus>()
+                + 8
+                + MAX_TEAMMATE_CLOCKS * (4 + core::mem::size_of::<ipc_types::TeammateClock>())
         );
     }
 
