@@ -267,6 +267,8 @@ pub struct InProcess {
     link_peers_read: bool,
     /// The time of the tick being run, or of the last one (see [`InProcess::tick_clock`]).
     tick_ns: Rc<std::cell::Cell<u64>>,
+    /// The owner's readers without a probe ([`InProcess::add_reader`]).
+    readers: Vec<Rc<RefCell<Queue>>>,
 }
 
 impl core::fmt::Debug for InProcess {
@@ -439,6 +441,28 @@ impl InProcess {
     /// and every queue are as without it, so tapping changes nothing a stage sees.
     pub fn set_tap(&mut self, tap: Tap) {
         self.bus.borrow_mut().tap = Some(tap);
+    }
+
+    /// Publishes `message` on `service_name` with its header as it is (no stamping): for a replay
+    /// that feeds recorded messages, with their recorded send times, to the stages hosted here.
+    /// Stages see it as any publish (due at the first tick after its `sent_ns`); the tap sees it.
+    pub fn inject(&self, service_name: &str, message: Box<dyn AnyMessage>) {
+        self.bus.borrow_mut().publish(service_name, 0, Rc::from(message));
+    }
+
+    /// Adds a reader of `service_name` that keeps only the newest message: the service then has
+    /// a reader ([`Context::has_readers`]) as it had in a recorded mission, without a probe to
+    /// drain.
+    pub fn add_reader(&mut self, service_name: &str) {
+        let queue = self.bus.borrow_mut().subscribe(service_name, 0, 1);
+        self.readers.push(queue);
+    }
+
+    /// The services that have at least one reader (a stage's input, a probe, an
+    /// [`add_reader`](Self::add_reader)), by name: what [`Context::has_readers`] answers true
+    /// for.
+    pub fn read_services(&self) -> Vec<String> {
+        self.bus.borrow().services.iter().filter(|(_, s)| !s.subscribers.is_empty()).map(|(name, _)| name.clone()).collect()
     }
 
     /// Health counters and histograms of stage `index` (in the order stages were added): input
@@ -707,6 +731,26 @@ mod tests {
             ("demait/0/belief".to_string(), 2, 9),
         ];
         assert_eq!(*seen.borrow(), want);
+    }
+
+    #[test]
+    fn injected_messages_keep_their_header_and_an_added_reader_counts() {
+        let (mut host, wanted, seen) = writer_host(true);
+        // a reader's estimate input, fed from outside: due at the first tick after its send time
+        let mut estimate = ipc_types::boxed_zeroed::<Estimate>();
+        estimate.header.seq = 77;
+        estimate.header.sent_ns = 4;
+        estimate.effective_sample_size = 0.5;
+        host.add_reader("demait/0/belief");
+        host.inject("demait/0/estimate", estimate);
+        for now in [4, 5, 6] {
+            host.tick(now).expect("tick");
+        }
+        // the reader reads at its third tick (6), in delivery order: the writer's of tick 4
+        // (seq 1), the injected one (sent at 4, seq 77), the writer's of tick 5
+        assert_eq!(*seen.borrow(), vec![(1, 1.0), (77, 0.5), (2, 0.0)]);
+        assert_eq!(*wanted.borrow(), vec![(true, true); 3]);
+        assert_eq!(host.read_services(), vec!["demait/0/belief".to_string(), "demait/0/estimate".to_string()]);
     }
 
     #[test]
