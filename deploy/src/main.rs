@@ -17,6 +17,7 @@ mod launch;
 mod mission;
 mod pictures;
 mod recording;
+mod replay;
 mod report;
 mod study;
 mod swap;
@@ -55,6 +56,14 @@ enum Command {
     /// input no process publishes is an error, an output no process reads a warning. Default
     /// launch: the one `demait mission` writes for its defaults (case (a), 5 robots).
     Graph(graph::GraphArgs),
+    /// Replay one stage of one robot against a recording (`demait mission --in-process
+    /// --record`): its recorded inputs, on the recorded clock, into a fresh instance with the
+    /// recorded config (or --config); writes its outputs to a new MCAP file and reports how they
+    /// differ from the recorded ones, and for the estimator when its estimate first met the
+    /// success criterion, replayed and recorded. Stages: estimator and waypoint_optimizer (the
+    /// MI planner); the stage starts fresh at the recording's start; the stage code is this
+    /// binary's (replaying another binary is not supported yet).
+    Replay(replay::ReplayArgs),
     /// Run a benchmark and print its figures.
     Bench {
         /// ipc | estimator | mi | trajectory | controller | radio | sensor | sim
@@ -213,6 +222,7 @@ fn main() -> ExitCode {
         Command::Swap(args) => swap::swap_cli(args),
         Command::Graph(args) => graph::run(&args),
         Command::Latency(args) => latency::run(&args),
+        Command::Replay(args) => replay::run(&args),
         Command::Bench { which, json: _, quick } => run_bench(&which, quick),
         Command::Tool(tool) => run_tool(tool),
     };

@@ -757,8 +757,17 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
     let mut ports_decl = PortDeclarations::new();
     let sim_stage = sim::stage::SimStage::new(scenario.clone(), args.seed, &mut ports_decl, sim_mavlink, sim_radio)?;
     host.add(Box::new(sim_stage), ports_decl, 0);
+    // what `demait replay` needs to rebuild a stage: (robot, stage, seed, config TOML)
+    let mut replayable: Vec<(u32, StageKind, Option<u64>, String)> = Vec::new();
     for (agent, (mavlink, radio)) in (0..agents).zip(robot_mavlink.into_iter().zip(robot_radio)) {
         let c = robot_configs(scenario, agent, ports, args.stage_overrides());
+        if recorder.is_some() {
+            let estimator_seed = stage_seed(args.seed, agent, StageKind::Estimator);
+            replayable.push((agent, StageKind::Estimator, Some(estimator_seed), toml::to_string(&c.estimator)?));
+            if !matches!(args.planner.as_str(), "raster" | "clustering") {
+                replayable.push((agent, StageKind::WaypointOptimizer, None, toml::to_string(&c.waypoints)?));
+            }
+        }
         let mut p = PortDeclarations::new();
         let s = sensor_ingest::stage::SensorIngestStage::new(c.ingest, agent, true, &mut p)?;
         host.add(Box::new(s), p, 0);
@@ -797,6 +806,10 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
     let mut own: Vec<_> = (0..agents).map(|a| host.probe::<ipc_types::MeasurementTopic>(a)).collect();
     let mut team: Vec<_> = (0..agents).map(|a| host.probe::<ipc_types::TeamMeasurementTopic>(a)).collect();
     let mut clusters = ClusterDump::new(args, agents, &host)?;
+    if let Some(recorder) = &recorder {
+        // every reader is attached by now (nothing subscribes later in-process)
+        describe_for_replay(&mut recorder.borrow_mut(), scenario, args, criterion, &host, replayable);
+    }
     let mut next_health_ns = 0;
     let mut outcome = Outcome::default();
     let started = Instant::now();
@@ -806,6 +819,7 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
     let mut judge = StopJudge::default();
     host.run(0, end_ns, 100_000_000, |host, now| {
         if let Some(recorder) = &recorder {
+            recorder.borrow_mut().record_tick(now);
             // this host publishes no Health: the recording gets each stage's, once a simulated second
             if now >= next_health_ns {
                 record_health_in_process(host, now, &mut recorder.borrow_mut());
@@ -859,6 +873,39 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
     }
     outcome.processes = vec![("demait (in-process: every stage)".to_string(), own_usage())];
     Ok(outcome)
+}
+
+/// Adds to a recording what `demait replay` reads besides the messages: the mission's metadata
+/// (seed, planner, criterion, belief interval, each replayable stage's seed, the services read)
+/// and each replayable stage's config as an attachment (deploy/src/recording.rs, module docs).
+fn describe_for_replay(
+    recorder: &mut crate::recording::FlightRecorder,
+    scenario: &sim::world::Scenario,
+    args: &MissionArgs,
+    criterion: SuccessCriterion,
+    host: &runtime::memory::InProcess,
+    replayable: Vec<(u32, StageKind, Option<u64>, String)>,
+) {
+    let mut entries = BTreeMap::from([
+        ("format".to_string(), crate::recording::REPLAY_FORMAT_VERSION.to_string()),
+        ("scenario".to_string(), args.scenario.clone()),
+        ("seed".to_string(), args.seed.to_string()),
+        ("planner".to_string(), args.planner.clone()),
+        ("agents".to_string(), scenario.agents.len().to_string()),
+        ("duration_s".to_string(), scenario.duration_s.to_string()),
+        ("error_bound_m".to_string(), criterion.error_bound_m.to_string()),
+        ("std_bound_m".to_string(), criterion.std_bound_m.to_string()),
+        ("confirm_s".to_string(), criterion.confirmation_s.to_string()),
+        ("record_belief_interval_s".to_string(), args.record_belief_interval_s.to_string()),
+        ("read_services".to_string(), host.read_services().join("\n")),
+    ]);
+    for (agent, stage, seed, toml) in replayable {
+        if let Some(seed) = seed {
+            entries.insert(format!("a{agent}.{}.seed", stage.name()), seed.to_string());
+        }
+        recorder.add_attachment(&crate::recording::config_attachment(agent, stage.name()), "application/toml", toml.into_bytes());
+    }
+    recorder.add_metadata(crate::recording::MISSION_METADATA, entries);
 }
 
 /// Records each hosted stage's health (counters, latency summaries) at `now_ns`, as the process

@@ -9,6 +9,22 @@
 //! waypoint rows, trajectory segments, health entries) are cut to it. A full `Belief` (10,000
 //! particles, about 1.8 MB of JSON) is kept at most once per `--record-belief-interval-s` per
 //! robot, and without the estimator's opaque resume state (`filter_state`, its length is kept).
+//!
+//! For `demait replay` (deploy/src/replay.rs) the file also holds what a replay of a stage
+//! needs beyond the messages, written when the recording finishes:
+//! - the metadata record `demait.mission` ([`MISSION_METADATA`]): the recording's format
+//!   version, scenario, seed, planner, team size, success criterion, belief interval, each
+//!   replayable stage's seed (`a<N>.<stage>.seed`) and the services some stage or the mission
+//!   read (`read_services`, one per line: a stage may skip an output no one reads);
+//! - an attachment `config/a<N>/<stage>.toml` per replayable stage: the configuration it ran
+//!   with (the estimator's and, under the MI planner, the waypoint optimizer's);
+//! - the attachment `demait/ticks` ([`TICKS_ATTACHMENT`]): every lockstep tick's time, as
+//!   unsigned LEB128 varints, the first tick's time (ns) then each tick's distance from the
+//!   one before (the recorded clock: a stage runs only at ticks).
+//!
+//! JSON carries every finite f64 exactly (serde_json writes the shortest text that reads back
+//! to the same value, and deploy parses with `float_roundtrip`); a non-finite one is written
+//! as `null`, which a replay refuses as an input it cannot reproduce.
 
 use anyhow::{anyhow, Context as _, Result};
 use ipc_types::{
@@ -16,7 +32,7 @@ use ipc_types::{
     VehicleState, Waypoints,
 };
 use runtime::stage::AnyMessage;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
@@ -39,6 +55,73 @@ pub struct FlightRecorder {
     /// CPU time of the calling thread spent in this recorder (ns).
     cpu_ns: u64,
     body: Vec<u8>,
+    /// Every tick's time, in order ([`FlightRecorder::record_tick`]).
+    ticks: Vec<u64>,
+    /// Metadata records written at the end.
+    metadata: Vec<mcap::records::Metadata>,
+    /// Attachments written at the end: name, media type, bytes.
+    attachments: Vec<(String, String, Vec<u8>)>,
+}
+
+/// The name of the metadata record that describes the mission (see the module docs).
+pub const MISSION_METADATA: &str = "demait.mission";
+/// The name of the attachment that holds the tick times (see the module docs).
+pub const TICKS_ATTACHMENT: &str = "demait/ticks";
+/// Its media type.
+pub const TICKS_MEDIA_TYPE: &str = "application/x-demait-ticks-leb128-delta";
+/// The version of what the replay reads from a recording (metadata, attachments, JSON forms).
+pub const REPLAY_FORMAT_VERSION: &str = "1";
+
+/// The attachment name of the config of robot `agent`'s `stage` (a [`ipc_types::StageKind`]
+/// name).
+pub fn config_attachment(agent: u32, stage: &str) -> String {
+    format!("config/a{agent}/{stage}.toml")
+}
+
+/// `ticks` (ascending) as [`TICKS_ATTACHMENT`] bytes.
+pub fn encode_ticks(ticks: &[u64]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(ticks.len() * 3);
+    let mut last = 0u64;
+    for &t in ticks {
+        let mut v = t.wrapping_sub(last);
+        last = t;
+        loop {
+            let byte = (v & 0x7f) as u8;
+            v >>= 7;
+            if v == 0 {
+                out.push(byte);
+                break;
+            }
+            out.push(byte | 0x80);
+        }
+    }
+    out
+}
+
+/// The tick times of [`TICKS_ATTACHMENT`] bytes; `None` when they are cut short or do not
+/// ascend.
+pub fn decode_ticks(bytes: &[u8]) -> Option<Vec<u64>> {
+    let mut ticks = Vec::with_capacity(bytes.len() / 2);
+    let (mut value, mut shift, mut last) = (0u64, 0u32, 0u64);
+    for &byte in bytes {
+        if shift >= 64 {
+            return None;
+        }
+        value |= u64::from(byte & 0x7f).checked_shl(shift)?;
+        if byte & 0x80 != 0 {
+            shift += 7;
+            continue;
+        }
+        let t = last.checked_add(value)?;
+        if !ticks.is_empty() && t <= last {
+            return None;
+        }
+        ticks.push(t);
+        last = t;
+        value = 0;
+        shift = 0;
+    }
+    (shift == 0).then_some(ticks)
 }
 
 struct ChannelState {
@@ -101,7 +184,28 @@ impl FlightRecorder {
             error: None,
             cpu_ns: 0,
             body: Vec::with_capacity(1 << 16),
+            ticks: Vec::new(),
+            metadata: Vec::new(),
+            attachments: Vec::new(),
         })
+    }
+
+    /// Records that a lockstep tick ran at `now_ns` (kept in memory, written at the end as
+    /// [`TICKS_ATTACHMENT`]). Ticks come in ascending order; a repeated one is kept once.
+    pub fn record_tick(&mut self, now_ns: u64) {
+        if self.ticks.last().is_none_or(|&t| t < now_ns) {
+            self.ticks.push(now_ns);
+        }
+    }
+
+    /// Adds a metadata record `name` (written at the end).
+    pub fn add_metadata(&mut self, name: &str, entries: BTreeMap<String, String>) {
+        self.metadata.push(mcap::records::Metadata { name: name.to_string(), metadata: entries });
+    }
+
+    /// Adds an attachment `name` of `media_type` (written at the end).
+    pub fn add_attachment(&mut self, name: &str, media_type: &str, data: Vec<u8>) {
+        self.attachments.push((name.to_string(), media_type.to_string(), data));
     }
 
     /// Records one message published on `service_name` at its `header.sent_ns`.
@@ -252,6 +356,18 @@ impl FlightRecorder {
             return Err(e.context(format!("recording {}", self.path.display())));
         }
         if let Some(mut writer) = self.writer.take() {
+            let end_ns = self.ticks.last().copied().unwrap_or(0);
+            let mut attachments = std::mem::take(&mut self.attachments);
+            if !self.ticks.is_empty() {
+                attachments.push((TICKS_ATTACHMENT.to_string(), TICKS_MEDIA_TYPE.to_string(), encode_ticks(&self.ticks)));
+            }
+            for (name, media_type, data) in attachments {
+                let attachment = mcap::Attachment { log_time: end_ns, create_time: end_ns, name, media_type, data: data.into() };
+                writer.attach(&attachment).with_context(|| format!("cannot attach to {}", self.path.display()))?;
+            }
+            for metadata in std::mem::take(&mut self.metadata) {
+                writer.write_metadata(&metadata).with_context(|| format!("cannot write metadata to {}", self.path.display()))?;
+            }
             writer.finish().with_context(|| format!("cannot finish {}", self.path.display()))?;
             let mut file = writer.into_inner();
             std::io::Write::flush(&mut file).with_context(|| format!("cannot write {}", self.path.display()))?;
@@ -333,14 +449,15 @@ struct SetpointJson {
     thrust_normalized: Option<f64>,
 }
 
-#[derive(Serialize)]
-struct HeaderJson {
-    agent: u32,
-    epoch: u32,
-    seq: u64,
-    stamp_ns: u64,
-    origin_ns: u64,
-    sent_ns: u64,
+/// The JSON form of a message (recorded as such; read back by the replay).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub(crate) struct HeaderJson {
+    pub(crate) agent: u32,
+    pub(crate) epoch: u32,
+    pub(crate) seq: u64,
+    pub(crate) stamp_ns: u64,
+    pub(crate) origin_ns: u64,
+    pub(crate) sent_ns: u64,
 }
 
 impl From<&Header> for HeaderJson {
@@ -354,15 +471,16 @@ fn valid<T>(items: &[T], count: u32) -> &[T] {
     &items[..(count as usize).min(items.len())]
 }
 
-#[derive(Serialize)]
-struct MeasurementJson {
-    header: HeaderJson,
-    sensor_kind: u32,
-    flags: u32,
-    position_m: [f64; 3],
-    value: f64,
-    raw_value: f64,
-    sample_rate_hz: f64,
+/// The JSON form of a message (recorded as such; read back by the replay).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub(crate) struct MeasurementJson {
+    pub(crate) header: HeaderJson,
+    pub(crate) sensor_kind: u32,
+    pub(crate) flags: u32,
+    pub(crate) position_m: [f64; 3],
+    pub(crate) value: f64,
+    pub(crate) raw_value: f64,
+    pub(crate) sample_rate_hz: f64,
 }
 
 impl From<&Measurement> for MeasurementJson {
@@ -402,15 +520,16 @@ impl From<&RawSensorSample> for RawSensorSampleJson {
     }
 }
 
-#[derive(Serialize)]
-struct VehicleStateJson {
-    header: HeaderJson,
-    position_m: [f64; 3],
-    velocity_m_s: [f64; 3],
-    attitude_wxyz: [f64; 4],
-    body_rates_rad_s: [f64; 3],
-    armed: u32,
-    offboard: u32,
+/// The JSON form of a message (recorded as such; read back by the replay).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub(crate) struct VehicleStateJson {
+    pub(crate) header: HeaderJson,
+    pub(crate) position_m: [f64; 3],
+    pub(crate) velocity_m_s: [f64; 3],
+    pub(crate) attitude_wxyz: [f64; 4],
+    pub(crate) body_rates_rad_s: [f64; 3],
+    pub(crate) armed: u32,
+    pub(crate) offboard: u32,
 }
 
 impl From<&VehicleState> for VehicleStateJson {
@@ -427,11 +546,12 @@ impl From<&VehicleState> for VehicleStateJson {
     }
 }
 
-#[derive(Serialize)]
-struct NeighborStateJson {
-    header: HeaderJson,
-    position_m: [f64; 3],
-    velocity_m_s: [f64; 3],
+/// The JSON form of a message (recorded as such; read back by the replay).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub(crate) struct NeighborStateJson {
+    pub(crate) header: HeaderJson,
+    pub(crate) position_m: [f64; 3],
+    pub(crate) velocity_m_s: [f64; 3],
 }
 
 impl From<&NeighborState> for NeighborStateJson {
@@ -482,10 +602,11 @@ impl<'a> From<&'a ClusteredBelief> for ClusteredBeliefJson<'a> {
     }
 }
 
-#[derive(Serialize)]
-struct MleShareJson {
-    header: HeaderJson,
-    particle: [f64; ipc_types::SOURCE_TERMS],
+/// The JSON form of a message (recorded as such; read back by the replay).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub(crate) struct MleShareJson {
+    pub(crate) header: HeaderJson,
+    pub(crate) particle: [f64; ipc_types::SOURCE_TERMS],
 }
 
 impl From<&MleShare> for MleShareJson {
@@ -494,15 +615,16 @@ impl From<&MleShare> for MleShareJson {
     }
 }
 
-#[derive(Serialize)]
-struct EstimateJson {
-    header: HeaderJson,
-    mean: [f64; ipc_types::SOURCE_TERMS],
-    std: [f64; ipc_types::SOURCE_TERMS],
-    mle: [f64; ipc_types::SOURCE_TERMS],
-    effective_sample_size: f64,
-    particle_count: u32,
-    update_count: u32,
+/// The JSON form of a message (recorded as such; read back by the replay).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub(crate) struct EstimateJson {
+    pub(crate) header: HeaderJson,
+    pub(crate) mean: [f64; ipc_types::SOURCE_TERMS],
+    pub(crate) std: [f64; ipc_types::SOURCE_TERMS],
+    pub(crate) mle: [f64; ipc_types::SOURCE_TERMS],
+    pub(crate) effective_sample_size: f64,
+    pub(crate) particle_count: u32,
+    pub(crate) update_count: u32,
 }
 
 impl From<&Estimate> for EstimateJson {
