@@ -1,7 +1,8 @@
 """Reads a `demait mission --record` MCAP file with the official `mcap` library and prints, as
 JSON, what the recording test checks: per channel its schema (name, encoding), message encoding
 and message count, the summary's statistics, whether the messages are in log-time order as
-stored, and whether every body is JSON whose header.sent_ns is the message's log time.
+stored, whether every body is JSON whose header.sent_ns is the message's log time, and the
+attachments (name, media type, size) and metadata records (name, entries) a replay reads.
 
 Usage: python3 read_mcap.py FILE.mcap
 """
@@ -50,6 +51,10 @@ def main(path):
             if not ok and first_bad is None:
                 first_bad = {"topic": channel.topic, "log_time": message.log_time}
             bodies_ok = bodies_ok and ok
+        attachments = [
+            {"name": a.name, "media_type": a.media_type, "bytes": len(a.data)} for a in reader.iter_attachments()
+        ]
+        metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
     statistics = summary.statistics if summary else None
     counts_by_id = dict(statistics.channel_message_counts) if statistics else {}
     topics_by_id = {cid: c.topic for cid, c in summary.channels.items()} if summary else {}
@@ -66,6 +71,8 @@ def main(path):
                 "in_log_time_order": in_order,
                 "bodies_ok": bodies_ok,
                 "first_bad_body": first_bad,
+                "attachments": attachments,
+                "metadata": metadata,
             }
         )
     )

@@ -151,6 +151,20 @@ fn recording_changes_nothing_and_reads_back_with_the_official_reader() {
         assert!(schema.starts_with("demait."), "{topic}: schema {schema}");
     }
     assert_eq!(read["statistics"]["message_count"], report["messages"]);
+    // what `demait replay` reads besides the messages, as the official reader sees it
+    let mission = &read["metadata"]["demait.mission"];
+    assert_eq!(mission["seed"], "5", "{mission:#}");
+    assert_eq!(mission["agents"], "3", "{mission:#}");
+    assert_eq!(mission["planner"], "mi", "{mission:#}");
+    assert!(mission["read_services"].as_str().is_some_and(|s| s.lines().any(|l| l == "demait/0/clustered_belief")), "{mission:#}");
+    let attachments = read["attachments"].as_array().expect("attachments");
+    let attached = |name: &str| attachments.iter().find(|a| a["name"] == name).and_then(|a| a["bytes"].as_u64()).unwrap_or(0);
+    for robot in 0..3 {
+        assert!(attached(&format!("config/a{robot}/estimator.toml")) > 100, "{attachments:?}");
+        assert!(attached(&format!("config/a{robot}/waypoint_optimizer.toml")) > 100, "{attachments:?}");
+    }
+    // a tick at least every 0.1 s of the 40 s: a varint or more each
+    assert!(attached("demait/ticks") >= 400, "{attachments:?}");
     // the last messages are near the end of the simulated 40 s
     let last_ns = read_channels["/demait/sim/ground_truth"]["last_log_time"].as_u64().expect("log time");
     assert!(last_ns > 39_000_000_000 && last_ns <= 40_000_000_000, "{last_ns}");
