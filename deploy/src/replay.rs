@@ -189,6 +189,9 @@ pub enum ReplayError {
         /// The cause.
         source: StageError,
     },
+    /// The output file is the recording itself.
+    #[error("--out {0} is the recording itself: choose another file")]
+    OutputIsInput(PathBuf),
     /// The output file could not be written.
     #[error("cannot write {path}: {source:#}")]
     Output {
@@ -481,6 +484,16 @@ fn build_stage(
     })
 }
 
+/// A recorded input, decoded, waiting to be fed.
+struct Fed {
+    /// Its send time (ns).
+    sent_ns: u64,
+    /// Its input (an index into the replay's inputs).
+    input: usize,
+    /// The message; taken when it is fed.
+    message: Option<Box<dyn AnyMessage>>,
+}
+
 /// Replays the stage `args` names and compares its outputs with the recorded ones.
 pub fn replay(args: &ReplayArgs) -> Result<ReplayReport, ReplayError> {
     let started = Instant::now();
@@ -509,7 +522,7 @@ pub fn replay(args: &ReplayArgs) -> Result<ReplayReport, ReplayError> {
     let read_services: BTreeSet<&str> = recording.entry("read_services")?.lines().collect();
 
     // the recorded inputs, decoded, in recorded order
-    let mut fed: Vec<(u64, usize, Option<Box<dyn AnyMessage>>)> = Vec::new();
+    let mut fed: Vec<Fed> = Vec::new();
     let mut index_on_topic: BTreeMap<usize, usize> = BTreeMap::new();
     for message in &recording.messages {
         let topic = &recording.topics[message.topic];
@@ -518,11 +531,15 @@ pub fn replay(args: &ReplayArgs) -> Result<ReplayReport, ReplayError> {
         let decoded = decode_input(inputs[input].1, &message.data).map_err(|source| ReplayError::Decode { topic: topic.clone(), index: *index, source })?;
         *index += 1;
         let decoded = decoded.ok_or_else(|| ReplayError::UnsupportedInput(topic.clone()))?;
-        fed.push((decoded.header().sent_ns, input, Some(decoded)));
+        fed.push(Fed { sent_ns: decoded.header().sent_ns, input, message: Some(decoded) });
     }
 
     // the host: the fresh stage, the readers its outputs had, a tap writing its outputs
     let out_path = args.out.clone().unwrap_or_else(|| default_output(&args.file, args.agent, args.stage));
+    let same_file = |a: &Path, b: &Path| a.canonicalize().ok().zip(b.canonicalize().ok()).is_some_and(|(a, b)| a == b);
+    if same_file(&out_path, &args.file) {
+        return Err(ReplayError::OutputIsInput(out_path));
+    }
     let output_error = |source: anyhow::Error| ReplayError::Output { path: out_path.clone(), source };
     let writer = Rc::new(RefCell::new(FlightRecorder::create(&out_path, belief_interval_s).map_err(output_error)?));
     let mut host = runtime::memory::InProcess::new();
@@ -545,12 +562,12 @@ pub fn replay(args: &ReplayArgs) -> Result<ReplayReport, ReplayError> {
     let (mut next_fed, mut next_tick, mut ticks_run) = (0, 0, 0);
     let mut now = ticks[0];
     loop {
-        while let Some((sent_ns, input, message)) = fed.get_mut(next_fed) {
-            if *sent_ns >= now {
+        while let Some(next) = fed.get_mut(next_fed) {
+            if next.sent_ns >= now {
                 break;
             }
-            if let Some(message) = message.take() {
-                host.inject(&inputs[*input].0, message);
+            if let Some(message) = next.message.take() {
+                host.inject(&inputs[next.input].0, message);
             }
             next_fed += 1;
         }

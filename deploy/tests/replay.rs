@@ -135,6 +135,10 @@ fn a_replayed_stage_gives_back_its_recorded_outputs_and_a_changed_config_other_o
     assert_eq!(code, Some(1), "{stderr}");
     assert!(stderr.contains("no config of robot 7's estimator"), "{stderr}");
     let bytes = std::fs::read(&file).expect("recording");
+    let (code, stderr) = replay(&[&file_arg, "--agent", "0", "--stage", "estimator", "--out", &file_arg]).expect_err("out = in");
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(stderr.contains("is the recording itself"), "{stderr}");
+    assert!(std::fs::read(&file).expect("recording") == bytes, "the recording was changed");
     let cut = base.join("cut.mcap");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).expect("write cut");
     let cut_arg = cut.display().to_string();
