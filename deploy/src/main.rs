@@ -61,8 +61,9 @@ enum Command {
     /// recorded config (or --config); writes its outputs to a new MCAP file and reports how they
     /// differ from the recorded ones, and for the estimator when its estimate first met the
     /// success criterion, replayed and recorded. Stages: estimator and waypoint_optimizer (the
-    /// MI planner); the stage starts fresh at the recording's start; the stage code is this
-    /// binary's (replaying another binary is not supported yet).
+    /// MI planner); the stage starts fresh at the recording's start; open loop (the recorded
+    /// inputs do not react to the replayed outputs); the stage code is this binary's
+    /// (replaying another binary, `--bin`, is not supported yet).
     Replay(replay::ReplayArgs),
     /// Run a benchmark and print its figures.
     Bench {

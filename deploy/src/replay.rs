@@ -22,6 +22,11 @@
 //! met the success criterion (eq 34-35 on this robot's own estimate, the recording's bounds and
 //! confirmation window, the recorded ground truth), replayed and recorded.
 //!
+//! A replay is open loop: the recorded inputs do not react to the replayed outputs. Arrays the
+//! recorder cut to their valid count (a clustered belief's centroids) are zero beyond it here;
+//! the stages read only the valid part. The belief's opaque filter state is not recorded, and
+//! needs not be: the estimator's belief is its own output, not an input fed from the recording.
+//!
 //! Limits: only the estimator and the MI waypoint optimizer; only recordings of in-process
 //! missions (no multi-process recorder yet); the stage code is this binary's (another binary,
 //! `--bin`, is not supported yet); an input with a non-finite number (written as JSON `null`)
@@ -477,6 +482,9 @@ fn build_stage(
             (Box::new(stage), Some(seed))
         }
         ReplayStage::WaypointOptimizer => {
+            if args.seed.is_some() {
+                return Err(build("--seed: the waypoint optimizer draws no random numbers".to_string()));
+            }
             let config: waypoint_optimizer::stage::StageConfig = config(args, text.as_deref(), &attachment)?;
             let stage = waypoint_optimizer::stage::WaypointOptimizerStage::new(config, args.agent, ports).map_err(|e| build(e.to_string()))?;
             (Box::new(stage), None)
@@ -695,7 +703,14 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<()> {
         print!("{}", String::from_utf8_lossy(text));
         return Ok(());
     }
-    let report = replay(args).with_context(|| format!("replaying robot {}'s {} from {}", args.agent, args.stage.kind().name(), args.file.display()))?;
+    let report = match replay(args) {
+        Ok(report) => report,
+        // a bad --config exits with the config code (2), as a stage binary's does
+        Err(ReplayError::Config(e)) => return Err(e.into()),
+        Err(e) => {
+            return Err(anyhow::Error::new(e).context(format!("replaying robot {}'s {} from {}", args.agent, args.stage.kind().name(), args.file.display())))
+        }
+    };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(());

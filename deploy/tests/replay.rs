@@ -130,6 +130,14 @@ fn a_replayed_stage_gives_back_its_recorded_outputs_and_a_changed_config_other_o
     assert_eq!(report["identical"], false, "{report:#}");
     assert_eq!(report["outputs"][0]["identical"], false, "{report:#}");
 
+    // a config with an unknown key: the config exit code, naming the key
+    let bad = base.join("bad.toml");
+    std::fs::write(&bad, "no_such_key = 1\n").expect("write bad config");
+    let bad_arg = bad.display().to_string();
+    let (code, stderr) = replay(&[&file_arg, "--agent", "0", "--stage", "estimator", "--config", &bad_arg, "--out", &estimator_out]).expect_err("bad config");
+    assert_eq!(code, Some(2), "{stderr}");
+    assert!(stderr.contains("no_such_key"), "{stderr}");
+
     // a robot the mission did not have, and a cut-short recording: clear errors
     let (code, stderr) = replay(&[&file_arg, "--agent", "7", "--stage", "estimator", "--out", &estimator_out]).expect_err("no robot 7");
     assert_eq!(code, Some(1), "{stderr}");
