@@ -303,6 +303,9 @@ fn header_of(h: &recording::HeaderJson) -> ipc_types::Header {
     ipc_types::Header { agent: h.agent, epoch: h.epoch, seq: h.seq, stamp_ns: h.stamp_ns, origin_ns: h.origin_ns, sent_ns: h.sent_ns }
 }
 
+/// The topics [`decode_input`] decodes: every input of the replayable stages.
+const DECODED_TOPICS: &[&str] = &["measurement", "team_measurement", "mle_in", "vehicle_state", "neighbor_state", "clustered_belief"];
+
 /// Decodes a recorded message of topic `topic_name` (a [`ipc_types::Topic::NAME`]) into the
 /// message the stage read. `Ok(None)`: no decoder for that topic.
 fn decode_input(topic_name: &str, data: &[u8]) -> Result<Option<Box<dyn AnyMessage>>, serde_json::Error> {
@@ -512,7 +515,7 @@ pub fn replay(args: &ReplayArgs) -> Result<ReplayReport, ReplayError> {
     let inputs: Vec<(String, &'static str)> =
         declared.inputs().filter(|p| !outputs.iter().any(|o| o == p.service_name)).map(|p| (p.service_name.to_string(), p.topic_name)).collect();
     let truth_topic = recording::topic_of(&ipc_types::service_name::<GroundTruthTopic>(0));
-    if let Some((service, _)) = inputs.iter().find(|(_, name)| decode_input(name, b"").is_ok_and(|d| d.is_none())) {
+    if let Some((service, _)) = inputs.iter().find(|(_, name)| !DECODED_TOPICS.contains(name)) {
         return Err(ReplayError::UnsupportedInput(recording::topic_of(service)));
     }
     let mut wanted: BTreeSet<String> = inputs.iter().map(|(s, _)| s).chain(&outputs).map(|s| recording::topic_of(s)).collect();
@@ -814,6 +817,7 @@ mod tests {
             stage.declare_ports(0, &mut ports);
             let outputs = ports.output_names();
             for p in ports.inputs().filter(|p| !outputs.iter().any(|o| o == p.service_name)) {
+                assert!(DECODED_TOPICS.contains(&p.topic_name), "{:?}: {}", stage, p.topic_name);
                 // an empty body is a decode error, not "no decoder"
                 assert!(decode_input(p.topic_name, b"").is_err(), "{:?}: {}", stage, p.topic_name);
             }
