@@ -49,12 +49,17 @@ pub fn markdown(done: &[(StudyCell, Summary)]) -> String {
     let mut out = String::new();
     if let Some((_, first)) = done.first() {
         let c = &first.campaign;
+        // a partial merge holds fewer trials than the campaign was set to run: say how many
+        let counts: Vec<usize> = done.iter().flat_map(|(_, s)| s.planners.values().map(|p| p.trials)).collect();
+        let (fewest, most) = (counts.iter().copied().min().unwrap_or(0), counts.iter().copied().max().unwrap_or(0));
+        let held = if fewest == most { fewest.to_string() } else { format!("{fewest}-{most}") };
+        let partial =
+            if most as u64 == c.trials { String::new() } else { format!(" (a partial merge of a study set to {})", c.trials) };
         let _ = writeln!(
             out,
-            "Commit `{}`; {} trials per planner per cell (campaign seed {}), {} particles per robot, {:.0} s trials, \
+            "Commit `{}`; {held} trials per planner per cell{partial} (campaign seed {}), {} particles per robot, {:.0} s trials, \
              {:.0} s confirmation. Each figure is given for {} in this order.\n",
             c.commit,
-            c.trials,
             c.seed,
             c.particles,
             c.duration_s,
@@ -112,10 +117,16 @@ mod tests {
         }
         let study = <Study as clap::Parser>::try_parse_from(["demait-study", "--trials", "4"]).unwrap().run;
         let info = crate::campaign::Cell::prepare("rate-a".into(), cell.run_args(&study)).unwrap().info;
-        let summary = Summary { campaign: info, planners: [("raster".to_string(), raster), ("mi".to_string(), mi)].into() };
+        let planners: std::collections::BTreeMap<String, PlannerSummary> =
+            [("raster".to_string(), raster), ("mi".to_string(), mi)].into();
+        let partial = Summary { campaign: crate::campaign::CampaignInfo { trials: 10, ..info.clone() }, planners: planners.clone() };
+        let partial_table = markdown(&[(cell.clone(), partial)]);
+        assert!(partial_table.contains("; 4 trials per planner per cell (a partial merge of a study set to 10)"), "{partial_table}");
+        let summary = Summary { campaign: info, planners };
         let table = markdown(&[(cell, summary)]);
         let lines: Vec<&str> = table.lines().collect();
         assert!(lines[0].contains("mi · raster"), "{}", lines[0]);
+        assert!(lines[0].contains("; 4 trials per planner per cell"), "{}", lines[0]);
         let row = lines.iter().find(|l| l.starts_with("| rate-a |")).expect("a row for rate-a");
         assert_eq!(*row, "| rate-a | 5 | 50 × 50 | 3/4 · 3/4 | 120 · 300 | never · 400 | 2/4 · 2/4 | 1/4 · 1/4 | 0/4 · 0/4 |");
     }
