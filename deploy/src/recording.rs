@@ -466,6 +466,12 @@ impl From<&Header> for HeaderJson {
     }
 }
 
+impl From<&HeaderJson> for Header {
+    fn from(h: &HeaderJson) -> Self {
+        Self { agent: h.agent, epoch: h.epoch, seq: h.seq, stamp_ns: h.stamp_ns, origin_ns: h.origin_ns, sent_ns: h.sent_ns }
+    }
+}
+
 /// The first `count` items of `items` (all of them when `count` is larger).
 fn valid<T>(items: &[T], count: u32) -> &[T] {
     &items[..(count as usize).min(items.len())]

@@ -299,10 +299,6 @@ struct GroundTruthIn {
     source: [f64; ipc_types::SOURCE_TERMS],
 }
 
-fn header_of(h: &recording::HeaderJson) -> ipc_types::Header {
-    ipc_types::Header { agent: h.agent, epoch: h.epoch, seq: h.seq, stamp_ns: h.stamp_ns, origin_ns: h.origin_ns, sent_ns: h.sent_ns }
-}
-
 /// The topics [`decode_input`] decodes: every input of the replayable stages.
 const DECODED_TOPICS: &[&str] = &["measurement", "team_measurement", "mle_in", "vehicle_state", "neighbor_state", "clustered_belief"];
 
@@ -314,7 +310,7 @@ fn decode_input(topic_name: &str, data: &[u8]) -> Result<Option<Box<dyn AnyMessa
             let j: recording::MeasurementJson = serde_json::from_slice(data)?;
             let mut m = ipc_types::boxed_zeroed::<Measurement>();
             *m = Measurement {
-                header: header_of(&j.header),
+                header: ipc_types::Header::from(&j.header),
                 sensor_kind: j.sensor_kind,
                 flags: j.flags,
                 position_m: j.position_m,
@@ -327,14 +323,14 @@ fn decode_input(topic_name: &str, data: &[u8]) -> Result<Option<Box<dyn AnyMessa
         "mle_in" => {
             let j: recording::MleShareJson = serde_json::from_slice(data)?;
             let mut m = ipc_types::boxed_zeroed::<MleShare>();
-            *m = MleShare { header: header_of(&j.header), particle: j.particle };
+            *m = MleShare { header: ipc_types::Header::from(&j.header), particle: j.particle };
             m
         }
         "vehicle_state" => {
             let j: recording::VehicleStateJson = serde_json::from_slice(data)?;
             let mut m = ipc_types::boxed_zeroed::<VehicleState>();
             *m = VehicleState {
-                header: header_of(&j.header),
+                header: ipc_types::Header::from(&j.header),
                 position_m: j.position_m,
                 velocity_m_s: j.velocity_m_s,
                 attitude_wxyz: j.attitude_wxyz,
@@ -347,13 +343,13 @@ fn decode_input(topic_name: &str, data: &[u8]) -> Result<Option<Box<dyn AnyMessa
         "neighbor_state" => {
             let j: recording::NeighborStateJson = serde_json::from_slice(data)?;
             let mut m = ipc_types::boxed_zeroed::<NeighborState>();
-            *m = NeighborState { header: header_of(&j.header), position_m: j.position_m, velocity_m_s: j.velocity_m_s };
+            *m = NeighborState { header: ipc_types::Header::from(&j.header), position_m: j.position_m, velocity_m_s: j.velocity_m_s };
             m
         }
         "clustered_belief" => {
             let j: ClusteredBeliefIn = serde_json::from_slice(data)?;
             let mut m = ipc_types::boxed_zeroed::<ClusteredBelief>();
-            m.header = header_of(&j.header);
+            m.header = ipc_types::Header::from(&j.header);
             // the recorder cut the arrays to the count; a longer count than the arrays (or the
             // message) can hold keeps what fits, as the stage would see it
             m.cluster_count = j.cluster_count;
@@ -400,8 +396,8 @@ pub struct Difference {
 pub struct FoundComparison {
     /// The true source position (m), from the recorded ground truth.
     pub truth_m: [f64; 3],
-    /// Error bound (m), spread bound (m) and confirmation window (s) of the recording.
-    pub criterion: [f64; 3],
+    /// The recording's success criterion.
+    pub criterion: SuccessCriterion,
     /// Start of the first confirmed window of the recorded estimates (s); `None`: never.
     pub recorded_found_s: Option<f64>,
     /// The same for the replayed estimates.
@@ -686,7 +682,7 @@ fn found_times(recorded: &Recording, replayed: &Recording, agent: u32, truth_top
     let truth_m = [truth.source[0], truth.source[1], truth.source[2]];
     Ok(Some(FoundComparison {
         truth_m,
-        criterion: [criterion.error_bound_m, criterion.std_bound_m, criterion.confirmation_s],
+        criterion,
         recorded_found_s: estimates(recorded, &topic)?.time_to_success_s(truth_m, criterion, end_ns),
         replayed_found_s: estimates(replayed, &topic)?.time_to_success_s(truth_m, criterion, end_ns),
     }))
@@ -747,9 +743,9 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<()> {
     if let Some(f) = &report.found {
         println!(
             "found (this robot's estimate: error < {} m and σ < {} m for {} s): recorded {}, replayed {}",
-            f.criterion[0],
-            f.criterion[1],
-            f.criterion[2],
+            f.criterion.error_bound_m,
+            f.criterion.std_bound_m,
+            f.criterion.confirmation_s,
             seconds(f.recorded_found_s),
             seconds(f.replayed_found_s)
         );

@@ -29,7 +29,7 @@ pub struct TimelinePoint {
 }
 
 /// Settings of the success criterion.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct SuccessCriterion {
     /// Error bound of eq 34 (m).
     pub error_bound_m: f64,
