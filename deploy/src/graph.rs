@@ -10,7 +10,7 @@
 //! Validation (as a dataflow descriptor is checked before it runs):
 //! * an input that no process of the launch publishes is an error
 //!   ([`ValidationError::Unpublished`], naming each such process, topic and robot);
-//! * an output that no process of the launch reads is a warning ([`UnreadOutput`]): it may be
+//! * an output that no process of the launch reads is a warning ([`UnmatchedPort`]): it may be
 //!   read outside the launch (the mission reads every `estimate` and `sim/ground_truth`).
 //!
 //! [`StageGraph::mermaid`] draws it as a Mermaid `flowchart LR`, one node per process or per
@@ -219,10 +219,22 @@ pub enum BuildError {
     },
 }
 
-/// An input no process of the launch publishes.
+/// Which end of a connection a port is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PortDirection {
+    /// The process reads the service.
+    Input,
+    /// The process publishes the service.
+    Output,
+}
+
+/// A port with nothing at the other end in the launch: an input no process publishes (an
+/// error) or an output no process reads (a warning: a reader may be outside the launch).
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct UnpublishedInput {
-    /// The reading process.
+pub struct UnmatchedPort {
+    /// Whether the process reads or publishes the service.
+    pub direction: PortDirection,
+    /// The process.
     pub process: String,
     /// The topic.
     pub topic: &'static str,
@@ -232,41 +244,23 @@ pub struct UnpublishedInput {
     pub service: String,
 }
 
-impl std::fmt::Display for UnpublishedInput {
+impl std::fmt::Display for UnmatchedPort {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "process {:?} reads {:?}", self.process, self.topic)?;
-        match self.agent {
-            Some(agent) => write!(f, " of robot {agent}")?,
-            None => write!(f, " (team-wide)")?,
+        let verb = match self.direction {
+            PortDirection::Input => "reads",
+            PortDirection::Output => "publishes",
+        };
+        write!(f, "process {:?} {verb} {:?}", self.process, self.topic)?;
+        match (self.agent, self.direction) {
+            (Some(agent), _) => write!(f, " of robot {agent}")?,
+            (None, PortDirection::Input) => write!(f, " (team-wide)")?,
+            (None, PortDirection::Output) => {}
         }
-        write!(f, " ({})", self.service)
-    }
-}
-
-/// An output no process of the launch reads (a warning: a reader may be outside the launch).
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct UnreadOutput {
-    /// The publishing process.
-    pub process: String,
-    /// The topic.
-    pub topic: &'static str,
-    /// The robot of a per-robot topic.
-    pub agent: Option<u32>,
-    /// The service name.
-    pub service: String,
-}
-
-impl std::fmt::Display for UnreadOutput {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "process {:?} publishes {:?}", self.process, self.topic)?;
-        if let Some(agent) = self.agent {
-            write!(f, " of robot {agent}")?;
+        write!(f, " ({})", self.service)?;
+        if self.direction == PortDirection::Output {
+            write!(f, ", which no process of the launch file reads")?;
         }
-        write!(
-            f,
-            " ({}), which no process of the launch file reads",
-            self.service
-        )
+        Ok(())
     }
 }
 
@@ -275,7 +269,7 @@ impl std::fmt::Display for UnreadOutput {
 pub enum ValidationError {
     /// Inputs that no process publishes: their stages would wait for them forever.
     #[error("{} input(s) that no process of the launch file publishes:{}", .0.len(), .0.iter().map(|u| format!("\n  {u}")).collect::<String>())]
-    Unpublished(Vec<UnpublishedInput>),
+    Unpublished(Vec<UnmatchedPort>),
 }
 
 /// Reads a file the launch file names (from disk, or from a launch built in memory).
@@ -489,54 +483,37 @@ impl StageGraph {
 
     /// Checks that every input has a publisher in the launch; returns the outputs no process
     /// reads (each also logged as a warning).
-    pub fn validate(&self) -> Result<Vec<UnreadOutput>, ValidationError> {
-        let published = |service: &str| {
-            self.processes
-                .iter()
-                .any(|p| p.outputs.iter().any(|o| o.service == service))
-        };
-        let read = |service: &str| {
-            self.processes
-                .iter()
-                .any(|p| p.inputs.iter().any(|i| i.service == service))
-        };
-        let unpublished: Vec<UnpublishedInput> = self
-            .processes
-            .iter()
-            .flat_map(|p| {
-                p.inputs
-                    .iter()
-                    .filter(|i| !published(&i.service))
-                    .map(|i| UnpublishedInput {
-                        process: p.name.clone(),
-                        topic: i.topic,
-                        agent: i.agent,
-                        service: i.service.clone(),
-                    })
-            })
-            .collect();
+    pub fn validate(&self) -> Result<Vec<UnmatchedPort>, ValidationError> {
+        let unpublished = self.unmatched(PortDirection::Input);
         if !unpublished.is_empty() {
             return Err(ValidationError::Unpublished(unpublished));
         }
-        let unread: Vec<UnreadOutput> = self
-            .processes
-            .iter()
-            .flat_map(|p| {
-                p.outputs
-                    .iter()
-                    .filter(|o| !read(&o.service))
-                    .map(|o| UnreadOutput {
-                        process: p.name.clone(),
-                        topic: o.topic,
-                        agent: o.agent,
-                        service: o.service.clone(),
-                    })
-            })
-            .collect();
+        let unread = self.unmatched(PortDirection::Output);
         for u in &unread {
             tracing::warn!(process = %u.process, topic = u.topic, agent = ?u.agent, service = %u.service, "output no process of the launch file reads");
         }
         Ok(unread)
+    }
+
+    /// The ports of `direction` whose service no process of the launch has at the other end.
+    fn unmatched(&self, direction: PortDirection) -> Vec<UnmatchedPort> {
+        let (ends, others): (fn(&ProcessNode) -> &[Port], fn(&ProcessNode) -> &[Port]) = match direction {
+            PortDirection::Input => (|p| &p.inputs, |p| &p.outputs),
+            PortDirection::Output => (|p| &p.outputs, |p| &p.inputs),
+        };
+        let matched = |service: &str| self.processes.iter().any(|p| others(p).iter().any(|o| o.service == service));
+        self.processes
+            .iter()
+            .flat_map(|p| {
+                ends(p).iter().filter(|port| !matched(&port.service)).map(|port| UnmatchedPort {
+                    direction,
+                    process: p.name.clone(),
+                    topic: port.topic,
+                    agent: port.agent,
+                    service: port.service.clone(),
+                })
+            })
+            .collect()
     }
 
     /// The graph as a Mermaid `flowchart LR` (see the module docs), ending in a newline.
