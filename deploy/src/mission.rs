@@ -76,6 +76,15 @@ pub struct MissionArgs {
     /// optimizer's `max_evaluations`, default its own, 30).
     #[arg(long, value_name = "N")]
     pub optimizer_max_evaluations: Option<u32>,
+    /// How the estimator takes a reading's count about eq 8's mean (its `count_model`; default
+    /// its own): `poisson` (eq 12) or `negative-binomial:SHAPE`, variance μ + μ²/SHAPE.
+    #[arg(long, value_name = "MODEL")]
+    pub estimator_count_model: Option<estimator::CountModel>,
+    /// Where each solve of the MI planner starts (the waypoint optimizer's `initial_guess`;
+    /// default its own): `nearest` (each robot's nearest-centroid chain, section 4.3.4) or
+    /// `nearest-or-heaviest` (or, where it raises eq 23's objective, a chain from a heavy cluster).
+    #[arg(long, value_name = "GUESS")]
+    pub optimizer_initial_guess: Option<waypoint_optimizer::optimizer::InitialGuess>,
     /// Write the stage-step tracing spans as Chrome-trace / Perfetto JSON to this file (each
     /// stage process writes DIR/trace/<process>.json; they are merged onto one time axis here).
     #[arg(long, value_name = "FILE")]
@@ -188,6 +197,10 @@ pub struct StageOverrides {
     pub replanning_rate_hz: Option<f64>,
     /// The waypoint optimizer's `max_evaluations`.
     pub optimizer_max_evaluations: Option<u32>,
+    /// The estimator's `count_model`.
+    pub count_model: Option<estimator::CountModel>,
+    /// The waypoint optimizer's `initial_guess`.
+    pub initial_guess: Option<waypoint_optimizer::optimizer::InitialGuess>,
 }
 
 impl MissionArgs {
@@ -199,6 +212,8 @@ impl MissionArgs {
             walk_per_interval_s: self.estimator_walk_interval_s,
             replanning_rate_hz: self.replanning_rate_hz,
             optimizer_max_evaluations: self.optimizer_max_evaluations,
+            count_model: self.estimator_count_model,
+            initial_guess: self.optimizer_initial_guess,
         }
     }
 }
@@ -262,6 +277,9 @@ pub fn robot_configs(scenario: &sim::world::Scenario, agent: u32, ports: Ports, 
     if let Some(s) = overrides.walk_per_interval_s {
         estimator.filter.random_walk.per_interval_s = s;
     }
+    if let Some(model) = overrides.count_model {
+        estimator.filter.count_model = model;
+    }
     let mut waypoints = waypoint_optimizer::stage::StageConfig::default();
     waypoints.optimizer.area_min_m = lo;
     waypoints.optimizer.area_max_m = hi;
@@ -290,6 +308,9 @@ pub fn robot_configs(scenario: &sim::world::Scenario, agent: u32, ports: Ports, 
     }
     if let Some(n) = overrides.optimizer_max_evaluations {
         waypoints.optimizer.max_evaluations = n;
+    }
+    if let Some(guess) = overrides.initial_guess {
+        waypoints.optimizer.initial_guess = guess;
     }
     let mut radio = radio_gateway::stage::StageConfig::default();
     radio.link = radio_gateway::stage::LinkConfig::Simulator { base_port: ports.radio };

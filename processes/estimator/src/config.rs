@@ -4,6 +4,7 @@ use gas_model::{PlumeModel, SensorLag, SOURCE_TERM_COUNT};
 use serde::{Deserialize, Serialize};
 
 use crate::kmeans::ClusterFeatures;
+use crate::likelihood::CountModel;
 use crate::{MAX_CLUSTERS, MAX_PARTICLES};
 
 /// Uniform prior over α = [x_s, y_s, z_s, Q, v, θ, D, τ]: per-term lower and upper bounds.
@@ -228,6 +229,8 @@ pub struct Config {
     pub sensor_dynamics: bool,
     /// The plume model (sensor radius a of eq 8, also the lower bound on r).
     pub plume: PlumeModel,
+    /// How an observed count is distributed about eq 8's mean (eq 12's 𝒫; see `CountModel`).
+    pub count_model: CountModel,
     /// Floor on the Poisson mean (encounters per sample): keeps ln P finite when a particle
     /// predicts nothing. 1e-12: a count of 1 then costs ln(1e-12) ≈ −28 per observation, strong
     /// evidence against that particle without −∞.
@@ -305,6 +308,7 @@ impl Default for Config {
             mps: default_mps(),
             sensor_dynamics: false,
             plume: PlumeModel::default(),
+            count_model: CountModel::Poisson,
             min_expected_count: 1e-12,
             count_dead_band: 0.5,
             max_value: 1e6,
@@ -400,6 +404,11 @@ impl Config {
             && self.height_range_m[0] <= self.height_range_m[1])
         {
             return Err(ConfigError::Parameter("height_range_m"));
+        }
+        if let CountModel::NegativeBinomial { shape } = self.count_model {
+            if !(shape.is_finite() && shape > 0.0) {
+                return Err(ConfigError::Parameter("count_model.shape"));
+            }
         }
         if !self.collapse_log_likelihood_per_observation.is_finite() {
             return Err(ConfigError::Parameter("collapse_log_likelihood_per_observation"));

@@ -642,6 +642,7 @@ impl ParticleFilter {
         chi_previous: Option<[f64; 3]>,
     ) -> Vec<f64> {
         let plume = self.config.plume;
+        let count_model = self.config.count_model;
         let min = self.config.min_expected_count;
         let ln_min = min.ln();
         let std = self.config.max_location_std_m;
@@ -651,7 +652,7 @@ impl ParticleFilter {
             .zip(particles.par_chunks(PARALLEL_CHUNK).zip(trig.par_chunks(PARALLEL_CHUNK)))
             .for_each(|(out, (particles, trig))| {
                 let columns = likelihood::ParticleColumns::new(particles, trig);
-                likelihood::poisson_log_likelihood_columns(&plume, &columns, prepared, min, ln_min, out);
+                likelihood::count_log_likelihood_columns(&plume, &columns, prepared, count_model, min, ln_min, out);
                 for (o, alpha) in out.iter_mut().zip(particles) {
                     let mut ll = *o;
                     if let Some(chi) = chi_now {

@@ -28,6 +28,7 @@ pub mod tool;
 pub use config::{Config, ConfigError, LocationTermMode, PriorRanges, RandomWalk, SensorConfig};
 pub use filter::{Counters, Estimate, ParticleFilter, ShareError, UpdateOutput};
 pub use kmeans::{ClusterFeatures, ClusteredBelief};
+pub use likelihood::CountModel;
 pub use observation::{Observation, RejectReason, SensorKind};
 pub use snapshot::{FilterSnapshot, RestoreError};
 

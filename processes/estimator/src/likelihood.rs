@@ -70,6 +70,78 @@ impl PreparedObservation {
     }
 }
 
+/// How an observed count is distributed about the model's mean μ: eq 12's 𝒫.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum CountModel {
+    /// Poisson, as eq 12: the variance equals the mean.
+    #[default]
+    Poisson,
+    /// Negative binomial (a Poisson whose rate is Gamma-distributed about μ): variance
+    /// μ + μ²/shape. It gives a reading far above or below μ a heavier tail than the Poisson,
+    /// as the encounters of an intermittent plume have: a gust that carries a dense filament far
+    /// downwind, a minute of clean air on the plume's axis. `shape` → ∞ is the Poisson.
+    NegativeBinomial {
+        /// r > 0: the smaller, the more the encounter rate itself fluctuates.
+        shape: f64,
+    },
+}
+
+impl std::str::FromStr for CountModel {
+    type Err = String;
+
+    /// `poisson` or `negative-binomial:SHAPE` (SHAPE > 0), as the command lines take it.
+    fn from_str(text: &str) -> Result<Self, Self::Err> {
+        if text == "poisson" {
+            return Ok(Self::Poisson);
+        }
+        let shape = text
+            .strip_prefix("negative-binomial:")
+            .ok_or_else(|| format!("{text:?}: poisson or negative-binomial:SHAPE"))?
+            .parse::<f64>()
+            .map_err(|e| format!("{text:?}: the shape is not a number ({e})"))?;
+        if !(shape.is_finite() && shape > 0.0) {
+            return Err(format!("{text:?}: the shape must be positive and finite"));
+        }
+        Ok(Self::NegativeBinomial { shape })
+    }
+}
+
+impl std::fmt::Display for CountModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Poisson => write!(f, "poisson"),
+            Self::NegativeBinomial { shape } => write!(f, "negative-binomial:{shape}"),
+        }
+    }
+}
+
+/// The per-observation constants of a [`CountModel`]: for the negative binomial,
+/// `lnΓ(k + r) − lnΓ(r) − ln k! + r ln r` and r.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct NegativeBinomialTerms {
+    shape: f64,
+    ln_constant: f64,
+}
+
+impl NegativeBinomialTerms {
+    fn new(count: u64, shape: f64) -> Self {
+        Self { shape, ln_constant: gas_model::negative_binomial_ln_constant(count, shape) + shape * shape.ln() }
+    }
+
+    /// `ln NB(k; μ, r)` from `ln μ` and μ (k > 0).
+    #[inline(always)]
+    fn ln_pmf_positive(&self, count: f64, ln_mu: f64, mu: f64, ln: impl Fn(f64) -> f64) -> f64 {
+        self.ln_constant + count * ln_mu - (count + self.shape) * ln(self.shape + mu)
+    }
+
+    /// `ln NB(0; μ, r) = −r ln(1 + μ/r)`.
+    #[inline(always)]
+    fn ln_pmf_zero(&self, mu: f64, ln: impl Fn(f64) -> f64) -> f64 {
+        -self.shape * ln(1.0 + mu / self.shape)
+    }
+}
+
 /// Per-particle constants of eq 8–9.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct ParticleTerms {
@@ -316,6 +388,97 @@ gas_model::fma_dispatch!(
     )
 );
 
+/// Σ_r ln NB(⌈z_r⌉; μ_r(α), shape) for every particle of a chunk, written into `out`: the
+/// negative-binomial [`CountModel`] in place of eq 12's Poisson, with the same μ_r as
+/// [`poisson_columns_generic`] (eq 8, eq 11 when lagged, the floor `min_expected_count`) and the
+/// same loop structure.
+#[inline(always)]
+fn negative_binomial_columns_generic(
+    plume: &PlumeModel,
+    p: &ParticleColumns,
+    observations: &[PreparedObservation],
+    shape: f64,
+    min_expected_count: f64,
+    ln_min_expected_count: f64,
+    out: &mut [f64],
+) {
+    use gas_model::fastmath::{exp, ln};
+    let n = out.len().min(p.x.len());
+    let out = &mut out[..n];
+    out.fill(0.0);
+    let a = plume.sensor_radius_m;
+    let ln_a = a.ln();
+    let (x, y, z) = (&p.x[..n], &p.y[..n], &p.z[..n]);
+    let (q, ln_q, il) = (&p.q[..n], &p.ln_q[..n], &p.inverse_lambda[..n]);
+    let (kc, ks) = (&p.k_cos[..n], &p.k_sin[..n]);
+    for o in observations {
+        let [ox, oy, oz] = o.position_m;
+        let count = o.count as f64;
+        let period = o.sample_period_s;
+        let ln_period = o.ln_sample_period;
+        let terms = NegativeBinomialTerms::new(o.count, shape);
+        let geometry = |i: usize| geometry(a, [ox, oy, oz], x[i], y[i], z[i], kc[i], ks[i], il[i]);
+        match o.lag {
+            None if o.count == 0 => {
+                for i in 0..n {
+                    let (_, r, outside, exponent) = geometry(i);
+                    let prefactor = if outside { a * q[i] / r } else { q[i] };
+                    let mu = ((prefactor * period) * exp(exponent)).max(min_expected_count);
+                    out[i] += terms.ln_pmf_zero(mu, ln);
+                }
+            }
+            None => {
+                for i in 0..n {
+                    let (r2, _, outside, exponent) = geometry(i);
+                    let ln_prefactor = if outside { ln_a + ln_q[i] - 0.5 * ln(r2) } else { ln_q[i] };
+                    let ln_mu = (ln_prefactor + exponent + ln_period).max(ln_min_expected_count);
+                    out[i] += terms.ln_pmf_positive(count, ln_mu, exp(ln_mu), ln);
+                }
+            }
+            Some(lag) => {
+                for i in 0..n {
+                    let (_, r, outside, exponent) = geometry(i);
+                    let prefactor = if outside { a * q[i] / r } else { q[i] };
+                    let mu = lag.output(prefactor * period * exp(exponent)).max(min_expected_count);
+                    out[i] += if o.count == 0 { terms.ln_pmf_zero(mu, ln) } else { terms.ln_pmf_positive(count, ln(mu), mu, ln) };
+                }
+            }
+        }
+    }
+}
+
+gas_model::fma_dispatch!(
+    /// [`negative_binomial_columns_generic`], compiled for AVX2/FMA when the CPU has them.
+    fn negative_binomial_log_likelihood_columns via negative_binomial_columns_avx2 = negative_binomial_columns_generic(
+        plume: &PlumeModel,
+        p: &ParticleColumns,
+        observations: &[PreparedObservation],
+        shape: f64,
+        min_expected_count: f64,
+        ln_min_expected_count: f64,
+        out: &mut [f64],
+    )
+);
+
+/// Σ_r ln 𝒫(⌈z_r⌉; μ_r(α)) for every particle of a chunk under `model` (the count part of
+/// eq 12), written into `out`.
+pub fn count_log_likelihood_columns(
+    plume: &PlumeModel,
+    p: &ParticleColumns,
+    observations: &[PreparedObservation],
+    model: CountModel,
+    min_expected_count: f64,
+    ln_min_expected_count: f64,
+    out: &mut [f64],
+) {
+    match model {
+        CountModel::Poisson => poisson_log_likelihood_columns(plume, p, observations, min_expected_count, ln_min_expected_count, out),
+        CountModel::NegativeBinomial { shape } => {
+            negative_binomial_log_likelihood_columns(plume, p, observations, shape, min_expected_count, ln_min_expected_count, out)
+        }
+    }
+}
+
 /// The constant −Σ_j ln(γ_j √(2π)) of the location term (independent of the particle).
 #[inline]
 pub fn location_normalization(std_m: &[f64; 3]) -> f64 {
@@ -360,6 +523,20 @@ pub fn reference_log_likelihood(
     observations: &[(Observation3, Option<(SensorLag, f64, f64)>)],
     min_expected_count: f64,
 ) -> f64 {
+    reference_log_likelihood_under(CountModel::Poisson, plume, alpha, chi_m, std_m, observations, min_expected_count)
+}
+
+/// [`reference_log_likelihood`] with the count distributed as `model` (for the negative
+/// binomial, `gas_model::negative_binomial_ln_pmf`).
+pub fn reference_log_likelihood_under(
+    model: CountModel,
+    plume: &PlumeModel,
+    alpha: &[f64; SOURCE_TERM_COUNT],
+    chi_m: Option<[f64; 3]>,
+    std_m: &[f64; 3],
+    observations: &[(Observation3, Option<(SensorLag, f64, f64)>)],
+    min_expected_count: f64,
+) -> f64 {
     let mut total = 0.0;
     if let Some(chi) = chi_m {
         let mut s = 0.0;
@@ -376,7 +553,10 @@ pub fn reference_log_likelihood(
             Some((sensor_lag, previous, dt_s)) => sensor_lag.step(*previous, rate_per_sample, *dt_s),
         };
         let count = o.value.max(0.0).ceil() as u64;
-        total += gas_model::poisson_ln_pmf(count, mean, min_expected_count);
+        total += match model {
+            CountModel::Poisson => gas_model::poisson_ln_pmf(count, mean, min_expected_count),
+            CountModel::NegativeBinomial { shape } => gas_model::negative_binomial_ln_pmf(count, mean, shape, min_expected_count),
+        };
     }
     total
 }
@@ -496,6 +676,94 @@ mod tests {
                 let expected = poisson_log_likelihood(&plume, alpha, &observations, 1e-12, 1e-12f64.ln());
                 assert!((got - expected).abs() <= 1e-12 * expected.abs().max(1.0), "{got} vs {expected}");
             }
+        }
+    }
+
+    #[test]
+    fn negative_binomial_columns_match_the_reference() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let plume = PlumeModel::default();
+        let lag = SensorLag { rise_time_constant_s: 3.0, recovery_time_constant_s: 15.0 };
+        let particles: Vec<[f64; 8]> = (0..300)
+            .map(|_| {
+                [rng.gen_range(0.0..50.0), rng.gen_range(0.0..50.0), rng.gen_range(0.0..3.0), rng.gen_range(0.0..1000.0),
+                 rng.gen_range(0.0..10.0), rng.gen_range(0.0..std::f64::consts::TAU), rng.gen_range(0.01..2.5), rng.gen_range(0.01..2.5)]
+            })
+            .collect();
+        let trig: Vec<[f64; 2]> = particles.iter().map(|a| { let (s, c) = a[5].sin_cos(); [s, c] }).collect();
+        let columns = ParticleColumns::new(&particles, &trig);
+        for shape in [0.3, 1.0, 7.0] {
+            for batch in 0..8 {
+                let mut reference = Vec::new();
+                let observations: Vec<PreparedObservation> = (0..1 + batch % 5)
+                    .map(|i| {
+                        let position = if i == 0 && batch % 3 == 0 {
+                            let p = particles[batch];
+                            [p[0] + 0.2 * (batch % 2) as f64, p[1], p[2]]
+                        } else {
+                            [rng.gen_range(-10.0..60.0), rng.gen_range(-10.0..60.0), rng.gen_range(0.0..5.0)]
+                        };
+                        let value: f64 = if rng.gen_bool(0.4) { 0.0 } else { rng.gen_range(0.0..30.0) };
+                        let rate = if rng.gen_bool(0.5) { 2.0 } else { 0.5 };
+                        let lagged = rng.gen_bool(0.5).then(|| (rng.gen_range(0.0..20.0), rng.gen_range(0.0..5.0)));
+                        reference.push((
+                            Observation3 { position_m: position, value: value.ceil(), sample_rate_hz: rate },
+                            lagged.map(|(previous, dt)| (lag, previous, dt)),
+                        ));
+                        PreparedObservation::new(position, value, rate, lagged.map(|(previous, dt)| LagTerm::new(&lag, previous, dt)))
+                    })
+                    .collect();
+                let mut out = vec![0.0; particles.len()];
+                let model = CountModel::NegativeBinomial { shape };
+                count_log_likelihood_columns(&plume, &columns, &observations, model, 1e-12, 1e-12f64.ln(), &mut out);
+                for (alpha, got) in particles.iter().zip(&out) {
+                    let expected = reference_log_likelihood_under(model, &plume, alpha, None, &[1.0; 3], &reference, 1e-12);
+                    assert!((got - expected).abs() <= 1e-9 * expected.abs().max(1.0), "shape {shape}: {got} vs {expected}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn negative_binomial_discriminates_less_on_an_outlying_reading() {
+        // Two particles that differ only in Q, predicting 1 and 14 encounters per 0.5 s sample at
+        // the sensor. A reading of 0 (the plume missed the sensor) or of 14 separates them by
+        // ln P ratios the Poisson makes decisive; the negative binomial of shape 1 by less than
+        // half as much (by hand: 13.0 against 2.0 nats for 0, 23.9 against 6.7 for 14).
+        let plume = PlumeModel::default();
+        let position = [2.0, 0.0, 2.0];
+        let unit = [0.0, 0.0, 2.0, 1.0, 2.0, 0.0, 0.35, 0.75];
+        let per_unit_q = plume.encounter_rate(position, &unit) * 0.5;
+        let with_mean = |mean: f64| {
+            let mut alpha = unit;
+            alpha[3] = mean / per_unit_q;
+            alpha
+        };
+        let particles = [with_mean(1.0), with_mean(14.0)];
+        let trig = [[0.0, 1.0], [0.0, 1.0]];
+        let columns = ParticleColumns::new(&particles, &trig);
+        let separation = |model, count: f64| {
+            let mut out = [0.0; 2];
+            let observation = [PreparedObservation::new(position, count, 2.0, None)];
+            count_log_likelihood_columns(&plume, &columns, &observation, model, 1e-12, 1e-12f64.ln(), &mut out);
+            (out[1] - out[0]).abs()
+        };
+        let shape_one = CountModel::NegativeBinomial { shape: 1.0 };
+        for (count, poisson, negative_binomial) in [(0.0, 13.0, (15.0f64 / 2.0).ln()), (14.0, 14.0 * 14.0f64.ln() - 13.0, 6.72326)] {
+            assert!((separation(CountModel::Poisson, count) - poisson).abs() < 1e-6, "{}", separation(CountModel::Poisson, count));
+            assert!((separation(shape_one, count) - negative_binomial).abs() < 1e-3, "{}", separation(shape_one, count));
+            assert!(separation(shape_one, count) < separation(CountModel::Poisson, count) / 2.0);
+        }
+    }
+
+    #[test]
+    fn count_model_text_round_trips() {
+        for model in [CountModel::Poisson, CountModel::NegativeBinomial { shape: 0.75 }] {
+            assert_eq!(model.to_string().parse::<CountModel>(), Ok(model));
+        }
+        for bad in ["", "normal", "negative-binomial:", "negative-binomial:0", "negative-binomial:-1", "negative-binomial:inf"] {
+            assert!(bad.parse::<CountModel>().is_err(), "{bad}");
         }
     }
 

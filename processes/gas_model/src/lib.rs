@@ -243,6 +243,29 @@ pub fn ln_factorial(k: u64) -> f64 {
     }
 }
 
+/// `ln NB(k; μ, r)` of the negative binomial distribution with mean μ and shape r: the Poisson
+/// of mean λ with λ itself Gamma-distributed (shape r, mean μ), so the variance is μ + μ²/r.
+/// It tends to `poisson_ln_pmf` as r → ∞; a small r models a count whose rate fluctuates, as the
+/// encounters of an intermittent (turbulent) plume do.
+///
+/// `ln NB = lnΓ(k + r) − lnΓ(r) − ln k! + r ln(r / (r + μ)) + k ln(μ / (r + μ))`, with μ floored
+/// at `min_mean` as in [`poisson_ln_pmf`]. `shape` must be positive and finite.
+#[inline]
+pub fn negative_binomial_ln_pmf(k: u64, mean: f64, shape: f64, min_mean: f64) -> f64 {
+    let mu = mean.max(min_mean);
+    negative_binomial_ln_constant(k, shape) + shape * shape.ln() + k as f64 * mu.ln() - (k as f64 + shape) * (shape + mu).ln()
+}
+
+/// The part of [`negative_binomial_ln_pmf`] that does not depend on the mean:
+/// `lnΓ(k + r) − lnΓ(r) − ln k!` (0 for k = 0).
+#[inline]
+pub fn negative_binomial_ln_constant(k: u64, shape: f64) -> f64 {
+    if k == 0 {
+        return 0.0;
+    }
+    libm::lgamma(k as f64 + shape) - libm::lgamma(shape) - ln_factorial(k)
+}
+
 /// Kullback–Leibler divergence between two Poisson distributions, `D(P(μ_i) ‖ P(μ_j))`.
 #[inline]
 pub fn poisson_kl(mean_i: f64, mean_j: f64) -> f64 {
@@ -258,6 +281,42 @@ mod tests {
     use approx::assert_relative_eq;
 
     const TRUTH: [f64; 8] = [25.0, 25.0, 2.5, 500.0, 2.0, 1.5 * std::f64::consts::PI, 0.35, 0.75];
+
+    #[test]
+    fn negative_binomial_sums_to_one_with_its_mean_and_variance() {
+        for (mean, shape) in [(0.3, 0.5), (4.0, 1.0), (20.0, 2.0), (7.5, 50.0)] {
+            let (mut total, mut first, mut second) = (0.0, 0.0, 0.0);
+            for k in 0..20_000u64 {
+                let p = negative_binomial_ln_pmf(k, mean, shape, 1e-300).exp();
+                total += p;
+                first += k as f64 * p;
+                second += (k as f64) * (k as f64) * p;
+            }
+            let variance = second - first * first;
+            assert_relative_eq!(total, 1.0, max_relative = 1e-9);
+            assert_relative_eq!(first, mean, max_relative = 1e-8);
+            assert_relative_eq!(variance, mean + mean * mean / shape, max_relative = 1e-7);
+        }
+    }
+
+    #[test]
+    fn negative_binomial_tends_to_poisson_for_a_large_shape() {
+        for k in [0u64, 1, 3, 10, 40] {
+            let poisson = poisson_ln_pmf(k, 6.0, 1e-12);
+            let nb = negative_binomial_ln_pmf(k, 6.0, 1e9, 1e-12);
+            assert!((poisson - nb).abs() < 1e-6, "k {k}: {poisson} vs {nb}");
+        }
+    }
+
+    #[test]
+    fn negative_binomial_with_shape_one_is_geometric() {
+        // r = 1: P(k) = (1/(1+μ)) (μ/(1+μ))^k
+        let mu: f64 = 2.5;
+        for k in 0..30u64 {
+            let expected = -(1.0 + mu).ln() + k as f64 * (mu / (1.0 + mu)).ln();
+            assert_relative_eq!(negative_binomial_ln_pmf(k, mu, 1.0, 1e-12), expected, epsilon = 1e-10);
+        }
+    }
 
     #[test]
     fn plume_length_matches_hand_computation() {
