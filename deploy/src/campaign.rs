@@ -129,9 +129,6 @@ pub struct CellArgs {
     /// As `demait mission --estimator-count-model`.
     #[arg(long, value_name = "MODEL")]
     pub estimator_count_model: Option<estimator::CountModel>,
-    /// As `demait mission --optimizer-initial-guess`.
-    #[arg(long, value_name = "GUESS")]
-    pub optimizer_initial_guess: Option<waypoint_optimizer::optimizer::InitialGuess>,
     /// Trials run at once (this many workers, each with a one-thread rayon pool for the trial's
     /// inner parallel work; default: the cores).
     #[arg(long)]
@@ -189,10 +186,6 @@ pub struct CampaignInfo {
     /// The estimator's count model, as run (Poisson in files written before it was recorded).
     #[serde(default)]
     pub count_model: estimator::CountModel,
-    /// Where the MI planner's solves start, as run (`nearest` in files written before it was
-    /// recorded).
-    #[serde(default)]
-    pub initial_guess: waypoint_optimizer::optimizer::InitialGuess,
     /// Source terms drawn per trial over Table 2(e)'s ranges.
     pub random_source: bool,
     /// Step of the curves (s).
@@ -364,7 +357,6 @@ fn mission_args(a: &RunArgs, planner: &str, seed: u64) -> Result<MissionArgs> {
     m.replanning_rate_hz = a.cell.replanning_rate_hz;
     m.optimizer_max_evaluations = a.cell.optimizer_max_evaluations;
     m.estimator_count_model = a.cell.estimator_count_model;
-    m.optimizer_initial_guess = a.cell.optimizer_initial_guess;
     m.quiet = true;
     Ok(m)
 }
@@ -520,7 +512,6 @@ impl Cell {
             replanning_rate_hz: stages.waypoints.optimizer.replanning_rate_hz,
             optimizer_max_evaluations: stages.waypoints.optimizer.max_evaluations,
             count_model: stages.estimator.filter.count_model,
-            initial_guess: stages.waypoints.optimizer.initial_guess,
             random_source,
             curve_step_s: summary::CURVE_STEP_S,
         };
@@ -898,7 +889,6 @@ mod tests {
                 replanning_rate_hz: Some(0.5),
                 optimizer_max_evaluations: Some(12),
                 estimator_count_model: Some(estimator::CountModel::NegativeBinomial { shape: 2.0 }),
-                optimizer_initial_guess: Some(waypoint_optimizer::optimizer::InitialGuess::NearestOrHeaviest),
                 jobs: None,
                 duration_s: 60.0,
                 confirm_s: 30.0,
@@ -936,7 +926,6 @@ mod tests {
             (300, 1.5, 0.25, 0.5, 12)
         );
         assert_eq!(overridden.count_model, estimator::CountModel::NegativeBinomial { shape: 2.0 });
-        assert_eq!(overridden.initial_guess, waypoint_optimizer::optimizer::InitialGuess::NearestOrHeaviest);
         // not overridden: the stages' own defaults, as the trials run them
         let mut plain = small_run();
         plain.cell = CellArgs {
@@ -946,7 +935,6 @@ mod tests {
             replanning_rate_hz: None,
             optimizer_max_evaluations: None,
             estimator_count_model: None,
-            optimizer_initial_guess: None,
             ..plain.cell
         };
         let info = Cell::prepare("b".into(), plain).unwrap().info;
@@ -958,7 +946,6 @@ mod tests {
         assert_eq!(info.replanning_rate_hz, optimizer.replanning_rate_hz);
         assert_eq!(info.optimizer_max_evaluations, optimizer.max_evaluations);
         assert_eq!(info.count_model, estimator.filter.count_model);
-        assert_eq!(info.initial_guess, optimizer.initial_guess);
         assert_eq!(info.commit, COMMIT);
         assert!(!COMMIT.is_empty());
     }

@@ -80,11 +80,6 @@ pub struct MissionArgs {
     /// its own): `poisson` (eq 12) or `negative-binomial:SHAPE`, variance μ + μ²/SHAPE.
     #[arg(long, value_name = "MODEL")]
     pub estimator_count_model: Option<estimator::CountModel>,
-    /// Where each solve of the MI planner starts (the waypoint optimizer's `initial_guess`;
-    /// default its own): `nearest` (each robot's nearest-centroid chain, section 4.3.4) or
-    /// `nearest-or-heaviest` (or, where it raises eq 23's objective, a chain from a heavy cluster).
-    #[arg(long, value_name = "GUESS")]
-    pub optimizer_initial_guess: Option<waypoint_optimizer::optimizer::InitialGuess>,
     /// Write the stage-step tracing spans as Chrome-trace / Perfetto JSON to this file (each
     /// stage process writes DIR/trace/<process>.json; they are merged onto one time axis here).
     #[arg(long, value_name = "FILE")]
@@ -199,8 +194,6 @@ pub struct StageOverrides {
     pub optimizer_max_evaluations: Option<u32>,
     /// The estimator's `count_model`.
     pub count_model: Option<estimator::CountModel>,
-    /// The waypoint optimizer's `initial_guess`.
-    pub initial_guess: Option<waypoint_optimizer::optimizer::InitialGuess>,
 }
 
 impl MissionArgs {
@@ -213,7 +206,6 @@ impl MissionArgs {
             replanning_rate_hz: self.replanning_rate_hz,
             optimizer_max_evaluations: self.optimizer_max_evaluations,
             count_model: self.estimator_count_model,
-            initial_guess: self.optimizer_initial_guess,
         }
     }
 }
@@ -308,9 +300,6 @@ pub fn robot_configs(scenario: &sim::world::Scenario, agent: u32, ports: Ports, 
     }
     if let Some(n) = overrides.optimizer_max_evaluations {
         waypoints.optimizer.max_evaluations = n;
-    }
-    if let Some(guess) = overrides.initial_guess {
-        waypoints.optimizer.initial_guess = guess;
     }
     let mut radio = radio_gateway::stage::StageConfig::default();
     radio.link = radio_gateway::stage::LinkConfig::Simulator { base_port: ports.radio };

@@ -20,4 +20,4 @@ pub mod tool;
 
 pub use likelihood::{GaussianBearing, GaussianRange, Likelihood, PoissonChemical, SensorModel};
 pub use mutual_information::{mutual_information, mutual_information_and_gradient, ClusterBelief, Workspace};
-pub use optimizer::{AgentId, Config, InitialGuess, OptimizerAlgorithm, Plan, PlanError, Teammate, WaypointOptimizer};
+pub use optimizer::{AgentId, Config, OptimizerAlgorithm, Plan, PlanError, Teammate, WaypointOptimizer};

@@ -17,15 +17,6 @@
 //! been given (ties: lowest index; when the clusters run out the chain starts over, skipping the
 //! cluster just visited), clamped into the bounds.
 //!
-//! With [`InitialGuess::NearestOrHeaviest`] each robot's chain may instead start at a heavy
-//! cluster: robot r (in agent order) is offered the chain that starts at the r-th heaviest
-//! usable cluster and continues by nearest neighbours, and takes it when it raises eq 23's
-//! objective of the team's guess (robots tried in order, one evaluation each). The nearest chain
-//! keeps a robot among the centroids around it; when those have lost their weight (the robot has
-//! flown there and seen nothing) the MI is flat around it, the local optimizer finds no ridge
-//! to climb and the robot wanders where the belief no longer is (a lone robot in a 100 m area
-//! spent 600 s in a quadrant holding 3-7 % of the weight).
-//!
 //! The optimizer never returns a worse point than its initial guess: every evaluated point is
 //! tracked and the best (clamped into the bounds and re-evaluated) is returned.
 
@@ -63,40 +54,6 @@ impl OptimizerAlgorithm {
             Self::Lbfgs => nlopt::Algorithm::Lbfgs,
             Self::Ccsaq => nlopt::Algorithm::Ccsaq,
         }
-    }
-}
-
-/// Where the optimizer starts (see the module docs).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum InitialGuess {
-    /// Section 4.3.4: each robot's nearest-neighbour chain over the centroids from its position.
-    #[default]
-    Nearest,
-    /// The nearest chain, or for each robot that it improves the team's objective, the chain
-    /// from a heavy cluster.
-    NearestOrHeaviest,
-}
-
-impl std::str::FromStr for InitialGuess {
-    type Err = String;
-
-    /// `nearest` or `nearest-or-heaviest`, as the command lines take it.
-    fn from_str(text: &str) -> Result<Self, Self::Err> {
-        match text {
-            "nearest" => Ok(Self::Nearest),
-            "nearest-or-heaviest" => Ok(Self::NearestOrHeaviest),
-            other => Err(format!("{other:?}: nearest or nearest-or-heaviest")),
-        }
-    }
-}
-
-impl std::fmt::Display for InitialGuess {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Self::Nearest => "nearest",
-            Self::NearestOrHeaviest => "nearest-or-heaviest",
-        })
     }
 }
 
@@ -146,8 +103,6 @@ pub struct Config {
     pub path_smoothing_m: f64,
     /// The planning likelihood; chemical (eq 15) for the mission, range/bearing for Fig 4.
     pub sensor: SensorModel,
-    /// Where each solve starts (see `InitialGuess`).
-    pub initial_guess: InitialGuess,
 }
 
 impl Default for Config {
@@ -167,7 +122,6 @@ impl Default for Config {
             teammate_timeout_s: 5.0,
             path_smoothing_m: 0.1,
             sensor: SensorModel::default(),
-            initial_guess: InitialGuess::Nearest,
         }
     }
 }
@@ -391,59 +345,26 @@ pub fn initial_guess(
     lower: [f64; 3],
     upper: [f64; 3],
 ) -> Vec<[f64; 3]> {
-    let sources = usable_sources(belief);
+    let (idx, _) = belief.usable();
+    let sources: Vec<[f64; 3]> = idx.iter().map(|&i| {
+        let a = &belief.centroids[i];
+        [a[0], a[1], a[2]]
+    }).collect();
     let mut out = Vec::with_capacity(starts.len() * horizon);
     for start in starts {
-        out.extend(chain(&sources, *start, None, horizon, lower, upper));
-    }
-    out
-}
-
-/// The usable clusters' source positions, with their index among the usable clusters.
-fn usable_sources(belief: &ClusterBelief) -> Vec<[f64; 3]> {
-    let (idx, _) = belief.usable();
-    idx.iter()
-        .map(|&i| {
-            let a = &belief.centroids[i];
-            [a[0], a[1], a[2]]
-        })
-        .collect()
-}
-
-/// The usable clusters by falling weight (ties: lowest index), as indices into
-/// [`usable_sources`].
-fn heaviest_first(belief: &ClusterBelief) -> Vec<usize> {
-    let (_, weights) = belief.usable();
-    let mut order: Vec<usize> = (0..weights.len()).collect();
-    order.sort_by(|&a, &b| weights[b].total_cmp(&weights[a]).then(a.cmp(&b)));
-    order
-}
-
-/// One robot's chain of `horizon` waypoints from `start`: the nearest-neighbour chain of the
-/// module docs, or, with `first`, that cluster as waypoint 1 and the nearest chain from it.
-fn chain(
-    sources: &[[f64; 3]],
-    start: [f64; 3],
-    first: Option<usize>,
-    horizon: usize,
-    lower: [f64; 3],
-    upper: [f64; 3],
-) -> Vec<[f64; 3]> {
-    let mut out = Vec::with_capacity(horizon);
-    let mut used = vec![false; sources.len()];
-    let mut prev = start;
-    let mut last_chosen: Option<usize> = None;
-    for step in 0..horizon {
-        if used.iter().all(|&u| u) {
-            // start over, but not at the cluster just visited (unless it is the only one)
-            let last = last_chosen;
-            used.iter_mut().for_each(|u| *u = false);
-            if let (Some(l), true) = (last, sources.len() > 1) {
-                used[l] = true;
+        let mut used = vec![false; sources.len()];
+        let mut prev = *start;
+        let mut last_chosen: Option<usize> = None;
+        for _ in 0..horizon {
+            if used.iter().all(|&u| u) {
+                // start over, but not at the cluster just visited (unless it is the only one)
+                let last = last_chosen;
+                used.iter_mut().for_each(|u| *u = false);
+                if let (Some(l), true) = (last, sources.len() > 1) {
+                    used[l] = true;
+                }
             }
-        }
-        let mut best: Option<(usize, f64)> = first.filter(|&c| step == 0 && c < sources.len()).map(|c| (c, 0.0));
-        if best.is_none() {
+            let mut best: Option<(usize, f64)> = None;
             for (c, s) in sources.iter().enumerate() {
                 if used[c] {
                     continue;
@@ -453,17 +374,17 @@ fn chain(
                     best = Some((c, d));
                 }
             }
+            let wp = match best {
+                Some((c, _)) => {
+                    used[c] = true;
+                    last_chosen = Some(c);
+                    clamp3(sources[c], lower, upper)
+                }
+                None => clamp3(prev, lower, upper),
+            };
+            out.push(wp);
+            prev = wp;
         }
-        let wp = match best {
-            Some((c, _)) => {
-                used[c] = true;
-                last_chosen = Some(c);
-                clamp3(sources[c], lower, upper)
-            }
-            None => clamp3(prev, lower, upper),
-        };
-        out.push(wp);
-        prev = wp;
     }
     out
 }
@@ -555,7 +476,7 @@ impl WaypointOptimizer {
         let starts: Vec<[f64; 3]> = team.iter().map(|(_, p)| *p).collect();
         let (lower, upper) = cfg.bounds_corners();
         let guess = initial_guess(belief, &starts, horizon, lower, upper);
-        let mut x0: Vec<f64> = guess.iter().flatten().copied().collect();
+        let x0: Vec<f64> = guess.iter().flatten().copied().collect();
         let n_dims = x0.len();
 
         let mut solve = Solve {
@@ -573,23 +494,7 @@ impl WaypointOptimizer {
             best_objective: f64::NEG_INFINITY,
             panicked: false,
         };
-        let (mut initial_objective, _, _) = solve.evaluate(&x0, None);
-        if cfg.initial_guess == InitialGuess::NearestOrHeaviest {
-            let sources = usable_sources(belief);
-            let heaviest = heaviest_first(belief);
-            for (r, start) in starts.iter().enumerate() {
-                let Some(&first) = heaviest.get(r) else { break };
-                let mut candidate = x0.clone();
-                let offset = r * horizon * 3;
-                for (t, wp) in chain(&sources, *start, Some(first), horizon, lower, upper).iter().enumerate() {
-                    candidate[offset + t * 3..offset + t * 3 + 3].copy_from_slice(wp);
-                }
-                let (objective, _, _) = solve.evaluate(&candidate, None);
-                if objective > initial_objective {
-                    (initial_objective, x0) = (objective, candidate);
-                }
-            }
-        }
+        let (initial_objective, _, _) = solve.evaluate(&x0, None);
 
         let lower_v: Vec<f64> = (0..n_dims).map(|i| lower[i % 3]).collect();
         let upper_v: Vec<f64> = (0..n_dims).map(|i| upper[i % 3]).collect();
@@ -684,54 +589,6 @@ mod tests {
             })
             .collect();
         ClusterBelief { centroids, weights: (0..n).map(|_| rng.gen_range(0.05..1.0)).collect() }
-    }
-
-    #[test]
-    fn a_robot_among_spent_clusters_starts_toward_the_weight() {
-        // Twenty light clusters around the robot, ten heavy ones 40 m away: the nearest chain stays
-        // among the light ones, the alternative start goes to the heavy ones and raises the
-        // objective of the initial guess.
-        let mut centroids = Vec::new();
-        let mut weights = Vec::new();
-        for i in 0..30 {
-            let heavy = i >= 20;
-            let (cx, cy) = if heavy { (45.0, 45.0) } else { (5.0, 5.0) };
-            let angle = i as f64 * 0.7;
-            centroids.push([cx + 4.0 * angle.cos(), cy + 4.0 * angle.sin(), 2.0, 400.0, 2.0, 1.5 * std::f64::consts::PI, 0.35, 0.75]);
-            weights.push(if heavy { 1.0 } else { 0.005 });
-        }
-        let belief = ClusterBelief { centroids, weights };
-        let nearest = WaypointOptimizer::new(Config { max_evaluations: 1, ..Config::default() }).unwrap();
-        let either = WaypointOptimizer::new(Config { max_evaluations: 1, initial_guess: InitialGuess::NearestOrHeaviest, ..Config::default() }).unwrap();
-        let team = [(0, [5.0, 5.0, 2.0])];
-        let a = nearest.plan(&belief, &team, 0).unwrap();
-        let b = either.plan(&belief, &team, 0).unwrap();
-        assert!(b.initial_objective > a.initial_objective, "{} vs {}", b.initial_objective, a.initial_objective);
-        let far = |p: &Plan| p.waypoints[0].iter().filter(|w| w[0] > 30.0 && w[1] > 30.0).count();
-        assert_eq!(far(&a), 0);
-        assert!(far(&b) >= 3, "{:?}", b.waypoints);
-    }
-
-    proptest! {
-        /// The alternative starts never lower the initial guess's objective.
-        #[test]
-        fn the_heavier_start_is_never_a_worse_guess(seed in any::<u64>(), n in 2usize..30, t in 1usize..6, r in 1usize..4) {
-            let mut rng = ChaCha8Rng::seed_from_u64(seed);
-            let belief = random_belief(&mut rng, n);
-            let team: Vec<(AgentId, [f64; 3])> = (0..r).map(|i| (i as AgentId, [rng.gen_range(0.0..50.0), rng.gen_range(0.0..50.0), 2.0])).collect();
-            let base = Config { horizon_steps: t, max_evaluations: 1, ..Config::default() };
-            let a = WaypointOptimizer::new(base.clone()).unwrap().plan(&belief, &team, 0).unwrap();
-            let b = WaypointOptimizer::new(Config { initial_guess: InitialGuess::NearestOrHeaviest, ..base }).unwrap().plan(&belief, &team, 0).unwrap();
-            prop_assert!(b.initial_objective >= a.initial_objective);
-        }
-    }
-
-    #[test]
-    fn initial_guess_text_round_trips() {
-        for g in [InitialGuess::Nearest, InitialGuess::NearestOrHeaviest] {
-            assert_eq!(g.to_string().parse::<InitialGuess>(), Ok(g));
-        }
-        assert!("heaviest".parse::<InitialGuess>().is_err());
     }
 
     #[test]
