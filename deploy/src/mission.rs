@@ -77,7 +77,8 @@ pub struct MissionArgs {
     #[arg(long, value_name = "N")]
     pub optimizer_max_evaluations: Option<u32>,
     /// How the estimator takes a reading's count about eq 8's mean (its `count_model`; default
-    /// its own): `poisson` (eq 12) or `negative-binomial:SHAPE`, variance μ + μ²/SHAPE.
+    /// its own, `negative-binomial:1`): `poisson` (eq 12) or `negative-binomial:SHAPE`, variance
+    /// μ + μ²/SHAPE.
     #[arg(long, value_name = "MODEL")]
     pub estimator_count_model: Option<estimator::CountModel>,
     /// Write the stage-step tracing spans as Chrome-trace / Perfetto JSON to this file (each

@@ -230,6 +230,13 @@ pub struct Config {
     /// The plume model (sensor radius a of eq 8, also the lower bound on r).
     pub plume: PlumeModel,
     /// How an observed count is distributed about eq 8's mean (eq 12's 𝒫; see `CountModel`).
+    /// The negative binomial of shape 1 (a geometric count, variance μ + μ²) by default instead
+    /// of eq 12's Poisson: in paired campaign A/Bs (100 pairs over the filament plume on the
+    /// areas of (a) and (b) and the rate plume's (a) and (e)) no trial ended confidently wrong
+    /// against 11 with the Poisson, and as many leaks were found (68 against 66; BENCHMARKS.md,
+    /// "Why this default: the negative-binomial count model"). A Poisson that sees a dense
+    /// filament 20 m downwind, or a minute of clean air on the plume's axis, rules out the true
+    /// source; the negative binomial does not.
     pub count_model: CountModel,
     /// Floor on the Poisson mean (encounters per sample): keeps ln P finite when a particle
     /// predicts nothing. 1e-12: a count of 1 then costs ln(1e-12) ≈ −28 per observation, strong
@@ -308,7 +315,7 @@ impl Default for Config {
             mps: default_mps(),
             sensor_dynamics: false,
             plume: PlumeModel::default(),
-            count_model: CountModel::Poisson,
+            count_model: CountModel::NegativeBinomial { shape: 1.0 },
             min_expected_count: 1e-12,
             count_dead_band: 0.5,
             max_value: 1e6,

@@ -494,7 +494,7 @@ impl ParticleFilter {
         Ok(())
     }
 
-    /// The value compared with the Poisson model: raw with eq 11, compensated without.
+    /// The value compared with the count model: raw with eq 11, compensated without.
     fn observed_value(&self, obs: &Observation) -> f64 {
         if self.config.sensor_dynamics {
             obs.raw_value
@@ -631,7 +631,7 @@ impl ParticleFilter {
     }
 
     /// Eq 12 in log space per particle, computed in parallel, one independent term per particle:
-    /// the Poisson terms of `prepared`, plus the Gaussian on `chi_now`, minus the one on
+    /// the count terms of `prepared`, plus the Gaussian on `chi_now`, minus the one on
     /// `chi_previous`.
     fn log_likelihoods_of(
         &self,

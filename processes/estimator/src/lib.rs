@@ -7,7 +7,8 @@
 //! The plume and sensor equations are those of the `gas_model` crate.
 //!
 //! One update, in order: eq 12 log-likelihood of every queued observation (own and received,
-//! however many), eq 3 weights, posterior mean (eq 4), per-term std, MLE (eq 5), ESS (eq 13) and
+//! however many; the count distributed as the configured [`CountModel`], the negative binomial
+//! by default, eq 12's Poisson as an option), eq 3 weights, posterior mean (eq 4), per-term std, MLE (eq 5), ESS (eq 13) and
 //! systematic resampling when ESS ≤ n_p/2, eq 7 prediction, LLEs (eq 6) for belief sharing (eq 14).
 #![warn(missing_docs)]
 

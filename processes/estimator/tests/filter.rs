@@ -1,7 +1,7 @@
 //! Filter-level tests against references: direct eq 12 evaluation, convergence on the paper's
 //! ground truth, determinism across seeds and thread counts, restart, sharing, k-means, collapse.
 
-use estimator::likelihood::{reference_log_likelihood, Observation3};
+use estimator::likelihood::{reference_log_likelihood_under, Observation3};
 use estimator::scenario::{self, PAPER_TRUTH};
 use estimator::*;
 use gas_model::SensorLag;
@@ -72,7 +72,7 @@ fn first_update_weights_match_direct_eq12() {
         .collect();
     let ll: Vec<f64> = before
         .iter()
-        .map(|a| reference_log_likelihood(&config.plume, a, chi, &config.max_location_std_m, &reference, 1e-12))
+        .map(|a| reference_log_likelihood_under(config.count_model, &config.plume, a, chi, &config.max_location_std_m, &reference, 1e-12))
         .collect();
     let m = ll.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     let total: f64 = ll.iter().map(|l| (l - m).exp()).sum();
