@@ -17,6 +17,8 @@
 //!
 //! Accuracy: within a few units in the last place of `f64::exp` / `f64::ln` / `f64::sin_cos`
 //! (tested below), far below what the particle weights can resolve.
+// The polynomial and reduction constants are written as fdlibm publishes them.
+#![allow(clippy::excessive_precision)]
 
 /// Defines `$name`, which runs `$generic` compiled for AVX2 + FMA when the CPU has them
 /// (chosen at run time) and as it is otherwise. Without it, a `mul_add` outside such a function
@@ -161,7 +163,7 @@ pub fn ln(x: f64) -> f64 {
 /// 2/π, and π/2 as a sum of three doubles for the reduction of [`sin_cos`] (with fused
 /// multiply-adds, x − k·π/2 is then accurate to well under an ulp of the result for |k| < 2^17).
 const FRAC_2_PI: f64 = std::f64::consts::FRAC_2_PI;
-const PI_2_HIGH: f64 = 1.570_796_326_794_896_6;
+const PI_2_HIGH: f64 = std::f64::consts::FRAC_PI_2;
 const PI_2_MID: f64 = 6.123_233_995_736_766e-17;
 const PI_2_LOW: f64 = -1.497_384_904_859_169_8e-33;
 
@@ -169,6 +171,7 @@ const PI_2_LOW: f64 = -1.497_384_904_859_169_8e-33;
 /// arguments fall back to `f64::sin_cos`. Branch-free for the usual range: see
 /// [`sin_cos_in_range`]. Accuracy: within a few units in the last place (tested).
 #[inline(always)]
+#[allow(clippy::neg_cmp_op_on_partial_ord)] // the negated test also sends NaN to the fallback
 pub fn sin_cos(x: f64) -> (f64, f64) {
     if !(x.abs() <= 1e5) {
         return x.sin_cos();
