@@ -7,7 +7,7 @@
 
 use anyhow::{anyhow, bail, Context as _, Result};
 use hdrhistogram::Histogram;
-use ipc_types::{Belief, Ping64, PingBeliefTopic, Ping64Topic, PongTopic, StageKind};
+use ipc_types::{Belief, Ping64, Ping64Topic, PingBeliefTopic, PongTopic, StageKind};
 use runtime::ipc::{TopicPublisher, TopicSubscriber};
 use runtime::{Context, Input, Output, PortDeclarations, Stage, StageError};
 use std::io::{Read, Write};
@@ -61,10 +61,26 @@ fn bare_peer(prefix: &str, n: usize) -> Result<()> {
     use iceoryx2::prelude::*;
     let config = runtime::iox::config(Some(prefix))?;
     let node = NodeBuilder::new().config(&config).create::<ipc::Service>().map_err(|e| anyhow!("{e:?}"))?;
-    let ping = node.service_builder(&"bench/bare/ping".try_into().map_err(|e| anyhow!("{e:?}"))?).publish_subscribe::<Ping64>().open_or_create().map_err(|e| anyhow!("{e:?}"))?;
-    let pong = node.service_builder(&"bench/bare/pong".try_into().map_err(|e| anyhow!("{e:?}"))?).publish_subscribe::<Ping64>().open_or_create().map_err(|e| anyhow!("{e:?}"))?;
-    let ping_ev = node.service_builder(&"bench/bare/ping".try_into().map_err(|e| anyhow!("{e:?}"))?).event().open_or_create().map_err(|e| anyhow!("{e:?}"))?;
-    let pong_ev = node.service_builder(&"bench/bare/pong".try_into().map_err(|e| anyhow!("{e:?}"))?).event().open_or_create().map_err(|e| anyhow!("{e:?}"))?;
+    let ping = node
+        .service_builder(&"bench/bare/ping".try_into().map_err(|e| anyhow!("{e:?}"))?)
+        .publish_subscribe::<Ping64>()
+        .open_or_create()
+        .map_err(|e| anyhow!("{e:?}"))?;
+    let pong = node
+        .service_builder(&"bench/bare/pong".try_into().map_err(|e| anyhow!("{e:?}"))?)
+        .publish_subscribe::<Ping64>()
+        .open_or_create()
+        .map_err(|e| anyhow!("{e:?}"))?;
+    let ping_ev = node
+        .service_builder(&"bench/bare/ping".try_into().map_err(|e| anyhow!("{e:?}"))?)
+        .event()
+        .open_or_create()
+        .map_err(|e| anyhow!("{e:?}"))?;
+    let pong_ev = node
+        .service_builder(&"bench/bare/pong".try_into().map_err(|e| anyhow!("{e:?}"))?)
+        .event()
+        .open_or_create()
+        .map_err(|e| anyhow!("{e:?}"))?;
     let sub = ping.subscriber_builder().create().map_err(|e| anyhow!("{e:?}"))?;
     let publisher = pong.publisher_builder().create().map_err(|e| anyhow!("{e:?}"))?;
     let listener = ping_ev.listener_builder().create().map_err(|e| anyhow!("{e:?}"))?;
@@ -196,8 +212,10 @@ fn run_bare_case(n: usize, warmup: usize) -> Result<Histogram<u64>> {
     let config = runtime::iox::config(Some(&prefix))?;
     let node = NodeBuilder::new().config(&config).create::<ipc::Service>().map_err(|e| anyhow!("{e:?}"))?;
     let name = |s: &str| -> Result<ServiceName> { ServiceName::new(s).map_err(|e| anyhow!("{e:?}")) };
-    let ping = node.service_builder(&name("bench/bare/ping")?).publish_subscribe::<Ping64>().open_or_create().map_err(|e| anyhow!("{e:?}"))?;
-    let pong = node.service_builder(&name("bench/bare/pong")?).publish_subscribe::<Ping64>().open_or_create().map_err(|e| anyhow!("{e:?}"))?;
+    let ping =
+        node.service_builder(&name("bench/bare/ping")?).publish_subscribe::<Ping64>().open_or_create().map_err(|e| anyhow!("{e:?}"))?;
+    let pong =
+        node.service_builder(&name("bench/bare/pong")?).publish_subscribe::<Ping64>().open_or_create().map_err(|e| anyhow!("{e:?}"))?;
     let ping_ev = node.service_builder(&name("bench/bare/ping")?).event().open_or_create().map_err(|e| anyhow!("{e:?}"))?;
     let pong_ev = node.service_builder(&name("bench/bare/pong")?).event().open_or_create().map_err(|e| anyhow!("{e:?}"))?;
     let publisher = ping.publisher_builder().create().map_err(|e| anyhow!("{e:?}"))?;

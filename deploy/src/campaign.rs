@@ -546,7 +546,8 @@ impl Cell {
         let file = ShardFile { format: SHARD_FORMAT, campaign: self.info.clone(), run: run.clone(), results: records, timing };
         let out = self.out();
         let shard_path = out.join(format!("trials-{shard}-of-{shards}.json"));
-        std::fs::write(&shard_path, serde_json::to_string_pretty(&file)?).with_context(|| format!("cannot write {}", shard_path.display()))?;
+        std::fs::write(&shard_path, serde_json::to_string_pretty(&file)?)
+            .with_context(|| format!("cannot write {}", shard_path.display()))?;
         if shards == 1 {
             return write_outputs(out, &self.info, file.results, file.timing, vec![run]).map(Some);
         }
@@ -667,7 +668,13 @@ fn sort_records(planners: &[String], records: &mut [TrialRecord], timing: &mut [
 }
 
 /// Writes summary.json, timing.json and the pictures of a whole campaign; returns the summary.
-fn write_outputs(out: &Path, info: &CampaignInfo, records: Vec<TrialRecord>, timing: Vec<TrialTiming>, runs: Vec<ShardRun>) -> Result<Summary> {
+fn write_outputs(
+    out: &Path,
+    info: &CampaignInfo,
+    records: Vec<TrialRecord>,
+    timing: Vec<TrialTiming>,
+    runs: Vec<ShardRun>,
+) -> Result<Summary> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let mut by_planner: BTreeMap<String, Vec<TrialRecord>> = info.planners.iter().map(|p| (p.clone(), Vec::new())).collect();
     for r in records {
@@ -698,7 +705,9 @@ fn write_outputs(out: &Path, info: &CampaignInfo, records: Vec<TrialRecord>, tim
     let title = format!("{} ({}, {} robots)", info.scenario_name, info.plume, info.agents);
     pictures::write_pictures(out, &summary.planners, info.duration_s, &title)?;
     for (name, s) in &summary.planners {
-        let at = |m: &BTreeMap<String, Option<f64>>, k: &str| m.get(k).copied().flatten().map_or("—".to_string(), |v| format!("{:.0} %", v * 100.0));
+        let at = |m: &BTreeMap<String, Option<f64>>, k: &str| {
+            m.get(k).copied().flatten().map_or("—".to_string(), |v| format!("{:.0} %", v * 100.0))
+        };
         println!(
             "{name}: {} trials · found {}/{} · found at 300/600/900 s: {} / {} / {} · holding: {} / {} / {} · median {} · 80 % at {} · confidently wrong {:.0} % (at the end {:.0} %) · {:.1} s wall, {:.1} s CPU per trial",
             s.trials,
@@ -764,9 +773,9 @@ fn stage_cpu_medians(timing: &[TrialTiming]) -> BTreeMap<String, BTreeMap<String
 
 /// A shard file's name: `trials-I-of-N.json`.
 pub(crate) fn is_shard_file(name: &str) -> bool {
-    name.strip_prefix("trials-").and_then(|r| r.strip_suffix(".json")).is_some_and(|r| {
-        r.split_once("-of-").is_some_and(|(i, n)| i.parse::<u64>().is_ok() && n.parse::<u64>().is_ok())
-    })
+    name.strip_prefix("trials-")
+        .and_then(|r| r.strip_suffix(".json"))
+        .is_some_and(|r| r.split_once("-of-").is_some_and(|(i, n)| i.parse::<u64>().is_ok() && n.parse::<u64>().is_ok()))
 }
 
 /// `demait campaign merge DIR... --out DIR [--partial]`; returns the summary.

@@ -218,13 +218,8 @@ pub struct TeammateClockReport {
 }
 
 /// The control service's port factory.
-pub type ControlService = iceoryx2::service::port_factory::request_response::PortFactory<
-    ipc::Service,
-    ControlRequest,
-    (),
-    ControlResponse,
-    (),
->;
+pub type ControlService =
+    iceoryx2::service::port_factory::request_response::PortFactory<ipc::Service, ControlRequest, (), ControlResponse, ()>;
 
 /// Opens (or creates) the control service with the QoS both sides use.
 pub fn open_control(node: &Node<ipc::Service>) -> Result<ControlService, ControlError> {

@@ -93,10 +93,7 @@ impl StageBinary {
 
     /// The binary's file name.
     pub fn file_name(self) -> &'static str {
-        Self::ALL
-            .iter()
-            .find(|(_, b)| *b == self)
-            .map_or("", |(n, _)| n)
+        Self::ALL.iter().find(|(_, b)| *b == self).map_or("", |(n, _)| n)
     }
 
     /// The stage kind it runs (the baselines are waypoint planners).
@@ -104,9 +101,7 @@ impl StageBinary {
         match self {
             Self::SensorIngest => StageKind::SensorIngest,
             Self::Estimator => StageKind::Estimator,
-            Self::WaypointOptimizer | Self::RasterPlanner | Self::ClusteringPlanner => {
-                StageKind::WaypointOptimizer
-            }
+            Self::WaypointOptimizer | Self::RasterPlanner | Self::ClusteringPlanner => StageKind::WaypointOptimizer,
             Self::TrajectoryPlanner => StageKind::TrajectoryPlanner,
             Self::Controller => StageKind::Controller,
             Self::RadioGateway => StageKind::RadioGateway,
@@ -282,50 +277,27 @@ fn flag_value<'a>(args: &'a [String], flag: &str) -> Option<&'a str> {
     while let Some(arg) = it.next() {
         if arg == flag {
             value = it.next().map(String::as_str);
-        } else if let Some(v) = arg
-            .strip_prefix(flag)
-            .and_then(|rest| rest.strip_prefix('='))
-        {
+        } else if let Some(v) = arg.strip_prefix(flag).and_then(|rest| rest.strip_prefix('=')) {
             value = Some(v);
         }
     }
     value
 }
 
-fn parse_flag<T: std::str::FromStr>(
-    spec: &ProcessSpec,
-    flag: &str,
-) -> Result<Option<T>, BuildError> {
+fn parse_flag<T: std::str::FromStr>(spec: &ProcessSpec, flag: &str) -> Result<Option<T>, BuildError> {
     flag_value(&spec.args, flag)
-        .map(|v| {
-            v.parse().map_err(|_| BuildError::Argument {
-                process: spec.name.clone(),
-                what: format!("{flag} {v:?} is not a number"),
-            })
-        })
+        .map(|v| v.parse().map_err(|_| BuildError::Argument { process: spec.name.clone(), what: format!("{flag} {v:?} is not a number") }))
         .transpose()
 }
 
 /// The stage config of `spec` (its file, strictly parsed, else the stage's defaults).
-fn load<C: DeserializeOwned + Default>(
-    spec: &ProcessSpec,
-    base_dir: &Path,
-    read: ReadFile<'_>,
-) -> Result<C, BuildError> {
+fn load<C: DeserializeOwned + Default>(spec: &ProcessSpec, base_dir: &Path, read: ReadFile<'_>) -> Result<C, BuildError> {
     let Some(config) = &spec.config else {
         return Ok(C::default());
     };
     let path = base_dir.join(config);
-    let config_error = |error| BuildError::Config {
-        process: spec.name.clone(),
-        error,
-    };
-    let text = read(&path).map_err(|source| {
-        config_error(ConfigError::Read {
-            path: path.clone(),
-            source,
-        })
-    })?;
+    let config_error = |error| BuildError::Config { process: spec.name.clone(), error };
+    let text = read(&path).map_err(|source| config_error(ConfigError::Read { path: path.clone(), source }))?;
     runtime::config::parse_config(&path, &text).map_err(config_error)
 }
 
@@ -342,9 +314,7 @@ fn declare(
     match binary {
         StageBinary::SensorIngest => {
             let config: sensor_ingest::Config = load(spec, base_dir, read)?;
-            sensor_ingest::stage::SensorIngestStage::declare_ports(
-                &config, agent, lockstep, &mut ports,
-            );
+            sensor_ingest::stage::SensorIngestStage::declare_ports(&config, agent, lockstep, &mut ports);
         }
         StageBinary::Estimator => {
             load::<estimator::stage::StageConfig>(spec, base_dir, read)?;
@@ -385,14 +355,9 @@ fn declare(
                 // relative to the supervisor's working directory, as the simulator reads it
                 Some(path) => {
                     let path = PathBuf::from(path);
-                    let scenario_error = |reason: String| BuildError::Scenario {
-                        process: spec.name.clone(),
-                        path: path.clone(),
-                        reason,
-                    };
+                    let scenario_error = |reason: String| BuildError::Scenario { process: spec.name.clone(), path: path.clone(), reason };
                     let text = read(&path).map_err(|e| scenario_error(e.to_string()))?;
-                    sim::Scenario::from_toml_str(&text)
-                        .map_err(|e| scenario_error(e.to_string()))?
+                    sim::Scenario::from_toml_str(&text).map_err(|e| scenario_error(e.to_string()))?
                 }
                 None => sim::Scenario::paper_case_a(),
             };
@@ -401,9 +366,7 @@ fn declare(
             }
             scenario.validate().map_err(|e| BuildError::Scenario {
                 process: spec.name.clone(),
-                path: flag_value(&spec.args, "--scenario")
-                    .unwrap_or("(built-in case a)")
-                    .into(),
+                path: flag_value(&spec.args, "--scenario").unwrap_or("(built-in case a)").into(),
                 reason: e.to_string(),
             })?;
             sim::stage::SimStage::declare_ports(scenario.agents.len(), &mut ports);
@@ -414,54 +377,29 @@ fn declare(
 }
 
 fn port(info: runtime::PortInfo<'_>) -> Port {
-    Port {
-        service: info.service_name.to_string(),
-        topic: info.topic_name,
-        agent: info.agent,
-        wakes: info.wakes,
-    }
+    Port { service: info.service_name.to_string(), topic: info.topic_name, agent: info.agent, wakes: info.wakes }
 }
 
 impl StageGraph {
     /// The graph of `launch`, whose config paths are relative to `base_dir`; `read` reads the
     /// configs and the simulator's scenario. Checks the launch file first.
-    pub fn from_launch(
-        launch: &LaunchFile,
-        base_dir: &Path,
-        read: ReadFile<'_>,
-    ) -> Result<Self, BuildError> {
+    pub fn from_launch(launch: &LaunchFile, base_dir: &Path, read: ReadFile<'_>) -> Result<Self, BuildError> {
         launch.validate()?;
         let mut processes = Vec::with_capacity(launch.processes.len());
         for spec in &launch.processes {
-            let binary = StageBinary::from_binary(&spec.binary).ok_or_else(|| {
-                BuildError::UnknownBinary {
-                    process: spec.name.clone(),
-                    binary: spec.binary.clone(),
-                }
-            })?;
+            let binary = StageBinary::from_binary(&spec.binary)
+                .ok_or_else(|| BuildError::UnknownBinary { process: spec.name.clone(), binary: spec.binary.clone() })?;
             let (agent, ports) = declare(spec, binary, base_dir, read)?;
             let inputs = ports.inputs().map(port).collect();
             let outputs = ports.outputs().map(port).collect();
-            processes.push(ProcessNode {
-                name: spec.name.clone(),
-                binary,
-                agent,
-                inputs,
-                outputs,
-            });
+            processes.push(ProcessNode { name: spec.name.clone(), binary, agent, inputs, outputs });
         }
         let mut edges = Vec::new();
         for (publisher, p) in processes.iter().enumerate() {
             for output in &p.outputs {
                 for (reader, r) in processes.iter().enumerate() {
                     for input in r.inputs.iter().filter(|i| i.service == output.service) {
-                        edges.push(Edge {
-                            publisher,
-                            reader,
-                            service: output.service.clone(),
-                            topic: output.topic,
-                            wakes: input.wakes,
-                        });
+                        edges.push(Edge { publisher, reader, service: output.service.clone(), topic: output.topic, wakes: input.wakes });
                     }
                 }
             }
@@ -473,12 +411,8 @@ impl StageGraph {
     /// resolves them).
     pub fn from_launch_file(path: &Path) -> Result<Self, LoadError> {
         let launch = LaunchFile::load(path)?;
-        let base = path
-            .parent()
-            .map_or_else(|| PathBuf::from("."), Path::to_path_buf);
-        Ok(Self::from_launch(&launch, &base, &|p: &Path| {
-            std::fs::read_to_string(p)
-        })?)
+        let base = path.parent().map_or_else(|| PathBuf::from("."), Path::to_path_buf);
+        Ok(Self::from_launch(&launch, &base, &|p: &Path| std::fs::read_to_string(p))?)
     }
 
     /// Checks that every input has a publisher in the launch; returns the outputs no process
@@ -533,16 +467,10 @@ impl StageGraph {
             let label = match nodes {
                 Nodes::Process => format!("{}<br/>{}", p.name, p.binary.file_name()),
                 Nodes::Kind => {
-                    let same: Vec<&ProcessNode> =
-                        self.processes.iter().filter(|q| node_of(q) == id).collect();
-                    let mut binaries: Vec<&str> =
-                        same.iter().map(|q| q.binary.file_name()).collect();
+                    let same: Vec<&ProcessNode> = self.processes.iter().filter(|q| node_of(q) == id).collect();
+                    let mut binaries: Vec<&str> = same.iter().map(|q| q.binary.file_name()).collect();
                     binaries.dedup();
-                    let count = if same.len() > 1 {
-                        format!(" × {}", same.len())
-                    } else {
-                        String::new()
-                    };
+                    let count = if same.len() > 1 { format!(" × {}", same.len()) } else { String::new() };
                     format!("{id}<br/>{}{count}", binaries.join(", "))
                 }
             };
@@ -557,26 +485,13 @@ impl StageGraph {
         };
         for e in &self.edges {
             let arrow = if e.wakes { "-->" } else { "-.->" };
-            push(format!(
-                "    {} {arrow}|\"{}\"| {}",
-                node_of(&self.processes[e.publisher]),
-                e.topic,
-                node_of(&self.processes[e.reader])
-            ));
+            push(format!("    {} {arrow}|\"{}\"| {}", node_of(&self.processes[e.publisher]), e.topic, node_of(&self.processes[e.reader])));
         }
         // the links outside iceoryx2 that the launch's simulator serves
-        if let Some(sim) = self
-            .processes
-            .iter()
-            .find(|p| p.binary == StageBinary::Simulator)
-        {
+        if let Some(sim) = self.processes.iter().find(|p| p.binary == StageBinary::Simulator) {
             for p in &self.processes {
                 if let Some(link) = p.binary.link() {
-                    push(format!(
-                        "    {} <==>|\"{link}\"| {}",
-                        node_of(sim),
-                        node_of(p)
-                    ));
+                    push(format!("    {} <==>|\"{link}\"| {}", node_of(sim), node_of(p)));
                 }
             }
         }
@@ -590,15 +505,7 @@ impl StageGraph {
 
 /// A Mermaid node id for a process name (letters, digits and `_`).
 fn mermaid_id(name: &str) -> String {
-    name.chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || c == '_' {
-                c
-            } else {
-                '_'
-            }
-        })
-        .collect()
+    name.chars().map(|c| if c.is_ascii_alphanumeric() || c == '_' { c } else { '_' }).collect()
 }
 
 /// Why the graph of a launch file on disk cannot be built.
@@ -623,25 +530,13 @@ pub fn default_mission_graph() -> anyhow::Result<StageGraph> {
     }
     let args = Defaults::try_parse_from(["mission"])?.mission;
     let scenario = crate::mission::load_scenario(&args)?;
-    let plan = crate::mission::plan_launch(
-        &args.out,
-        &scenario,
-        &args,
-        "demait_graph_",
-        crate::mission::Ports::for_this_process(),
-    )?;
-    let read = |path: &Path| {
-        plan.files
-            .iter()
-            .find(|(p, _)| p == path)
-            .map(|(_, text)| text.clone())
-            .ok_or_else(|| {
-                std::io::Error::new(
-                    std::io::ErrorKind::NotFound,
-                    format!("{} is not a file of the mission", path.display()),
-                )
+    let plan = crate::mission::plan_launch(&args.out, &scenario, &args, "demait_graph_", crate::mission::Ports::for_this_process())?;
+    let read =
+        |path: &Path| {
+            plan.files.iter().find(|(p, _)| p == path).map(|(_, text)| text.clone()).ok_or_else(|| {
+                std::io::Error::new(std::io::ErrorKind::NotFound, format!("{} is not a file of the mission", path.display()))
             })
-    };
+        };
     Ok(StageGraph::from_launch(&plan.launch, &args.out, &read)?)
 }
 
@@ -673,19 +568,13 @@ mod tests {
 
     fn graph_of(launch: &LaunchFile) -> StageGraph {
         StageGraph::from_launch(launch, Path::new("."), &|p: &Path| {
-            Err(std::io::Error::new(
-                std::io::ErrorKind::NotFound,
-                p.display().to_string(),
-            ))
+            Err(std::io::Error::new(std::io::ErrorKind::NotFound, p.display().to_string()))
         })
         .expect("graph builds")
     }
 
     fn process(name: &str, binary: &str, agent: u32) -> ProcessSpec {
-        ProcessSpec {
-            args: vec!["--agent".into(), agent.to_string(), "--lockstep".into()],
-            ..ProcessSpec::new(name, binary)
-        }
+        ProcessSpec { args: vec!["--agent".into(), agent.to_string(), "--lockstep".into()], ..ProcessSpec::new(name, binary) }
     }
 
     #[test]
@@ -699,46 +588,24 @@ mod tests {
                 process("a3_controller", "/opt/demait/bin/demait-controller", 3),
             ],
         };
-        let err = graph_of(&launch)
-            .validate()
-            .expect_err("unpublished inputs");
+        let err = graph_of(&launch).validate().expect_err("unpublished inputs");
         let ValidationError::Unpublished(missing) = &err;
-        let names: Vec<(&str, &str, Option<u32>)> = missing
-            .iter()
-            .map(|m| (m.process.as_str(), m.topic, m.agent))
-            .collect();
-        assert_eq!(
-            names,
-            vec![
-                ("a3_trajectory_planner", "waypoints", Some(3)),
-                ("a3_controller", "neighbor_state", Some(3))
-            ]
-        );
+        let names: Vec<(&str, &str, Option<u32>)> = missing.iter().map(|m| (m.process.as_str(), m.topic, m.agent)).collect();
+        assert_eq!(names, vec![("a3_trajectory_planner", "waypoints", Some(3)), ("a3_controller", "neighbor_state", Some(3))]);
         let text = err.to_string();
-        assert!(
-            text.contains(
-                "\"a3_trajectory_planner\" reads \"waypoints\" of robot 3 (demait/3/waypoints)"
-            ),
-            "{text}"
-        );
+        assert!(text.contains("\"a3_trajectory_planner\" reads \"waypoints\" of robot 3 (demait/3/waypoints)"), "{text}");
     }
 
     #[test]
     fn an_unknown_binary_is_an_error() {
-        let launch = LaunchFile {
-            processes: vec![process("x", "demait-test-stage", 0)],
-            ..Default::default()
-        };
-        let err = StageGraph::from_launch(&launch, Path::new("."), &|_: &Path| Ok(String::new()))
-            .expect_err("unknown binary");
+        let launch = LaunchFile { processes: vec![process("x", "demait-test-stage", 0)], ..Default::default() };
+        let err = StageGraph::from_launch(&launch, Path::new("."), &|_: &Path| Ok(String::new())).expect_err("unknown binary");
         assert!(matches!(err, BuildError::UnknownBinary { .. }), "{err}");
     }
 
     #[test]
     fn flag_values_take_both_forms() {
-        let args: Vec<String> = ["--agent", "2", "--scenario=s.toml"]
-            .map(String::from)
-            .to_vec();
+        let args: Vec<String> = ["--agent", "2", "--scenario=s.toml"].map(String::from).to_vec();
         assert_eq!(flag_value(&args, "--agent"), Some("2"));
         assert_eq!(flag_value(&args, "--scenario"), Some("s.toml"));
         assert_eq!(flag_value(&args, "--agents"), None);
@@ -754,16 +621,8 @@ mod tests {
         // read by the mission process, outside the launch
         assert_eq!(topics, vec!["estimate", "sim/ground_truth"], "{unread:?}");
         // the per-robot loop: each sensor ingest reads its own robot's raw samples from the simulator
-        let sim = graph
-            .processes
-            .iter()
-            .position(|p| p.binary == StageBinary::Simulator)
-            .expect("sim");
-        let ingest_readers = graph
-            .edges
-            .iter()
-            .filter(|e| e.publisher == sim && e.topic == "raw_sensor")
-            .count();
+        let sim = graph.processes.iter().position(|p| p.binary == StageBinary::Simulator).expect("sim");
+        let ingest_readers = graph.edges.iter().filter(|e| e.publisher == sim && e.topic == "raw_sensor").count();
         assert_eq!(ingest_readers, 5);
     }
 
@@ -772,10 +631,7 @@ mod tests {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("launch/drone.toml");
         let graph = StageGraph::from_launch_file(&path).expect("drone graph");
         // serial sensors: no raw_sensor input, so no simulator needed
-        assert!(graph
-            .processes
-            .iter()
-            .all(|p| p.inputs.iter().all(|i| i.topic != "raw_sensor")));
+        assert!(graph.processes.iter().all(|p| p.inputs.iter().all(|i| i.topic != "raw_sensor")));
         graph.validate().expect("every input has a publisher");
     }
 
@@ -786,16 +642,8 @@ mod tests {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/ARCHITECTURE.md");
         let doc = std::fs::read_to_string(&path).expect("docs/ARCHITECTURE.md");
         let start = doc.find("```mermaid\n").expect("a mermaid block") + "```mermaid\n".len();
-        let end = start
-            + doc[start..]
-                .find("```")
-                .expect("the end of the mermaid block");
-        let expected = default_mission_graph()
-            .expect("default graph")
-            .mermaid(Nodes::Kind);
-        assert!(
-            doc[start..end] == expected,
-            "docs/ARCHITECTURE.md's figure differs from `demait graph`; replace it by:\n{expected}"
-        );
+        let end = start + doc[start..].find("```").expect("the end of the mermaid block");
+        let expected = default_mission_graph().expect("default graph").mermaid(Nodes::Kind);
+        assert!(doc[start..end] == expected, "docs/ARCHITECTURE.md's figure differs from `demait graph`; replace it by:\n{expected}");
     }
 }

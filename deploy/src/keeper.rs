@@ -38,9 +38,7 @@ impl BeliefKeeper {
     /// A keeper for robots `0..agents` on `node`.
     pub fn new(node: &iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>, agents: u32) -> Result<Self, HostError> {
         let robots = (0..agents)
-            .map(|agent| {
-                Ok(Kept { input: TopicSubscriber::new(node, agent)?, output: TopicPublisher::new(node, agent)?, newest: None })
-            })
+            .map(|agent| Ok(Kept { input: TopicSubscriber::new(node, agent)?, output: TopicPublisher::new(node, agent)?, newest: None }))
             .collect::<Result<Vec<_>, HostError>>()?;
         Ok(Self { robots, republished: 0, failures: 0 })
     }

@@ -174,14 +174,11 @@ pub fn report_json(stages: &BTreeMap<StageKey, StageLatency>) -> Value {
         .iter()
         .filter(|s| s.stage == StageKind::Controller.name())
         .flat_map(|s| {
-            s.summaries
-                .iter()
-                .filter(|x| x.kind == latency_kind::STAGE && name_str(&x.name) == END_TO_END_HOP)
-                .map(move |x| {
-                    let mut v = summary_json(x);
-                    v["agent"] = json!(s.agent);
-                    v
-                })
+            s.summaries.iter().filter(|x| x.kind == latency_kind::STAGE && name_str(&x.name) == END_TO_END_HOP).map(move |x| {
+                let mut v = summary_json(x);
+                v["agent"] = json!(s.agent);
+                v
+            })
         })
         .collect();
     let team: Vec<Value> = team_rows(&list)
@@ -281,10 +278,8 @@ pub fn keep_latest(stages: &mut BTreeMap<StageKey, StageLatency>, h: &Health) {
 /// of every stage.
 pub fn collect(agents: &[u32], iox_prefix: Option<&str>, duration: Duration) -> Result<BTreeMap<StageKey, StageLatency>> {
     let node = runtime::ipc::tool_node(&format!("latency_{}", std::process::id()), iox_prefix)?;
-    let mut subscribers = agents
-        .iter()
-        .map(|&a| runtime::ipc::TopicSubscriber::<HealthTopic>::new(&node, a))
-        .collect::<Result<Vec<_>, _>>()?;
+    let mut subscribers =
+        agents.iter().map(|&a| runtime::ipc::TopicSubscriber::<HealthTopic>::new(&node, a)).collect::<Result<Vec<_>, _>>()?;
     let mut stages = BTreeMap::new();
     let started = Instant::now();
     loop {

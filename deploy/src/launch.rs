@@ -587,9 +587,19 @@ fn precreate(node: &Node<ipc::Service>, agent: u32, team: bool, out: &mut Vec<Bo
         };
     }
     open!(
-        open_raw_sensor, open_measurement, open_team_measurement, open_vehicle_state, open_neighbor_state,
-        open_belief, open_clustered_belief, open_estimate, open_mle_out, open_mle_in, open_waypoints,
-        open_trajectory, open_health
+        open_raw_sensor,
+        open_measurement,
+        open_team_measurement,
+        open_vehicle_state,
+        open_neighbor_state,
+        open_belief,
+        open_clustered_belief,
+        open_estimate,
+        open_mle_out,
+        open_mle_in,
+        open_waypoints,
+        open_trajectory,
+        open_health
     );
     if team {
         open!(open_clock_tick, open_tick_ack, open_ground_truth);
@@ -667,7 +677,19 @@ impl Supervisor {
     /// runs until [`Supervisor::start_all`].
     pub fn new(launch: LaunchFile, base_dir: PathBuf) -> Self {
         let running = launch.processes.iter().cloned().map(Managed::new).collect();
-        Self { base_dir, launch, running, started: Instant::now(), ipc: None, event_log: None, events: Vec::new(), restarts: 0, memory_sampled: None, origin_monotonic_ns: runtime::monotonic_ns(), teammate_clocks: BTreeMap::new() }
+        Self {
+            base_dir,
+            launch,
+            running,
+            started: Instant::now(),
+            ipc: None,
+            event_log: None,
+            events: Vec::new(),
+            restarts: 0,
+            memory_sampled: None,
+            origin_monotonic_ns: runtime::monotonic_ns(),
+            teammate_clocks: BTreeMap::new(),
+        }
     }
 
     fn log(&mut self, process: &str, what: &str, cause: String) {
@@ -706,14 +728,12 @@ impl Supervisor {
         }
         match &self.launch.supervisor.mission_epoch {
             Some(epoch) => cmd.env(runtime::clock::MISSION_EPOCH_ENV, epoch.as_str()).env_remove(runtime::clock::EPOCH_ORIGIN_ENV),
-            None => cmd.env(runtime::clock::EPOCH_ORIGIN_ENV, self.origin_monotonic_ns.to_string()).env_remove(runtime::clock::MISSION_EPOCH_ENV),
+            None => cmd
+                .env(runtime::clock::EPOCH_ORIGIN_ENV, self.origin_monotonic_ns.to_string())
+                .env_remove(runtime::clock::MISSION_EPOCH_ENV),
         };
         cmd.envs(&spec.env).stdin(Stdio::null());
-        cmd.spawn().map_err(|source| SupervisorError::Spawn {
-            process: spec.name.clone(),
-            binary: binary.display().to_string(),
-            source,
-        })
+        cmd.spawn().map_err(|source| SupervisorError::Spawn { process: spec.name.clone(), binary: binary.display().to_string(), source })
     }
 
     /// Validates the launch file, attaches iceoryx2 (pre-creating every service, before any stage
@@ -743,7 +763,11 @@ impl Supervisor {
         if self.launch.supervisor.ipc && self.ipc.is_none() {
             let side = IpcSide::attach(&self.launch)?;
             let agents = self.launch.agents();
-            self.log("supervisor", "attached", format!("iceoryx2 services of robots {agents:?} pre-created; serving {}", control::CONTROL_SERVICE));
+            self.log(
+                "supervisor",
+                "attached",
+                format!("iceoryx2 services of robots {agents:?} pre-created; serving {}", control::CONTROL_SERVICE),
+            );
             self.ipc = Some(side);
         }
         for i in 0..self.running.len() {
@@ -978,7 +1002,8 @@ impl Supervisor {
                         let pid = health.process_id;
                         if let Some(entry) = self.running.iter_mut().find(|r| r.child.as_ref().is_some_and(|c| c.id() == pid)) {
                             entry.last_heartbeat = Some(now);
-                        } else if let Some(pending) = self.running.iter_mut().find_map(|r| r.swap.as_mut().filter(|p| p.child.id() == pid)) {
+                        } else if let Some(pending) = self.running.iter_mut().find_map(|r| r.swap.as_mut().filter(|p| p.child.id() == pid))
+                        {
                             pending.ready = true;
                         }
                     }
@@ -1049,16 +1074,28 @@ impl Supervisor {
             let binary = resolve_binary(&spec.binary);
             if binary.components().count() > 1 && !binary.is_file() {
                 let source = std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
-                return Err(SwapError::Spawn(SupervisorError::Spawn { process: name.to_string(), binary: binary.display().to_string(), source }));
+                return Err(SwapError::Spawn(SupervisorError::Spawn {
+                    process: name.to_string(),
+                    binary: binary.display().to_string(),
+                    source,
+                }));
             }
-            self.log(name, "swapping", format!("break-before-make: stopping the old instance, then starting {} (epoch {epoch})", spec.binary));
+            self.log(
+                name,
+                "swapping",
+                format!("break-before-make: stopping the old instance, then starting {} (epoch {epoch})", spec.binary),
+            );
             self.running[i].replacement = Some((spec, epoch));
             self.begin_stop(i, AfterExit::StartReplacement, "swapped out (break-before-make)");
             return Ok(epoch);
         }
         let child = self.spawn_spec(&spec).map_err(SwapError::Spawn)?;
         let pid = child.id();
-        self.log(name, "swapping", format!("replacement pid {pid} ({}, epoch {epoch}) started; old one stops once it is ready", spec.binary));
+        self.log(
+            name,
+            "swapping",
+            format!("replacement pid {pid} ({}, epoch {epoch}) started; old one stops once it is ready", spec.binary),
+        );
         self.running[i].swap = Some(PendingSwap { child, spec, epoch, ready: false });
         Ok(epoch)
     }
@@ -1193,7 +1230,8 @@ impl Supervisor {
             let (result, message) = if request.command == control::command::SWAP {
                 let binary = control::text_of(&request.binary);
                 let config = control::text_of(&request.config);
-                match self.swap(&name, (!binary.is_empty()).then_some(binary.as_str()), (!config.is_empty()).then(|| PathBuf::from(config))) {
+                match self.swap(&name, (!binary.is_empty()).then_some(binary.as_str()), (!config.is_empty()).then(|| PathBuf::from(config)))
+                {
                     Ok(epoch) => (control::result::OK, format!("swapping (epoch {epoch})")),
                     Err(SwapError::UnknownProcess(_)) => (control::result::UNKNOWN_PROCESS, format!("no process {name:?}")),
                     Err(e) => (control::result::REFUSED, e.to_string()),
@@ -1238,10 +1276,8 @@ impl Supervisor {
         let mut found: Vec<(String, i32, Result<bool, String>)> = Vec::new();
         let listed = Node::<ipc::Service>::list(ipc.node.config(), |state| {
             if let NodeState::Dead(view) = state {
-                let (name, pid) = view
-                    .details()
-                    .as_ref()
-                    .map_or(("?".to_string(), -1), |d| (d.name().as_str().to_string(), d.process_id().value()));
+                let (name, pid) =
+                    view.details().as_ref().map_or(("?".to_string(), -1), |d| (d.name().as_str().to_string(), d.process_id().value()));
                 use iceoryx2::node::NodeCleanupFailure as F;
                 let outcome = match view.try_remove_stale_resources() {
                     Ok(()) => Ok(true),
@@ -1262,7 +1298,9 @@ impl Supervisor {
                 .find(|r| pid >= 0 && r.last_pid == pid as u32)
                 .map_or_else(|| "supervisor".to_string(), |r| r.spec.name.clone());
             match outcome {
-                Ok(true) => self.log(&process, "cleaned", format!("removed stale iceoryx2 resources of dead node {node_name:?} (pid {pid})")),
+                Ok(true) => {
+                    self.log(&process, "cleaned", format!("removed stale iceoryx2 resources of dead node {node_name:?} (pid {pid})"))
+                }
                 Ok(false) => self.log(&process, "cleaned", format!("dead node {node_name:?} (pid {pid}) cleaned by another process")),
                 Err(e) => self.log(&process, "error", format!("cannot clean dead node {node_name:?} (pid {pid}): {e}")),
             }
@@ -1439,10 +1477,9 @@ mod tests {
 
     #[test]
     fn launch_file_is_strict() {
-        let ok: LaunchFile = toml::from_str(
-            "[supervisor]\nprimary = \"sim\"\n[[process]]\nname = \"x\"\nbinary = \"true\"\nrestart = \"always\"\n",
-        )
-        .unwrap();
+        let ok: LaunchFile =
+            toml::from_str("[supervisor]\nprimary = \"sim\"\n[[process]]\nname = \"x\"\nbinary = \"true\"\nrestart = \"always\"\n")
+                .unwrap();
         assert_eq!(ok.processes[0].restart, RestartPolicy::Always);
         assert_eq!(ok.processes[0], ProcessSpec { restart: RestartPolicy::Always, ..ProcessSpec::new("x", "true") });
         assert!(toml::from_str::<LaunchFile>("[[process]]\nname = \"x\"\nbinary = \"true\"\nbogus = 1\n").is_err());
@@ -1549,7 +1586,10 @@ mod tests {
         assert_eq!(without.trim(), format!("|{origin}"));
 
         let future = MissionEpoch::try_from("2500-01-01T00:00:00Z".to_string()).unwrap();
-        let mut sup = Supervisor::new(LaunchFile { supervisor: SupervisorSection { mission_epoch: Some(future), ..no_ipc() }, processes: vec![] }, dir.clone());
+        let mut sup = Supervisor::new(
+            LaunchFile { supervisor: SupervisorSection { mission_epoch: Some(future), ..no_ipc() }, processes: vec![] },
+            dir.clone(),
+        );
         assert!(matches!(sup.start_all(), Err(SupervisorError::Clock { .. })));
         let _ = std::fs::remove_dir_all(&dir);
     }
@@ -1572,9 +1612,15 @@ mod tests {
                 "demait-sensor-ingest" => {
                     let c: sensor_ingest::Config = runtime::load_config(&config).unwrap();
                     assert_eq!(c.source, sensor_ingest::Source::Serial);
-                    assert_eq!(c.mox, sensor_ingest::SensorConfig { serial_port: "/dev/demait-mox".into(), ..sensor_ingest::SensorConfig::mox() });
+                    assert_eq!(
+                        c.mox,
+                        sensor_ingest::SensorConfig { serial_port: "/dev/demait-mox".into(), ..sensor_ingest::SensorConfig::mox() }
+                    );
                     // a partial [mps] table would silently take MOX defaults: every key is written
-                    assert_eq!(c.mps, sensor_ingest::SensorConfig { serial_port: "/dev/demait-mps".into(), ..sensor_ingest::SensorConfig::mps() });
+                    assert_eq!(
+                        c.mps,
+                        sensor_ingest::SensorConfig { serial_port: "/dev/demait-mps".into(), ..sensor_ingest::SensorConfig::mps() }
+                    );
                 }
                 "demait-estimator" => {
                     let c: estimator::stage::StageConfig = runtime::load_config(&config).unwrap();

@@ -160,12 +160,9 @@ fn run_tool(tool: Tool) -> Result<()> {
             };
             print_json(&estimator::tool::estimate_from_json(&read(&measurements)?, config)?)
         }
-        Tool::Mi { belief, robots, horizon } => {
-            print_json(&waypoint_optimizer::tool::mi_json(&read(&belief)?, &read(&robots)?, horizon)?)
-        }
+        Tool::Mi { belief, robots, horizon } => print_json(&waypoint_optimizer::tool::mi_json(&read(&belief)?, &read(&robots)?, horizon)?),
         Tool::Infomap { belief, sensor, out } => {
-            let kind: waypoint_optimizer::tool::SensorKind =
-                sensor.parse().map_err(|e| anyhow::anyhow!("--sensor {sensor:?}: {e:?}"))?;
+            let kind: waypoint_optimizer::tool::SensorKind = sensor.parse().map_err(|e| anyhow::anyhow!("--sensor {sensor:?}: {e:?}"))?;
             let svg = waypoint_optimizer::tool::infomap_svg(&read(&belief)?, kind, &Default::default())?;
             std::fs::write(&out, svg).with_context(|| format!("cannot write {}", out.display()))?;
             eprintln!("wrote {}", out.display());

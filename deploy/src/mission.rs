@@ -429,8 +429,21 @@ fn toml_text<T: Serialize>(path: &Path, value: &T) -> Result<String> {
     toml::to_string(value).with_context(|| format!("cannot serialize {}", path.display()))
 }
 
+/// A stage config's TOML text, written once its file's path is known.
+type ConfigWriter = Box<dyn Fn(&Path) -> Result<String>>;
+
+fn config_writer<T: Serialize + 'static>(value: T) -> ConfigWriter {
+    Box::new(move |path: &Path| toml_text(path, &value))
+}
+
 /// Writes configs and the launch file of a multi-process mission; returns the launch file.
-fn write_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionArgs, prefix: &str, ports: Ports) -> Result<crate::launch::LaunchFile> {
+fn write_launch(
+    out: &Path,
+    scenario: &sim::world::Scenario,
+    args: &MissionArgs,
+    prefix: &str,
+    ports: Ports,
+) -> Result<crate::launch::LaunchFile> {
     let plan = plan_launch(out, scenario, args, prefix, ports)?;
     std::fs::create_dir_all(out.join("config"))?;
     for (path, text) in &plan.files {
@@ -456,17 +469,20 @@ pub fn plan_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionAr
     let env: BTreeMap<String, String> = [("RUST_LOG".to_string(), std::env::var("RUST_LOG").unwrap_or_else(|_| "warn".into()))].into();
     for agent in 0..scenario.agents.len() as u32 {
         let c = robot_configs(scenario, agent, ports, args.stage_overrides());
-        let configs: [(StageKind, Box<dyn Fn(&Path) -> Result<String>>); 6] = [
-            (StageKind::SensorIngest, Box::new({ let v = c.ingest.clone(); move |p: &Path| toml_text(p, &v) })),
-            (StageKind::Estimator, Box::new({ let v = c.estimator.clone(); move |p: &Path| toml_text(p, &v) })),
-            (StageKind::WaypointOptimizer, match args.planner.as_str() {
-                "raster" => Box::new({ let v = c.raster.clone(); move |p: &Path| toml_text(p, &v) }),
-                "clustering" => Box::new({ let v = c.clustering.clone(); move |p: &Path| toml_text(p, &v) }),
-                _ => Box::new({ let v = c.waypoints.clone(); move |p: &Path| toml_text(p, &v) }),
-            }),
-            (StageKind::TrajectoryPlanner, Box::new({ let v = c.trajectory.clone(); move |p: &Path| toml_text(p, &v) })),
-            (StageKind::Controller, Box::new({ let v = c.controller.clone(); move |p: &Path| toml_text(p, &v) })),
-            (StageKind::RadioGateway, Box::new({ let v = c.radio.clone(); move |p: &Path| toml_text(p, &v) })),
+        let configs: [(StageKind, ConfigWriter); 6] = [
+            (StageKind::SensorIngest, config_writer(c.ingest.clone())),
+            (StageKind::Estimator, config_writer(c.estimator)),
+            (
+                StageKind::WaypointOptimizer,
+                match args.planner.as_str() {
+                    "raster" => config_writer(c.raster.clone()),
+                    "clustering" => config_writer(c.clustering.clone()),
+                    _ => config_writer(c.waypoints.clone()),
+                },
+            ),
+            (StageKind::TrajectoryPlanner, config_writer(c.trajectory.clone())),
+            (StageKind::Controller, config_writer(c.controller.clone())),
+            (StageKind::RadioGateway, config_writer(c.radio.clone())),
         ];
         // Every waypoint planner's config, for a hot swap to another planner (--swap-at).
         let path = out.join(swap_config(agent, "demait-waypoint-optimizer").unwrap_or_default());
@@ -542,7 +558,8 @@ pub fn plan_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionAr
         env,
         ..ProcessSpec::new("", "")
     });
-    let launch = LaunchFile { supervisor: SupervisorSection {
+    let launch = LaunchFile {
+        supervisor: SupervisorSection {
             stop_grace_s: 5.0,
             primary: Some("sim".into()),
             // the supervisor pre-creates the mission's services and cleans dead nodes under its prefix
@@ -550,7 +567,9 @@ pub fn plan_launch(out: &Path, scenario: &sim::world::Scenario, args: &MissionAr
             // every start, exit, restart and cleanup with its cause, for the user and chaos analysis
             event_log: Some(PathBuf::from("supervisor-events.jsonl")),
             ..SupervisorSection::default()
-        }, processes };
+        },
+        processes,
+    };
     Ok(LaunchPlan { launch, files })
 }
 
@@ -669,7 +688,8 @@ fn run_processes(scenario: &sim::world::Scenario, args: &MissionArgs, criterion:
     let launch = write_launch(&args.out, scenario, args, &prefix, ports)?;
     let node = runtime::ipc::tool_node("mission_recorder", Some(&prefix))?;
     let agents = scenario.agents.len() as u32;
-    let mut estimates = (0..agents).map(|a| runtime::ipc::TopicSubscriber::<EstimateTopic>::new(&node, a)).collect::<Result<Vec<_>, _>>()?;
+    let mut estimates =
+        (0..agents).map(|a| runtime::ipc::TopicSubscriber::<EstimateTopic>::new(&node, a)).collect::<Result<Vec<_>, _>>()?;
     let mut health = (0..agents).map(|a| runtime::ipc::TopicSubscriber::<HealthTopic>::new(&node, a)).collect::<Result<Vec<_>, _>>()?;
     let mut truth = runtime::ipc::TopicSubscriber::<GroundTruthTopic>::new(&node, 0)?;
     let mut watch = crate::watch::PipelineWatch::new(&node, agents, args)?;
@@ -783,7 +803,8 @@ pub fn run_in_process(scenario: &sim::world::Scenario, args: &MissionArgs, crite
         let s = sensor_ingest::stage::SensorIngestStage::new(c.ingest, agent, true, &mut p)?;
         host.add(Box::new(s), p, 0);
         let mut p = PortDeclarations::new();
-        let s = estimator::stage::EstimatorStage::new(c.estimator, agent, Some(stage_seed(args.seed, agent, StageKind::Estimator)), &mut p)?;
+        let s =
+            estimator::stage::EstimatorStage::new(c.estimator, agent, Some(stage_seed(args.seed, agent, StageKind::Estimator)), &mut p)?;
         host.add(Box::new(s), p, 0);
         let mut p = PortDeclarations::new();
         let s: Box<dyn runtime::Stage> = match args.planner.as_str() {
@@ -1029,7 +1050,8 @@ pub fn run(args: MissionArgs) -> Result<()> {
         if args.in_process { "in-process" } else { "processes" }
     );
     let started = Instant::now();
-    let mut outcome = if args.in_process { run_in_process(&scenario, &args, criterion)? } else { run_processes(&scenario, &args, criterion)? };
+    let mut outcome =
+        if args.in_process { run_in_process(&scenario, &args, criterion)? } else { run_processes(&scenario, &args, criterion)? };
     let wall_s = started.elapsed().as_secs_f64();
     apply_cut(&mut outcome);
     let truth_xyz = [scenario.source.x_m, scenario.source.y_m, scenario.source.z_m];

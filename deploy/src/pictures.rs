@@ -199,7 +199,10 @@ fn write_map(path: &Path, scenario: &sim::world::Scenario, outcome: &Outcome, tr
         }
     }
     chart.draw_series(runs).map_err(plot_err)?;
-    legend.push((Mark::Area(plume_colour(PLUME_SHADES * 2 / 3).to_rgba()), "plume footprint: expected encounters/s at source height, log-shaded from 1e-3 to 1e2".to_string()));
+    legend.push((
+        Mark::Area(plume_colour(PLUME_SHADES * 2 / 3).to_rgba()),
+        "plume footprint: expected encounters/s at source height, log-shaded from 1e-3 to 1e2".to_string(),
+    ));
 
     // Tracks, simplified (a 900 s mission has tens of thousands of samples per robot).
     let tolerance = TRACK_TOLERANCE_FRACTION * (hi[0] - lo[0]).max(hi[1] - lo[1]);

@@ -737,7 +737,10 @@ impl<'a> From<&'a Health> for HealthJson<'a> {
             stage: ipc_types::StageKind::from_code(m.stage).map_or("unknown", ipc_types::StageKind::name),
             state: m.state,
             process_id: m.process_id,
-            counters: valid(&m.counters, m.counter_count).iter().map(|c| CounterJson { name: ipc_types::name_str(&c.name), value: c.value }).collect(),
+            counters: valid(&m.counters, m.counter_count)
+                .iter()
+                .map(|c| CounterJson { name: ipc_types::name_str(&c.name), value: c.value })
+                .collect(),
             latencies: valid(&m.latencies, m.latency_count)
                 .iter()
                 .map(|l| LatencyJson {

@@ -127,7 +127,10 @@ pub enum ReplayError {
     },
     /// The file has no mission description (not written by `demait mission --record`, or by a
     /// version that did not write one).
-    #[error("{path} has no `{}` metadata: not a recording `demait replay` can read (record it with `demait mission --in-process --record`)", recording::MISSION_METADATA)]
+    #[error(
+        "{path} has no `{}` metadata: not a recording `demait replay` can read (record it with `demait mission --in-process --record`)",
+        recording::MISSION_METADATA
+    )]
     NotReplayable {
         /// The file.
         path: PathBuf,
@@ -253,7 +256,9 @@ impl Recording {
                     channels.insert(channel.id, index);
                 }
                 mcap::records::Record::Message { header, data } => match channels.get(&header.channel_id) {
-                    Some(Some(topic)) => recording.messages.push(RecordedMessage { topic: *topic, log_time_ns: header.log_time, data: data.into_owned() }),
+                    Some(Some(topic)) => {
+                        recording.messages.push(RecordedMessage { topic: *topic, log_time_ns: header.log_time, data: data.into_owned() })
+                    }
                     Some(None) => {}
                     None => return Err(ReplayError::UnknownChannel(header.channel_id)),
                 },
@@ -485,7 +490,8 @@ fn build_stage(
                 return Err(build("--seed: the waypoint optimizer draws no random numbers".to_string()));
             }
             let config: waypoint_optimizer::stage::StageConfig = config(args, text.as_deref(), &attachment)?;
-            let stage = waypoint_optimizer::stage::WaypointOptimizerStage::new(config, args.agent, ports).map_err(|e| build(e.to_string()))?;
+            let stage =
+                waypoint_optimizer::stage::WaypointOptimizerStage::new(config, args.agent, ports).map_err(|e| build(e.to_string()))?;
             (Box::new(stage), None)
         }
     })
@@ -508,8 +514,11 @@ pub fn replay(args: &ReplayArgs) -> Result<ReplayReport, ReplayError> {
     args.stage.declare_ports(args.agent, &mut declared);
     let outputs: Vec<String> = declared.output_names();
     // (service, topic name) of every input the recording feeds: not the stage's own outputs
-    let inputs: Vec<(String, &'static str)> =
-        declared.inputs().filter(|p| !outputs.iter().any(|o| o == p.service_name)).map(|p| (p.service_name.to_string(), p.topic_name)).collect();
+    let inputs: Vec<(String, &'static str)> = declared
+        .inputs()
+        .filter(|p| !outputs.iter().any(|o| o == p.service_name))
+        .map(|p| (p.service_name.to_string(), p.topic_name))
+        .collect();
     let truth_topic = recording::topic_of(&ipc_types::service_name::<GroundTruthTopic>(0));
     if let Some((service, _)) = inputs.iter().find(|(_, name)| !DECODED_TOPICS.contains(name)) {
         return Err(ReplayError::UnsupportedInput(recording::topic_of(service)));
@@ -524,7 +533,12 @@ pub fn replay(args: &ReplayArgs) -> Result<ReplayReport, ReplayError> {
     if format != recording::REPLAY_FORMAT_VERSION {
         return Err(ReplayError::Format { found: format.to_string() });
     }
-    let ticks = recording.attachments.get(recording::TICKS_ATTACHMENT).and_then(|b| recording::decode_ticks(b)).filter(|t| !t.is_empty()).ok_or(ReplayError::Ticks)?;
+    let ticks = recording
+        .attachments
+        .get(recording::TICKS_ATTACHMENT)
+        .and_then(|b| recording::decode_ticks(b))
+        .filter(|t| !t.is_empty())
+        .ok_or(ReplayError::Ticks)?;
     let belief_interval_s: f64 = recording.parsed("record_belief_interval_s")?;
     let read_services: BTreeSet<&str> = recording.entry("read_services")?.lines().collect();
 
@@ -535,7 +549,11 @@ pub fn replay(args: &ReplayArgs) -> Result<ReplayReport, ReplayError> {
         let topic = &recording.topics[message.topic];
         let Some(input) = inputs.iter().position(|(s, _)| recording::topic_of(s) == *topic) else { continue };
         let index = index_on_topic.entry(message.topic).or_default();
-        let decoded = decode_input(inputs[input].1, &message.data).map_err(|source| ReplayError::Decode { topic: topic.clone(), index: *index, source })?;
+        let decoded = decode_input(inputs[input].1, &message.data).map_err(|source| ReplayError::Decode {
+            topic: topic.clone(),
+            index: *index,
+            source,
+        })?;
         *index += 1;
         let decoded = decoded.ok_or_else(|| ReplayError::UnsupportedInput(topic.clone()))?;
         fed.push(Fed { sent_ns: decoded.header().sent_ns, input, message: Some(decoded) });
@@ -666,7 +684,13 @@ fn estimates(recording: &Recording, topic: &str) -> Result<Recorder, ReplayError
     Ok(r)
 }
 
-fn found_times(recorded: &Recording, replayed: &Recording, agent: u32, truth_topic: &str, end_ns: u64) -> Result<Option<FoundComparison>, ReplayError> {
+fn found_times(
+    recorded: &Recording,
+    replayed: &Recording,
+    agent: u32,
+    truth_topic: &str,
+    end_ns: u64,
+) -> Result<Option<FoundComparison>, ReplayError> {
     let Some(truth) = recorded.of_topic(truth_topic).last() else {
         tracing::warn!("the recording has no ground truth: no time to found");
         return Ok(None);
@@ -707,7 +731,12 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<()> {
         // a bad --config exits with the config code (2), as a stage binary's does
         Err(ReplayError::Config(e)) => return Err(e.into()),
         Err(e) => {
-            return Err(anyhow::Error::new(e).context(format!("replaying robot {}'s {} from {}", args.agent, args.stage.kind().name(), args.file.display())))
+            return Err(anyhow::Error::new(e).context(format!(
+                "replaying robot {}'s {} from {}",
+                args.agent,
+                args.stage.kind().name(),
+                args.file.display()
+            )))
         }
     };
     if args.json {

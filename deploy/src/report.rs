@@ -69,11 +69,8 @@ impl Recorder {
     /// Error and spread of the team average at `t_ns` (robots with no estimate yet are left out;
     /// `None` when nobody has one).
     pub fn team_at(&self, t_ns: u64, truth_m: [f64; 3]) -> Option<(f64, f64)> {
-        let latest: Vec<&EstimatePoint> = self
-            .estimates
-            .values()
-            .filter_map(|s| s[..s.partition_point(|p| p.stamp_ns <= t_ns)].last())
-            .collect();
+        let latest: Vec<&EstimatePoint> =
+            self.estimates.values().filter_map(|s| s[..s.partition_point(|p| p.stamp_ns <= t_ns)].last()).collect();
         if latest.is_empty() {
             return None;
         }

@@ -171,11 +171,14 @@ fn run_study(a: &StudyRunArgs) -> Result<()> {
     }
     let (_, shards) = campaign::parse_shard(a.cell.shard.as_deref())?;
     // every cell checked and its scenario loaded before any trial runs
-    let prepared: Vec<Cell> =
-        chosen.iter().map(|c| Cell::prepare(format!("cell {}", c.name), c.run_args(a))).collect::<Result<_>>()?;
+    let prepared: Vec<Cell> = chosen.iter().map(|c| Cell::prepare(format!("cell {}", c.name), c.run_args(a))).collect::<Result<_>>()?;
     let summaries = campaign::run_cells("demait study", &prepared, a.cell.jobs)?;
     if shards > 1 {
-        println!("wrote the shard of {} cells in {}; merge every shard with `demait study merge DIR... --out DIR`", chosen.len(), a.out.display());
+        println!(
+            "wrote the shard of {} cells in {}; merge every shard with `demait study merge DIR... --out DIR`",
+            chosen.len(),
+            a.out.display()
+        );
         return Ok(());
     }
     let done: Vec<(StudyCell, Summary)> = chosen.into_iter().zip(summaries).filter_map(|(c, s)| s.map(|s| (c, s))).collect();
@@ -183,9 +186,7 @@ fn run_study(a: &StudyRunArgs) -> Result<()> {
 }
 
 fn has_shard_files(dir: &Path) -> bool {
-    std::fs::read_dir(dir).is_ok_and(|entries| {
-        entries.flatten().any(|e| e.file_name().to_str().is_some_and(campaign::is_shard_file))
-    })
+    std::fs::read_dir(dir).is_ok_and(|entries| entries.flatten().any(|e| e.file_name().to_str().is_some_and(campaign::is_shard_file)))
 }
 
 /// `demait study merge DIR... --out DIR [--partial]`: per cell found in any DIR, the campaign
@@ -267,8 +268,11 @@ fn write_study(out: &Path, done: &[(StudyCell, Summary)]) -> Result<()> {
     let area = points(&|c, info| AREA_SCENARIOS.contains(&c.scenario).then(|| area_side_m(info)));
     // the found rate rises with the team and falls with the area: the legends go where it is not
     let team_axis = pictures::SweepAxis { description: "team size (robots)", span: [1.0, 5.0], legend: SeriesLabelPosition::UpperLeft };
-    let area_axis =
-        pictures::SweepAxis { description: "side of the square search area (m)", span: [50.0, 150.0], legend: SeriesLabelPosition::UpperRight };
+    let area_axis = pictures::SweepAxis {
+        description: "side of the square search area (m)",
+        span: [50.0, 150.0],
+        legend: SeriesLabelPosition::UpperRight,
+    };
     pictures::write_sweep(&out.join("team-size.svg"), "Found rate vs team size (Table 2(c))", &team_axis, &team, duration_s)?;
     pictures::write_sweep(&out.join("area.svg"), "Found rate vs search area (Table 2(d))", &area_axis, &area, duration_s)?;
     println!("wrote {}, study.md, team-size.svg, area.svg ({} cells)", path.display(), done.len());
@@ -283,7 +287,9 @@ mod tests {
     fn the_study_has_every_cell_of_the_paper() {
         let names: Vec<String> = cells().into_iter().map(|c| c.name).collect();
         assert_eq!(names.len(), 25);
-        for expected in ["rate-a", "rate-b", "rate-c1", "rate-c5", "rate-d50", "rate-d150", "rate-e", "filament-a", "filament-c3", "filament-d125"] {
+        for expected in
+            ["rate-a", "rate-b", "rate-c1", "rate-c5", "rate-d50", "rate-d150", "rate-e", "filament-a", "filament-c3", "filament-d125"]
+        {
             assert!(names.iter().any(|n| n == expected), "{expected} missing from {names:?}");
         }
         assert!(!names.iter().any(|n| n == "filament-e"), "e is rate only");
@@ -310,7 +316,8 @@ mod tests {
             #[command(flatten)]
             run: StudyRunArgs,
         }
-        let arguments = ["demait-study", "--out", "s", "--trials", "3", "--seed", "4", "--shard", "1/2", "--particles", "200", "--duration-s", "20"];
+        let arguments =
+            ["demait-study", "--out", "s", "--trials", "3", "--seed", "4", "--shard", "1/2", "--particles", "200", "--duration-s", "20"];
         let study = <Study as clap::Parser>::try_parse_from(arguments).unwrap().run;
         let cell = Cell::prepare("c2".into(), StudyCell::new("filament", "c", Some(2)).run_args(&study)).unwrap();
         assert_eq!(cell.out(), Path::new("s/filament-c2"));

@@ -147,7 +147,12 @@ impl Swapper {
     }
 
     /// Starts due swaps and watches outputs.
-    pub fn poll(&mut self, node: &iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>, now_ns: u64, supervisor: &mut crate::launch::Supervisor) {
+    pub fn poll(
+        &mut self,
+        node: &iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+        now_ns: u64,
+        supervisor: &mut crate::launch::Supervisor,
+    ) {
         if !self.opened {
             self.opened = true;
             self.watches = self
@@ -268,7 +273,8 @@ pub fn swap_cli(args: SwapArgs) -> Result<()> {
     let mut output = OutputWatch::open(&node, args.agent, stage)?;
     let answer_timeout = Duration::from_secs(2);
     let before = call(prefix.as_deref(), crate::control::request(command::STATUS, ""), answer_timeout)?;
-    let old_pid = before.processes.iter().find(|p| p.name == name).map(|p| p.pid).ok_or_else(|| anyhow!("the supervisor runs no {name:?}"))?;
+    let old_pid =
+        before.processes.iter().find(|p| p.name == name).map(|p| p.pid).ok_or_else(|| anyhow!("the supervisor runs no {name:?}"))?;
     let binary = args.binary.clone().unwrap_or_default();
     if binary.len() > BINARY_BYTES {
         bail!("--bin is longer than {BINARY_BYTES} bytes");
@@ -277,8 +283,13 @@ pub fn swap_cli(args: SwapArgs) -> Result<()> {
     if config.len() > BINARY_BYTES {
         bail!("--config is longer than {BINARY_BYTES} bytes");
     }
-    let request =
-        ControlRequest { command: command::SWAP, reserved: 0, name: fixed_text(&name), binary: fixed_text(&binary), config: fixed_text(&config) };
+    let request = ControlRequest {
+        command: command::SWAP,
+        reserved: 0,
+        name: fixed_text(&name),
+        binary: fixed_text(&binary),
+        config: fixed_text(&config),
+    };
     let started = Instant::now();
     let answer = call(prefix.as_deref(), request, answer_timeout)?;
     if answer.result != "ok" {
@@ -304,7 +315,8 @@ pub fn swap_cli(args: SwapArgs) -> Result<()> {
         }
         if new_pid.is_none() {
             let status = call(prefix.as_deref(), crate::control::request(command::STATUS, ""), answer_timeout)?;
-            new_pid = status.processes.iter().find(|p| p.name == name && p.pid != old_pid && p.pid != 0 && p.state == "running").map(|p| p.pid);
+            new_pid =
+                status.processes.iter().find(|p| p.name == name && p.pid != old_pid && p.pid != 0 && p.state == "running").map(|p| p.pid);
         }
         if new_pid.is_some() && report.first_output_wall_ms.is_some() {
             report.completed = true;

@@ -31,7 +31,11 @@ impl std::fmt::Debug for PipelineWatch {
 
 impl PipelineWatch {
     /// Opens the listeners of `agents` robots on `node`.
-    pub fn new(node: &iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>, agents: u32, args: &MissionArgs) -> Result<Self, HostError> {
+    pub fn new(
+        node: &iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+        agents: u32,
+        args: &MissionArgs,
+    ) -> Result<Self, HostError> {
         Ok(Self {
             ticks: TopicSubscriber::new(node, 0)?,
             own: (0..agents).map(|a| TopicSubscriber::new(node, a)).collect::<Result<_, _>>()?,

@@ -71,8 +71,13 @@ fn same_seed_same_summary_and_shards_merge_to_it() {
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("missing"));
     // ... unless asked for an interim look: then the summary counts what is there
-    let output =
-        Command::new(demait()).args(["campaign", "merge", "--partial"]).arg(&s0).arg("--out").arg(base.join("part")).output().expect("merge");
+    let output = Command::new(demait())
+        .args(["campaign", "merge", "--partial"])
+        .arg(&s0)
+        .arg("--out")
+        .arg(base.join("part"))
+        .output()
+        .expect("merge");
     assert!(output.status.success(), "partial merge failed: {}", String::from_utf8_lossy(&output.stderr));
     let part: serde_json::Value = serde_json::from_str(&read(&base.join("part").join("summary.json"))).expect("summary is JSON");
     let whole: serde_json::Value = serde_json::from_str(&summary).expect("summary is JSON");

@@ -32,8 +32,7 @@ fn mission_multi_process_and_in_process_agree() {
     assert_eq!(counters["measurements_lost"], 0, "{counters}");
     assert_eq!(counters["frames_rejected"], 0, "{counters}");
     assert!(first["timeline"].as_array().unwrap().len() >= 3);
-    let ticks: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(base.join("p2/tick-summary.json")).unwrap()).unwrap();
+    let ticks: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(base.join("p2/tick-summary.json")).unwrap()).unwrap();
     assert_eq!(ticks["unparsed_lines"], 0, "{ticks}");
     assert!(ticks["ticks"].as_u64().unwrap() > 400, "{ticks}");
     let sets = ticks["by_woken_stages"].as_array().unwrap();

@@ -9,7 +9,8 @@ use std::path::Path;
 use std::process::Command;
 
 /// The short in-process mission both tests run (scenario a, 3 robots, 1,500 particles, 40 s).
-const SHORT: [&str; 12] = ["--in-process", "--duration-s", "40", "--full", "--particles", "1500", "--agents", "3", "--seed", "5", "--quiet", "--scenario"];
+const SHORT: [&str; 12] =
+    ["--in-process", "--duration-s", "40", "--full", "--particles", "1500", "--agents", "3", "--seed", "5", "--quiet", "--scenario"];
 
 fn short_mission(out: &Path, extra: &[&str]) -> serde_json::Value {
     let mut args = SHORT.to_vec();
@@ -35,7 +36,11 @@ fn render_png(svg: &Path) -> Option<std::path::PathBuf> {
 
 /// Every `<text>` element's content in an SVG, with plotters' escapes undone.
 fn svg_texts(svg: &str) -> Vec<String> {
-    svg.split("<text").skip(1).filter_map(|rest| Some(rest[rest.find('>')? + 1..rest.find("</text>")?].to_string())).map(|t| t.replace("&lt;", "<").replace("&gt;", ">").replace("&quot;", "\"").replace("&amp;", "&")).collect()
+    svg.split("<text")
+        .skip(1)
+        .filter_map(|rest| Some(rest[rest.find('>')? + 1..rest.find("</text>")?].to_string()))
+        .map(|t| t.replace("&lt;", "<").replace("&gt;", ">").replace("&quot;", "\"").replace("&amp;", "&"))
+        .collect()
 }
 
 fn assert_has_text(texts: &[String], wanted: &str, file: &str) {
@@ -49,12 +54,36 @@ fn pictures_have_title_axes_and_legend_and_render() {
     let outcome = if result["success"] == true { "found at" } else { "not found" };
     let map = common::read(&out.join("map.svg"));
     let texts = svg_texts(&map);
-    for wanted in ["Map", "scenario a", "seed 5", "planner mi", outcome, "x, east (m)", "y, north (m)", "plume footprint", "robot 0: track", "robot 2: track", "true source", "team final estimate", "1σ ellipse"] {
+    for wanted in [
+        "Map",
+        "scenario a",
+        "seed 5",
+        "planner mi",
+        outcome,
+        "x, east (m)",
+        "y, north (m)",
+        "plume footprint",
+        "robot 0: track",
+        "robot 2: track",
+        "true source",
+        "team final estimate",
+        "1σ ellipse",
+    ] {
         assert_has_text(&texts, wanted, "map.svg");
     }
     let error = common::read(&out.join("error.svg"));
     let texts = svg_texts(&error);
-    for wanted in ["Error and σ", "scenario a", "seed 5", "simulated time (s)", "distance (m)", "team error", "team σ", "bounds: error < 5 m", "robot 1: error"] {
+    for wanted in [
+        "Error and σ",
+        "scenario a",
+        "seed 5",
+        "simulated time (s)",
+        "distance (m)",
+        "team error",
+        "team σ",
+        "bounds: error < 5 m",
+        "robot 1: error",
+    ] {
         assert_has_text(&texts, wanted, "error.svg");
     }
     if result["success"] == true {
@@ -76,11 +105,18 @@ fn pictures_have_title_axes_and_legend_and_render() {
         assert!(bytes.starts_with(b"\x89PNG\r\n\x1a\n"), "{} is no PNG", png.display());
         // against a blank white page of the same size, which compresses to almost nothing
         let blank = out.join(format!("blank-{svg}"));
-        let page = format!(r#"<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}"><rect width="{width}" height="{height}" fill="white"/></svg>"#);
+        let page = format!(
+            r#"<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}"><rect width="{width}" height="{height}" fill="white"/></svg>"#
+        );
         std::fs::write(&blank, page).expect("write blank page");
         let Some(blank_png) = render_png(&blank) else { continue };
         let blank_bytes = std::fs::metadata(&blank_png).expect("blank png").len();
-        assert!(bytes.len() as u64 > 4 * blank_bytes, "{} is {} bytes, a blank page {blank_bytes}: rendered nearly empty", png.display(), bytes.len());
+        assert!(
+            bytes.len() as u64 > 4 * blank_bytes,
+            "{} is {} bytes, a blank page {blank_bytes}: rendered nearly empty",
+            png.display(),
+            bytes.len()
+        );
     }
     let _ = std::fs::remove_dir_all(&out);
 }
@@ -110,7 +146,22 @@ fn recording_changes_nothing_and_reads_back_with_the_official_reader() {
     let channels = report["channels"].as_object().expect("recording.channels");
     let count = |topic: &str| channels.get(topic).and_then(|v| v.as_u64()).unwrap_or(0);
     for robot in 0..3 {
-        for topic in ["raw_sensor", "measurement", "team_measurement", "vehicle_state", "neighbor_state", "belief", "clustered_belief", "estimate", "mle_out", "mle_in", "waypoints", "trajectory", "setpoint", "health"] {
+        for topic in [
+            "raw_sensor",
+            "measurement",
+            "team_measurement",
+            "vehicle_state",
+            "neighbor_state",
+            "belief",
+            "clustered_belief",
+            "estimate",
+            "mle_out",
+            "mle_in",
+            "waypoints",
+            "trajectory",
+            "setpoint",
+            "health",
+        ] {
             assert!(count(&format!("/demait/{robot}/{topic}")) > 0, "no /demait/{robot}/{topic} in {channels:?}");
         }
     }

@@ -13,8 +13,23 @@ fn record(base: &Path) -> PathBuf {
     let file = base.join("flight.mcap");
     let file_arg = file.display().to_string();
     let args = [
-        "--in-process", "--scenario", "a", "--agents", "3", "--seed", "5", "--duration-s", "60", "--full", "--particles", "500", "--quiet",
-        "--record", &file_arg, "--record-belief-interval-s", "0",
+        "--in-process",
+        "--scenario",
+        "a",
+        "--agents",
+        "3",
+        "--seed",
+        "5",
+        "--duration-s",
+        "60",
+        "--full",
+        "--particles",
+        "500",
+        "--quiet",
+        "--record",
+        &file_arg,
+        "--record-belief-interval-s",
+        "0",
     ];
     common::run_mission(&base.join("mission"), &args);
     file
@@ -22,7 +37,13 @@ fn record(base: &Path) -> PathBuf {
 
 /// Runs `demait replay ARGS --json`; the report, or the failure's exit status and stderr.
 fn replay(args: &[&str]) -> Result<serde_json::Value, (Option<i32>, String)> {
-    let output = Command::new(env!("CARGO_BIN_EXE_demait")).arg("replay").args(args).arg("--json").env("RUST_LOG", "warn").output().expect("run demait replay");
+    let output = Command::new(env!("CARGO_BIN_EXE_demait"))
+        .arg("replay")
+        .args(args)
+        .arg("--json")
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run demait replay");
     let stderr = String::from_utf8_lossy(&output.stderr).into_owned();
     if !output.status.success() {
         return Err((output.status.code(), stderr));
@@ -61,7 +82,12 @@ fn assert_identical(report: &serde_json::Value, recording: &Path, stage: &str, e
         assert_eq!(a.len(), b.len(), "{stage}: {topic}");
         for (i, (x, y)) in a.iter().zip(b).enumerate() {
             assert_eq!(x.0, y.0, "{stage}: {topic} message {i}: send time");
-            assert!(x.1 == y.1, "{stage}: {topic} message {i} differs:\n{}\n{}", String::from_utf8_lossy(&x.1), String::from_utf8_lossy(&y.1));
+            assert!(
+                x.1 == y.1,
+                "{stage}: {topic} message {i} differs:\n{}\n{}",
+                String::from_utf8_lossy(&x.1),
+                String::from_utf8_lossy(&y.1)
+            );
         }
         assert_eq!(output["recorded"], a.len() as u64);
         assert_eq!(output["replayed"], b.len() as u64);
@@ -87,7 +113,8 @@ fn a_replayed_stage_gives_back_its_recorded_outputs_and_a_changed_config_other_o
     assert!(found["truth_m"].as_array().is_some_and(|t| t.len() == 3), "{found:#}");
 
     // the waypoint optimizer likewise
-    let report = replay(&[&file_arg, "--agent", "0", "--stage", "waypoint_optimizer", "--out", &optimizer_out]).expect("replay the optimizer");
+    let report =
+        replay(&[&file_arg, "--agent", "0", "--stage", "waypoint_optimizer", "--out", &optimizer_out]).expect("replay the optimizer");
     assert_identical(&report, &file, "waypoint_optimizer", &["waypoints"]);
     assert!(report["found"].is_null());
 
@@ -102,9 +129,11 @@ fn a_replayed_stage_gives_back_its_recorded_outputs_and_a_changed_config_other_o
     assert!(text.contains("particle_count = 500"), "{text}");
     std::fs::write(&config, text.replace("particle_count = 500", "particle_count = 600")).expect("write config");
     let config_arg = config.display().to_string();
-    let report = replay(&[&file_arg, "--agent", "0", "--stage", "estimator", "--config", &config_arg, "--out", &estimator_out]).expect("replay with 600 particles");
+    let report = replay(&[&file_arg, "--agent", "0", "--stage", "estimator", "--config", &config_arg, "--out", &estimator_out])
+        .expect("replay with 600 particles");
     assert_eq!(report["identical"], false, "{report:#}");
-    let estimate = report["outputs"].as_array().expect("outputs").iter().find(|o| o["topic"] == "/demait/0/estimate").expect("estimate").clone();
+    let estimate =
+        report["outputs"].as_array().expect("outputs").iter().find(|o| o["topic"] == "/demait/0/estimate").expect("estimate").clone();
     assert_eq!(estimate["identical"], false, "{estimate:#}");
     assert!(estimate["first_difference"]["index"].is_u64(), "{estimate:#}");
     assert!(estimate["first_difference"]["replayed_time_s"].is_f64(), "{estimate:#}");
@@ -112,7 +141,8 @@ fn a_replayed_stage_gives_back_its_recorded_outputs_and_a_changed_config_other_o
     assert!(particles.len() > 1000);
 
     // another seed: differs too
-    let report = replay(&[&file_arg, "--agent", "0", "--stage", "estimator", "--seed", "6", "--out", &estimator_out]).expect("replay with seed 6");
+    let report =
+        replay(&[&file_arg, "--agent", "0", "--stage", "estimator", "--seed", "6", "--out", &estimator_out]).expect("replay with seed 6");
     assert_eq!(report["identical"], false, "{report:#}");
     assert_eq!(report["seed"], 6);
 
@@ -126,7 +156,8 @@ fn a_replayed_stage_gives_back_its_recorded_outputs_and_a_changed_config_other_o
     let config = base.join("optimizer-5.toml");
     std::fs::write(&config, text.replace("max_evaluations = 30", "max_evaluations = 5")).expect("write config");
     let config_arg = config.display().to_string();
-    let report = replay(&[&file_arg, "--agent", "0", "--stage", "waypoint_optimizer", "--config", &config_arg, "--out", &optimizer_out]).expect("replay with 5 evaluations");
+    let report = replay(&[&file_arg, "--agent", "0", "--stage", "waypoint_optimizer", "--config", &config_arg, "--out", &optimizer_out])
+        .expect("replay with 5 evaluations");
     assert_eq!(report["identical"], false, "{report:#}");
     assert_eq!(report["outputs"][0]["identical"], false, "{report:#}");
 
@@ -134,7 +165,8 @@ fn a_replayed_stage_gives_back_its_recorded_outputs_and_a_changed_config_other_o
     let bad = base.join("bad.toml");
     std::fs::write(&bad, "no_such_key = 1\n").expect("write bad config");
     let bad_arg = bad.display().to_string();
-    let (code, stderr) = replay(&[&file_arg, "--agent", "0", "--stage", "estimator", "--config", &bad_arg, "--out", &estimator_out]).expect_err("bad config");
+    let (code, stderr) = replay(&[&file_arg, "--agent", "0", "--stage", "estimator", "--config", &bad_arg, "--out", &estimator_out])
+        .expect_err("bad config");
     assert_eq!(code, Some(2), "{stderr}");
     assert!(stderr.contains("no_such_key"), "{stderr}");
 

@@ -14,7 +14,8 @@ const TINY: [&str; 11] =
 
 /// Runs `demait ARGS --out OUT` and asserts it succeeded.
 fn demait(args: &[&str], out: &Path) {
-    let output = Command::new(env!("CARGO_BIN_EXE_demait")).args(args).arg("--out").arg(out).env("RUST_LOG", "warn").output().expect("run demait");
+    let output =
+        Command::new(env!("CARGO_BIN_EXE_demait")).args(args).arg("--out").arg(out).env("RUST_LOG", "warn").output().expect("run demait");
     assert!(
         output.status.success(),
         "demait {args:?} failed: {}\n{}",
@@ -84,10 +85,9 @@ fn tiny_study_writes_every_output_and_its_shards_merge_to_it() {
 #[test]
 fn bad_cells_and_zero_trials_are_refused_before_anything_runs() {
     let out = common::scratch("study", "bad");
-    for (args, expected) in [
-        (vec!["study", "--cells", "rate-a,rate-f"], "filament-d150"),
-        (vec!["study", "--cells", "rate-a", "--trials", "0"], "--trials 0"),
-    ] {
+    for (args, expected) in
+        [(vec!["study", "--cells", "rate-a,rate-f"], "filament-d150"), (vec!["study", "--cells", "rate-a", "--trials", "0"], "--trials 0")]
+    {
         let output = Command::new(env!("CARGO_BIN_EXE_demait")).args(&args).arg("--out").arg(&out).output().expect("run demait");
         assert!(!output.status.success(), "{args:?} ran");
         let stderr = String::from_utf8_lossy(&output.stderr);

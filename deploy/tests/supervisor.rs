@@ -98,11 +98,8 @@ impl Run {
 
     /// `demait status --json`, by process name.
     fn status(&self) -> serde_json::Map<String, Value> {
-        let out = Command::new(demait())
-            .args(["status", "--json", "--iox-prefix", &self.prefix])
-            .env("RUST_LOG", "error")
-            .output()
-            .unwrap();
+        let out =
+            Command::new(demait()).args(["status", "--json", "--iox-prefix", &self.prefix]).env("RUST_LOG", "error").output().unwrap();
         assert!(out.status.success(), "demait status failed: {}\nsupervisor log:\n{}", String::from_utf8_lossy(&out.stderr), self.log());
         let report: Value = serde_json::from_slice(&out.stdout).unwrap();
         assert_eq!(report["result"], "ok");

@@ -11,11 +11,23 @@ fn swaps_complete_without_loss_and_report_their_gap() {
     let result = common::run_mission(
         &out,
         &[
-            "--duration-s", "30", "--full", "--particles", "1500", "--agents", "3", "--seed", "5",
-            "--swap-at", "10:waypoint_optimizer=demait-raster-planner",
-            "--swap-at", "15:a1.estimator=demait-estimator",
-            "--swap-at", "20:a2.controller=demait-controller",
-            "--swap-at", "22:a2.radio_gateway=demait-radio-gateway",
+            "--duration-s",
+            "30",
+            "--full",
+            "--particles",
+            "1500",
+            "--agents",
+            "3",
+            "--seed",
+            "5",
+            "--swap-at",
+            "10:waypoint_optimizer=demait-raster-planner",
+            "--swap-at",
+            "15:a1.estimator=demait-estimator",
+            "--swap-at",
+            "20:a2.controller=demait-controller",
+            "--swap-at",
+            "22:a2.radio_gateway=demait-radio-gateway",
         ],
     );
     let swaps = result["swaps"].as_array().expect("swaps");

@@ -664,10 +664,7 @@ mod tests {
         assert_eq!(core::mem::size_of::<LatencySummary>(), 64);
         assert_eq!(core::mem::size_of::<NamedCounter>(), NAME_BYTES + 8);
         assert_eq!(core::mem::size_of::<TeammateClock>(), 32);
-        assert_eq!(
-            core::mem::size_of::<Health>(),
-            40 + 24 + HEALTH_COUNTERS * 32 + HEALTH_LATENCIES * 64 + HEALTH_TEAMMATE_CLOCKS * 32
-        );
+        assert_eq!(core::mem::size_of::<Health>(), 40 + 24 + HEALTH_COUNTERS * 32 + HEALTH_LATENCIES * 64 + HEALTH_TEAMMATE_CLOCKS * 32);
         assert_eq!(core::mem::size_of::<Health>(), 2944);
     }
 

@@ -129,8 +129,7 @@ pub fn open_topic<T: Topic, S: iceoryx2::service::Service>(
     agent: u32,
 ) -> Result<TopicService<S, T::Msg>, OpenServiceError> {
     let name = service_name::<T>(agent);
-    let service_name = ServiceName::new(&name)
-        .map_err(|source| OpenServiceError::InvalidName { name: name.clone(), source })?;
+    let service_name = ServiceName::new(&name).map_err(|source| OpenServiceError::InvalidName { name: name.clone(), source })?;
     let qos = T::QOS;
     let data = node
         .service_builder(&service_name)
@@ -215,14 +214,7 @@ macro_rules! topic {
 }
 
 const fn agent_qos(history: usize, buffer: usize, max_subscribers: usize) -> Qos {
-    Qos {
-        history,
-        buffer,
-        borrowed: buffer,
-        max_publishers: 2,
-        max_subscribers,
-        max_nodes: AGENT_MAX_NODES,
-    }
+    Qos { history, buffer, borrowed: buffer, max_publishers: 2, max_subscribers, max_nodes: AGENT_MAX_NODES }
 }
 
 topic!(

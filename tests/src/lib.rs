@@ -263,8 +263,19 @@ impl Echo {
         use ipc_types::*;
         let mut list: Vec<Box<dyn FnMut(&mut dyn Context) -> Result<(), StageError>>> = Vec::new();
         echo_topics!(
-            ports, list, RawSensorTopic, MeasurementTopic, VehicleStateTopic, NeighborStateTopic, BeliefTopic,
-            ClusteredBeliefTopic, EstimateTopic, MleOutTopic, WaypointsTopic, TrajectoryTopic, Ping64Topic
+            ports,
+            list,
+            RawSensorTopic,
+            MeasurementTopic,
+            VehicleStateTopic,
+            NeighborStateTopic,
+            BeliefTopic,
+            ClusteredBeliefTopic,
+            EstimateTopic,
+            MleOutTopic,
+            WaypointsTopic,
+            TrajectoryTopic,
+            Ping64Topic
         );
         Self { ports: list }
     }

@@ -13,9 +13,7 @@ const MAX_STEP_NS: u64 = 50_000_000;
 const RELAY_AGENT: u32 = 2;
 
 fn summary<'a>(h: &'a Health, kind: u32, name: &str) -> Option<&'a LatencySummary> {
-    h.latencies[..(h.latency_count as usize).min(h.latencies.len())]
-        .iter()
-        .find(|s| s.kind == kind && name_str(&s.name) == name)
+    h.latencies[..(h.latency_count as usize).min(h.latencies.len())].iter().find(|s| s.kind == kind && name_str(&s.name) == name)
 }
 
 #[test]

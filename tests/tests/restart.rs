@@ -44,6 +44,9 @@ fn sigkill_restart_reattaches_and_late_subscriber_gets_history() {
     let mut late = TopicSubscriber::<Ping64Topic>::new(&late_node, 1).unwrap();
     let history = receive_some(&mut late, 2, Duration::from_secs(10));
     assert!(!history.is_empty(), "late subscriber received nothing");
-    assert!(history[0].1 < joined_ns, "late subscriber got only samples stamped after it joined: no history ({history:?}, joined {joined_ns})");
+    assert!(
+        history[0].1 < joined_ns,
+        "late subscriber got only samples stamped after it joined: no history ({history:?}, joined {joined_ns})"
+    );
     assert_eq!(support::terminate(&mut restarted), Some(0));
 }

@@ -88,7 +88,11 @@ pub fn write_pictures(out: &Path, planners: &BTreeMap<String, PlannerSummary>, d
             .x_labels(n)
             .x_label_formatter(&|x| {
                 let i = x.round();
-                if (x - i).abs() < 1e-6 && i >= 0.0 { names.get(i as usize).map_or(String::new(), |s| s.to_string()) } else { String::new() }
+                if (x - i).abs() < 1e-6 && i >= 0.0 {
+                    names.get(i as usize).map_or(String::new(), |s| s.to_string())
+                } else {
+                    String::new()
+                }
             })
             .y_desc("time to success (s); never found = duration")
             .draw()

@@ -280,10 +280,8 @@ pub fn summarize(mut records: Vec<TrialRecord>, duration_s: f64) -> PlannerSumma
     let time_to_80_percent_s = if n == 0 { None } else { needed.checked_sub(1).and_then(|k| found_times.get(k).copied()) };
     let wrong = ConfidentlyWrong::default();
     let wrong_window = records.iter().filter(|r| r.longest_confidently_wrong_s >= wrong.window_s).count();
-    let wrong_at_end = records
-        .iter()
-        .filter(|r| matches!((r.final_error_m, r.final_std_m), (Some(e), Some(s)) if wrong.holds(e, s)))
-        .count();
+    let wrong_at_end =
+        records.iter().filter(|r| matches!((r.final_error_m, r.final_std_m), (Some(e), Some(s)) if wrong.holds(e, s))).count();
     PlannerSummary {
         trials: n,
         found: found_times.len(),
@@ -341,7 +339,13 @@ mod tests {
     #[test]
     fn hand_made_timeline_found_and_holding() {
         // in at 100 s, out at 110 s (too short to be found), in at 200 s and stays
-        let r = recorder(&[point(1, 0, 20.0, 1.0), point(1, 100, 2.0, 1.0), point(1, 110, 8.0, 1.0), point(1, 200, 1.0, 1.0), point(1, 240, 1.0, 1.0)]);
+        let r = recorder(&[
+            point(1, 0, 20.0, 1.0),
+            point(1, 100, 2.0, 1.0),
+            point(1, 110, 8.0, 1.0),
+            point(1, 200, 1.0, 1.0),
+            point(1, 240, 1.0, 1.0),
+        ]);
         let m = trial_metrics(&r, TRUTH, SuccessCriterion::default(), 900 * S);
         assert_eq!(m.time_to_success_s, Some(200.0));
         assert_eq!(m.holding_intervals_ns, vec![(100 * S, Some(110 * S)), (200 * S, None)]);

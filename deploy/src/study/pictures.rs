@@ -43,7 +43,9 @@ pub fn write_sweep(path: &Path, title: &str, axis: &SweepAxis<'_>, points: &[Swe
     let x_span = axis.span;
     let root = SVGBackend::new(path, (1100, 500)).into_drawing_area();
     root.fill(&WHITE).map_err(plot_err)?;
-    let root = root.titled(&format!("{title}: found rate at {duration_s:.0} s per planner, 95 % Wilson bars"), ("sans-serif", 20)).map_err(plot_err)?;
+    let root = root
+        .titled(&format!("{title}: found rate at {duration_s:.0} s per planner, 95 % Wilson bars"), ("sans-serif", 20))
+        .map_err(plot_err)?;
     let pad = (x_span[1] - x_span[0]) * 0.08;
     for (panel, plume) in root.split_evenly((1, PLUMES.len())).iter().zip(PLUMES) {
         let mut chart = ChartBuilder::on(panel)

@@ -53,8 +53,7 @@ pub fn markdown(done: &[(StudyCell, Summary)]) -> String {
         let counts: Vec<usize> = done.iter().flat_map(|(_, s)| s.planners.values().map(|p| p.trials)).collect();
         let (fewest, most) = (counts.iter().copied().min().unwrap_or(0), counts.iter().copied().max().unwrap_or(0));
         let held = if fewest == most { fewest.to_string() } else { format!("{fewest}-{most}") };
-        let partial =
-            if most as u64 == c.trials { String::new() } else { format!(" (a partial merge of a study set to {})", c.trials) };
+        let partial = if most as u64 == c.trials { String::new() } else { format!(" (a partial merge of a study set to {})", c.trials) };
         let _ = writeln!(
             out,
             "Commit `{}`; {held} trials per planner per cell{partial} (campaign seed {}), {} particles per robot, {:.0} s trials, \
@@ -117,8 +116,7 @@ mod tests {
         }
         let study = <Study as clap::Parser>::try_parse_from(["demait-study", "--trials", "4"]).unwrap().run;
         let info = crate::campaign::Cell::prepare("rate-a".into(), cell.run_args(&study)).unwrap().info;
-        let planners: std::collections::BTreeMap<String, PlannerSummary> =
-            [("raster".to_string(), raster), ("mi".to_string(), mi)].into();
+        let planners: std::collections::BTreeMap<String, PlannerSummary> = [("raster".to_string(), raster), ("mi".to_string(), mi)].into();
         let partial = Summary { campaign: crate::campaign::CampaignInfo { trials: 10, ..info.clone() }, planners: planners.clone() };
         let partial_table = markdown(&[(cell.clone(), partial)]);
         assert!(partial_table.contains("; 4 trials per planner per cell (a partial merge of a study set to 10)"), "{partial_table}");

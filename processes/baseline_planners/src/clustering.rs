@@ -454,9 +454,10 @@ impl ClusteringPlanner {
             let done = self.pattern.as_ref().is_none_or(Route::finished);
             // a search whose cluster moved away is abandoned for the new target
             let moved = self.behaviour == Behaviour::Search
-                && self.target_m.zip(self.search_anchor_m).is_some_and(|(t, a)| {
-                    horizontal_distance([t[0], t[1], 0.0], [a[0], a[1], 0.0]) > self.config.arrival_radius_m
-                });
+                && self
+                    .target_m
+                    .zip(self.search_anchor_m)
+                    .is_some_and(|(t, a)| horizontal_distance([t[0], t[1], 0.0], [a[0], a[1], 0.0]) > self.config.arrival_radius_m);
             if done || moved {
                 self.behaviour = Behaviour::Transit;
                 self.pattern = None;
@@ -539,7 +540,7 @@ mod tests {
         let (p, w) = blob_belief();
         planner.set_belief(p, w);
         planner.set_wind_direction(-std::f64::consts::FRAC_PI_2); // blowing toward −y (south)
-        // alone: one cluster, the weighted mean
+                                                                  // alone: one cluster, the weighted mean
         let plan = planner.plan(S, own([2.0, 2.0, 0.0]), &[]);
         assert_eq!(plan.behaviour, Behaviour::Transit);
         let target = plan.target_m.unwrap();
@@ -601,7 +602,10 @@ mod tests {
         planner.plan(10 * S, (1, [0.0; 3]), &[]);
         assert_eq!(planner.counters().reassignments, 2);
         // a stale teammate is not in the team, a fresh one is
-        let mates = [Teammate { agent: 4, position_m: [40.0, 40.0, 2.0], heard_ns: 18 * S }, Teammate { agent: 5, position_m: [0.0; 3], heard_ns: 0 }];
+        let mates = [
+            Teammate { agent: 4, position_m: [40.0, 40.0, 2.0], heard_ns: 18 * S },
+            Teammate { agent: 5, position_m: [0.0; 3], heard_ns: 0 },
+        ];
         planner.plan(20 * S, (1, [0.0; 3]), &mates);
         assert_eq!(planner.last_assignment().unwrap().agents, vec![1, 4]);
     }

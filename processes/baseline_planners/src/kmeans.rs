@@ -46,8 +46,11 @@ pub fn weighted_kmeans(points: &[[f64; 2]], weights: &[f64], k: usize, max_itera
         return Vec::new();
     }
     // all-zero weights: every point counts the same
-    let data: Vec<([f64; 2], f64)> =
-        if total > 0.0 { data.iter().map(|(p, w)| (*p, w / total)).collect() } else { data.iter().map(|(p, _)| (*p, 1.0 / data.len() as f64)).collect() };
+    let data: Vec<([f64; 2], f64)> = if total > 0.0 {
+        data.iter().map(|(p, w)| (*p, w / total)).collect()
+    } else {
+        data.iter().map(|(p, _)| (*p, 1.0 / data.len() as f64)).collect()
+    };
 
     let mut centres: Vec<[f64; 2]> = Vec::with_capacity(k);
     let first = data.iter().enumerate().fold((0, f64::NEG_INFINITY), |best, (i, (_, w))| if *w > best.1 { (i, *w) } else { best });

@@ -111,15 +111,7 @@ impl RasterStage {
     pub fn new(config: raster::Config, agent: u32, ports: &mut PortDeclarations) -> Result<Self, raster::ConfigError> {
         let planner = RasterPlanner::new(config)?;
         let RasterPorts { vehicle_in, waypoints_out } = RasterPorts::declare(agent, ports);
-        Ok(Self {
-            agent,
-            planner,
-            vehicle_in,
-            waypoints_out,
-            own: None,
-            seq: 0,
-            counters: RasterCounters::default(),
-        })
+        Ok(Self { agent, planner, vehicle_in, waypoints_out, own: None, seq: 0, counters: RasterCounters::default() })
     }
 
     /// The planner (route, config).

@@ -5,7 +5,9 @@
 
 use baseline_planners::stage::{ClusteringStage, RasterStage};
 use baseline_planners::{clustering, raster};
-use ipc_types::{ClusteredBeliefTopic, EstimateTopic, MeasurementTopic, NeighborStateTopic, StageKind, VehicleStateTopic, Waypoints, WaypointsTopic};
+use ipc_types::{
+    ClusteredBeliefTopic, EstimateTopic, MeasurementTopic, NeighborStateTopic, StageKind, VehicleStateTopic, Waypoints, WaypointsTopic,
+};
 use runtime::memory::InProcess;
 use runtime::{Context, Input, Output, PortDeclarations, Stage, StageError};
 

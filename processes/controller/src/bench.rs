@@ -16,7 +16,12 @@ pub fn ring_scenario(count: usize) -> (Agent, Vec<Agent>) {
         .map(|i| {
             let angle = 2.0 * std::f64::consts::PI * i as f64 / count as f64;
             let (s, c) = angle.sin_cos();
-            Agent { position: [12.0 * c, 12.0 * s, 10.0 + (i % 3) as f64], velocity: [-2.0 * c, -2.0 * s, 0.0], radius_m: 2.5, max_speed_m_s: 3.5 }
+            Agent {
+                position: [12.0 * c, 12.0 * s, 10.0 + (i % 3) as f64],
+                velocity: [-2.0 * c, -2.0 * s, 0.0],
+                radius_m: 2.5,
+                max_speed_m_s: 3.5,
+            }
         })
         .collect();
     (own, neighbours)
@@ -26,13 +31,26 @@ pub fn ring_scenario(count: usize) -> (Agent, Vec<Agent>) {
 pub fn controller_scenario() -> Result<(Controller, VehicleState, DesiredState, Vec<NeighbourObservation>), ConfigError> {
     let controller = Controller::new(Config::default())?;
     let now = 1_000_000_000;
-    let state = VehicleState { position_m: [0.0, 0.0, 10.0], velocity_m_s: [1.0, 0.5, 0.0], attitude: [1.0, 0.0, 0.0, 0.0], body_rates_rad_s: [0.0; 3], stamp_ns: now, armed: true, offboard: true };
+    let state = VehicleState {
+        position_m: [0.0, 0.0, 10.0],
+        velocity_m_s: [1.0, 0.5, 0.0],
+        attitude: [1.0, 0.0, 0.0, 0.0],
+        body_rates_rad_s: [0.0; 3],
+        stamp_ns: now,
+        armed: true,
+        offboard: true,
+    };
     let desired = DesiredState { position: [0.5, 0.2, 10.0], velocity: [1.5, 0.5, 0.0], acceleration: [0.1, 0.0, 0.0], stamp_ns: now };
     let (_, agents) = ring_scenario(9);
     let neighbours = agents
         .iter()
         .enumerate()
-        .map(|(i, a)| NeighbourObservation { agent_id: i as u32 + 1, position: a.position, velocity: a.velocity, stamp_ns: now - 100_000_000 })
+        .map(|(i, a)| NeighbourObservation {
+            agent_id: i as u32 + 1,
+            position: a.position,
+            velocity: a.velocity,
+            stamp_ns: now - 100_000_000,
+        })
         .collect();
     Ok((controller, state, desired, neighbours))
 }

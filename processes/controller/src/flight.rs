@@ -46,11 +46,17 @@ fn vec3(a: [f64; 3]) -> Vector3<f64> {
 }
 
 /// F = −K_p (x − ρ⋆) − K_v (v − ρ̇⋆) + m g e_z + m ρ̈ (eq 32), before limits.
-pub fn desired_force(gains: &FlightGains, position: [f64; 3], velocity: [f64; 3], safe_position: [f64; 3], safe_velocity: [f64; 3], acceleration: [f64; 3]) -> [f64; 3] {
+pub fn desired_force(
+    gains: &FlightGains,
+    position: [f64; 3],
+    velocity: [f64; 3],
+    safe_position: [f64; 3],
+    safe_velocity: [f64; 3],
+    acceleration: [f64; 3],
+) -> [f64; 3] {
     std::array::from_fn(|k| {
         let gravity = if k == 2 { gains.mass_kg * gains.gravity_m_s2 } else { 0.0 };
-        -gains.position_gain_n_m * (position[k] - safe_position[k])
-            - gains.velocity_gain_n_s_m * (velocity[k] - safe_velocity[k])
+        -gains.position_gain_n_m * (position[k] - safe_position[k]) - gains.velocity_gain_n_s_m * (velocity[k] - safe_velocity[k])
             + gravity
             + gains.mass_kg * acceleration[k]
     })
@@ -97,7 +103,15 @@ pub fn attitude_rates(current: [f64; 4], desired: [f64; 4], time_constant_s: f64
 
 /// The full cascade for one step. `attitude` is the measured world_from_body (w, x, y, z).
 #[allow(clippy::too_many_arguments)]
-pub fn cascade(gains: &FlightGains, position: [f64; 3], velocity: [f64; 3], attitude: [f64; 4], safe_position: [f64; 3], safe_velocity: [f64; 3], acceleration: [f64; 3]) -> AttitudeRateCommand {
+pub fn cascade(
+    gains: &FlightGains,
+    position: [f64; 3],
+    velocity: [f64; 3],
+    attitude: [f64; 4],
+    safe_position: [f64; 3],
+    safe_velocity: [f64; 3],
+    acceleration: [f64; 3],
+) -> AttitudeRateCommand {
     let force = limit_tilt(gains, vec3(desired_force(gains, position, velocity, safe_position, safe_velocity, acceleration)));
     let desired_attitude = flat_attitude([force.x, force.y, force.z], gains.yaw_rad);
     let mut rates = attitude_rates(attitude, desired_attitude, gains.attitude_time_constant_s);
@@ -109,7 +123,12 @@ pub fn cascade(gains: &FlightGains, position: [f64; 3], velocity: [f64; 3], atti
     let body_z = q * Vector3::z();
     let max_thrust_n = gains.mass_kg * gains.gravity_m_s2 / gains.hover_thrust_normalized;
     let thrust = (force.dot(&body_z) / max_thrust_n).clamp(0.0, 1.0);
-    AttitudeRateCommand { body_rates_rad_s: rates, thrust_normalized: thrust, attitude: desired_attitude, force_n: [force.x, force.y, force.z] }
+    AttitudeRateCommand {
+        body_rates_rad_s: rates,
+        thrust_normalized: thrust,
+        attitude: desired_attitude,
+        force_n: [force.x, force.y, force.z],
+    }
 }
 
 #[cfg(test)]

@@ -101,9 +101,7 @@ pub fn ecef_to_geodetic(ecef: [f64; 3]) -> Geodetic {
     let p = f / (3.0 * (s + 1.0 / s + 1.0).powi(2) * g * g);
     let q = (1.0 + 2.0 * e2 * e2 * p).sqrt();
     let r0 = -(p * e2 * r) / (1.0 + q)
-        + (0.5 * a * a * (1.0 + 1.0 / q) - p * (1.0 - e2) * z * z / (q * (1.0 + q)) - 0.5 * p * r * r)
-            .max(0.0)
-            .sqrt();
+        + (0.5 * a * a * (1.0 + 1.0 / q) - p * (1.0 - e2) * z * z / (q * (1.0 + q)) - 0.5 * p * r * r).max(0.0).sqrt();
     let u = ((r - e2 * r0).powi(2) + z * z).sqrt();
     let v = ((r - e2 * r0).powi(2) + (1.0 - e2) * z * z).sqrt();
     let z0 = b * b * z / (a * v);
@@ -129,9 +127,15 @@ impl LocalFrame {
         let (sin_lat, cos_lat) = latitude.sin_cos();
         let (sin_lon, cos_lon) = longitude.sin_cos();
         let enu_from_ecef = Matrix3::new(
-            -sin_lon, cos_lon, 0.0,
-            -sin_lat * cos_lon, -sin_lat * sin_lon, cos_lat,
-            cos_lat * cos_lon, cos_lat * sin_lon, sin_lat,
+            -sin_lon,
+            cos_lon,
+            0.0,
+            -sin_lat * cos_lon,
+            -sin_lat * sin_lon,
+            cos_lat,
+            cos_lat * cos_lon,
+            cos_lat * sin_lon,
+            sin_lat,
         );
         let o = geodetic_to_ecef(origin);
         Self { origin_ecef: Vector3::new(o[0], o[1], o[2]), enu_from_ecef }

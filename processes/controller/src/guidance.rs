@@ -54,7 +54,8 @@ pub fn safe_set_point(position: [f64; 3], safe_velocity: [f64; 3], step_s: f64) 
 
 /// Eq 29–31 for one robot: `own` carries its measured position/velocity, radius and max speed.
 pub fn guide(solver: &mut OrcaSolver, own: &Agent, neighbours: &[Agent], desired: &DesiredState, gains: &GuidanceGains) -> GuidanceOutput {
-    let preferred = preferred_velocity(desired.position, desired.velocity, own.position, gains.position_weight_c_p, gains.velocity_weight_c_v);
+    let preferred =
+        preferred_velocity(desired.position, desired.velocity, own.position, gains.position_weight_c_p, gains.velocity_weight_c_v);
     let safe_velocity = solver.velocity(own, neighbours, preferred, gains.time_horizon_s, gains.dt_s);
     GuidanceOutput {
         preferred_velocity: preferred,
@@ -76,7 +77,8 @@ mod tests {
 
     #[test]
     fn no_neighbours_follows_preferred_and_neighbour_deflects() {
-        let gains = GuidanceGains { position_weight_c_p: 1.0, velocity_weight_c_v: 1.0, set_point_step_s: 0.1, time_horizon_s: 5.0, dt_s: 0.02 };
+        let gains =
+            GuidanceGains { position_weight_c_p: 1.0, velocity_weight_c_v: 1.0, set_point_step_s: 0.1, time_horizon_s: 5.0, dt_s: 0.02 };
         let own = Agent { position: [0.0; 3], velocity: [1.0, 0.0, 0.0], radius_m: 2.5, max_speed_m_s: 3.5 };
         let desired = DesiredState { position: [0.0; 3], velocity: [1.0, 0.0, 0.0], acceleration: [0.0; 3], stamp_ns: 0 };
         let mut solver = OrcaSolver::default();

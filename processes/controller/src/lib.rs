@@ -160,7 +160,14 @@ impl Config {
         if self.hover_thrust_normalized > 1.0 || self.max_tilt_rad >= std::f64::consts::FRAC_PI_2 {
             return Err(ConfigError::NotPositive("hover_thrust_normalized ≤ 1 and max_tilt_rad < π/2"));
         }
-        let gains = [self.position_gain_k_p_n_m, self.velocity_gain_k_v_n_s_m, self.position_weight_c_p, self.velocity_weight_c_v, self.area_margin_m, self.yaw_rad];
+        let gains = [
+            self.position_gain_k_p_n_m,
+            self.velocity_gain_k_v_n_s_m,
+            self.position_weight_c_p,
+            self.velocity_weight_c_v,
+            self.area_margin_m,
+            self.yaw_rad,
+        ];
         if gains.iter().any(|g| !g.is_finite()) {
             return Err(ConfigError::NotPositive("gains"));
         }
@@ -309,7 +316,13 @@ impl Controller {
     ///
     /// `own_state` is `None` before any telemetry; `desired` is `None` before any trajectory (or
     /// when the trajectory has ended).
-    pub fn step(&mut self, now_ns: u64, own_state: Option<&VehicleState>, desired: Option<&DesiredState>, neighbours: &[NeighbourObservation]) -> Command {
+    pub fn step(
+        &mut self,
+        now_ns: u64,
+        own_state: Option<&VehicleState>,
+        desired: Option<&DesiredState>,
+        neighbours: &[NeighbourObservation],
+    ) -> Command {
         self.counters.steps += 1;
         let desired = desired.filter(|d| {
             let ok = d.position.iter().chain(d.velocity.iter()).chain(d.acceleration.iter()).all(|v| v.is_finite());
@@ -324,7 +337,8 @@ impl Controller {
         });
         let limits = self.config.watchdog_limits();
         let position = state_ok.map_or([f64::NAN; 3], |s| s.position_m);
-        let decision = watchdog::evaluate(&limits, &mut self.watchdog, now_ns, desired.map(|d| d.stamp_ns), state_ok.map(|s| s.stamp_ns), position);
+        let decision =
+            watchdog::evaluate(&limits, &mut self.watchdog, now_ns, desired.map(|d| d.stamp_ns), state_ok.map(|s| s.stamp_ns), position);
         let Some(state) = state_ok else {
             self.last_guidance = None;
             return None;
@@ -358,7 +372,12 @@ impl Controller {
         self.counters.neighbours_stale += counts.stale;
         self.counters.neighbours_rejected += counts.rejected;
 
-        let own = Agent { position: state.position_m, velocity: state.velocity_m_s, radius_m: self.config.radius_m, max_speed_m_s: self.config.max_speed_m_s };
+        let own = Agent {
+            position: state.position_m,
+            velocity: state.velocity_m_s,
+            radius_m: self.config.radius_m,
+            max_speed_m_s: self.config.max_speed_m_s,
+        };
         let mut guidance = guidance::guide(&mut self.solver, &own, &self.neighbour_agents, &target, &self.config.guidance_gains());
         guidance.safe_position = watchdog::clamp_to_area(&limits, guidance.safe_position, &mut self.watchdog.counters);
         let adjustment: f64 = (0..3).map(|k| (guidance.safe_velocity[k] - guidance.preferred_velocity[k]).powi(2)).sum();
@@ -369,8 +388,20 @@ impl Controller {
 
         match self.config.mode {
             SetpointMode::AttitudeRates => {
-                let c = flight::cascade(&self.config.flight_gains(), state.position_m, state.velocity_m_s, state.attitude, guidance.safe_position, guidance.safe_velocity, target.acceleration);
-                Some(Setpoint::RateThrust { body_rates_rad_s: c.body_rates_rad_s, thrust_normalized: c.thrust_normalized, attitude: c.attitude })
+                let c = flight::cascade(
+                    &self.config.flight_gains(),
+                    state.position_m,
+                    state.velocity_m_s,
+                    state.attitude,
+                    guidance.safe_position,
+                    guidance.safe_velocity,
+                    target.acceleration,
+                );
+                Some(Setpoint::RateThrust {
+                    body_rates_rad_s: c.body_rates_rad_s,
+                    thrust_normalized: c.thrust_normalized,
+                    attitude: c.attitude,
+                })
             }
             SetpointMode::PositionTarget => Some(Setpoint::Position {
                 position: guidance.safe_position,
@@ -389,7 +420,15 @@ mod tests {
     const MS: u64 = 1_000_000;
 
     fn state(position: [f64; 3], stamp_ns: u64) -> VehicleState {
-        VehicleState { position_m: position, velocity_m_s: [0.0; 3], attitude: [1.0, 0.0, 0.0, 0.0], body_rates_rad_s: [0.0; 3], stamp_ns, armed: true, offboard: true }
+        VehicleState {
+            position_m: position,
+            velocity_m_s: [0.0; 3],
+            attitude: [1.0, 0.0, 0.0, 0.0],
+            body_rates_rad_s: [0.0; 3],
+            stamp_ns,
+            armed: true,
+            offboard: true,
+        }
     }
 
     #[test]

@@ -11,10 +11,10 @@
 //! 0.21 reports an unknown enum value as a parse error and drops the message: such frames are
 //! skipped and counted and decoding goes on. Nothing here panics on any byte string.
 
-use crate::frames::{frd_to_flu, ned_euler_to_enu_quaternion, ned_to_enu, enu_to_ned, enu_quaternion_to_ned, Geodetic, LocalFrame};
+use crate::frames::{enu_quaternion_to_ned, enu_to_ned, frd_to_flu, ned_euler_to_enu_quaternion, ned_to_enu, Geodetic, LocalFrame};
 use mavlink::dialects::common::{
-    AttitudeTargetTypemask, MavAutopilot, MavCmd, MavFrame, MavMessage, MavModeFlag, MavResult, MavState, MavType,
-    PositionTargetTypemask, COMMAND_LONG_DATA, HEARTBEAT_DATA, SET_ATTITUDE_TARGET_DATA, SET_POSITION_TARGET_LOCAL_NED_DATA,
+    AttitudeTargetTypemask, MavAutopilot, MavCmd, MavFrame, MavMessage, MavModeFlag, MavResult, MavState, MavType, PositionTargetTypemask,
+    COMMAND_LONG_DATA, HEARTBEAT_DATA, SET_ATTITUDE_TARGET_DATA, SET_POSITION_TARGET_LOCAL_NED_DATA,
 };
 use mavlink::{MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message, SigningConfig, SigningData};
 use serde::{Deserialize, Serialize};
@@ -238,7 +238,9 @@ impl MavlinkLink {
     /// A link in phase `Streaming`, `boot_ns` is used as the zero of `time_boot_ms`.
     pub fn new(config: LinkConfig, boot_ns: u64) -> Result<Self, LinkSetupError> {
         let signing = match &config.signing_key_hex {
-            Some(hex) => Some(SigningData::from_config(SigningConfig::new(parse_key(hex)?, config.signing_link_id, true, config.accept_unsigned))),
+            Some(hex) => {
+                Some(SigningData::from_config(SigningConfig::new(parse_key(hex)?, config.signing_link_id, true, config.accept_unsigned)))
+            }
             None => None,
         };
         Ok(Self {
@@ -306,7 +308,8 @@ impl MavlinkLink {
     }
 
     fn header(&mut self) -> MavHeader {
-        let header = MavHeader { system_id: u32::from(self.config.system_id), component_id: self.config.component_id, sequence: self.sequence };
+        let header =
+            MavHeader { system_id: u32::from(self.config.system_id), component_id: self.config.component_id, sequence: self.sequence };
         self.sequence = self.sequence.wrapping_add(1);
         header
     }
@@ -378,7 +381,9 @@ impl MavlinkLink {
 
     fn command_message(&self, command: MavCmd, attempts: u32) -> MavMessage {
         let (param1, param2) = match command {
-            MavCmd::MAV_CMD_DO_SET_MODE => (f32::from(MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.bits()), PX4_CUSTOM_MAIN_MODE_OFFBOARD as f32),
+            MavCmd::MAV_CMD_DO_SET_MODE => {
+                (f32::from(MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.bits()), PX4_CUSTOM_MAIN_MODE_OFFBOARD as f32)
+            }
             _ => (1.0, 0.0),
         };
         MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
@@ -524,8 +529,7 @@ impl MavlinkLink {
             self.counters.bytes_discarded += excess as u64;
         }
         let mut start = 0usize;
-        loop {
-            let Some(rest) = self.buffer.get(start..) else { break };
+        while let Some(rest) = self.buffer.get(start..) {
             let Some(offset) = rest.iter().position(|b| *b == mavlink::MAV_STX_V2 || *b == mavlink::MAV_STX) else {
                 self.counters.bytes_discarded += rest.len() as u64;
                 start = self.buffer.len();
@@ -597,7 +601,8 @@ impl MavlinkLink {
                 return FrameOutcome::Resync;
             }
             // CRC over everything after STX up to the checksum, plus the message's CRC_EXTRA.
-            let (Some(body), Some(&lo), Some(&hi)) = (bytes.get(1..length - CHECKSUM_BYTES), bytes.get(length - 2), bytes.get(length - 1)) else {
+            let (Some(body), Some(&lo), Some(&hi)) = (bytes.get(1..length - CHECKSUM_BYTES), bytes.get(length - 2), bytes.get(length - 1))
+            else {
                 return FrameOutcome::Resync;
             };
             if mavlink::calculate_crc(body, MavMessage::extra_crc(message_id)) != u16::from_le_bytes([lo, hi]) {
@@ -709,7 +714,7 @@ mod tests {
     }
 
     fn ack(command: MavCmd) -> MavMessage {
-        MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command, result: MavResult::MAV_RESULT_ACCEPTED, ..Default::default() })
+        MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command, result: MavResult::MAV_RESULT_ACCEPTED })
     }
 
     fn rate_setpoint() -> Setpoint {
@@ -797,8 +802,17 @@ mod tests {
         let mut config = LinkConfig { position_source: PositionSource::Local, ..LinkConfig::default() };
         config.arm = false;
         let mut link = MavlinkLink::new(config, 0).unwrap();
-        let local = MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA { x: 1.0, y: 2.0, z: -3.0, vx: 0.5, vy: -0.5, vz: 0.25, ..Default::default() });
-        let attitude = MavMessage::ATTITUDE(ATTITUDE_DATA { yaw: 0.0, rollspeed: 0.1, pitchspeed: 0.2, yawspeed: 0.3, ..Default::default() });
+        let local = MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+            x: 1.0,
+            y: 2.0,
+            z: -3.0,
+            vx: 0.5,
+            vy: -0.5,
+            vz: 0.25,
+            ..Default::default()
+        });
+        let attitude =
+            MavMessage::ATTITUDE(ATTITUDE_DATA { yaw: 0.0, rollspeed: 0.1, pitchspeed: 0.2, yawspeed: 0.3, ..Default::default() });
         let mut bytes = autopilot_frame(&local, 0);
         bytes.extend(autopilot_frame(&attitude, 1));
         link.feed(5 * MS, &bytes);
@@ -814,7 +828,15 @@ mod tests {
         let origin = Geodetic { latitude_deg: 40.7649, longitude_deg: -111.8421, height_m: 1400.0 };
         let mut link = MavlinkLink::new(LinkConfig { origin, ..LinkConfig::default() }, 0).unwrap();
         // pyproj reference (see frames tests): (40.7658, -111.8409, 1410 m) → ENU (101.3411, 99.9673, 9.9984).
-        let global = MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA { lat: 407_658_000, lon: -1_118_409_000, alt: 1_410_000, vx: 100, vy: 200, vz: -50, ..Default::default() });
+        let global = MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA {
+            lat: 407_658_000,
+            lon: -1_118_409_000,
+            alt: 1_410_000,
+            vx: 100,
+            vy: 200,
+            vz: -50,
+            ..Default::default()
+        });
         let mut bytes = autopilot_frame(&global, 0);
         bytes.extend(autopilot_frame(&MavMessage::ATTITUDE(ATTITUDE_DATA::default()), 1));
         link.feed(0, &bytes);
@@ -836,7 +858,8 @@ mod tests {
         }
         // A COMMAND_ACK with result 200 (no such MavResult): valid CRC, parse error in 0.21.
         // (DENIED, so the result byte survives MAVLink 2 trailing-zero truncation.)
-        let denied = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: MavCmd::MAV_CMD_DO_SET_MODE, result: MavResult::MAV_RESULT_DENIED, ..Default::default() });
+        let denied =
+            MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: MavCmd::MAV_CMD_DO_SET_MODE, result: MavResult::MAV_RESULT_DENIED });
         let mut bad_enum = autopilot_frame(&denied, 3);
         // Payload starts after the 10-byte header: command u16, then result u8 at offset 12.
         bad_enum[12] = 200;
@@ -878,7 +901,12 @@ mod tests {
     fn position_target_encoding() {
         let config = LinkConfig { setpoint_mode: SetpointMode::PositionTarget, ..LinkConfig::default() };
         let mut link = MavlinkLink::new(config, 0).unwrap();
-        link.set_setpoint(Some(Setpoint::Position { position: [1.0, 2.0, 3.0], velocity: [0.1, 0.2, 0.3], acceleration: [0.0; 3], yaw_rad: std::f64::consts::FRAC_PI_2 }));
+        link.set_setpoint(Some(Setpoint::Position {
+            position: [1.0, 2.0, 3.0],
+            velocity: [0.1, 0.2, 0.3],
+            acceleration: [0.0; 3],
+            yaw_rad: std::f64::consts::FRAC_PI_2,
+        }));
         let messages = decode_all(&link.poll_outgoing(0));
         let Some(MavMessage::SET_POSITION_TARGET_LOCAL_NED(p)) = messages.get(1) else { panic!("{messages:?}") };
         assert_eq!((p.x, p.y, p.z), (2.0, 1.0, -3.0));

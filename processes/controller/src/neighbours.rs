@@ -48,8 +48,7 @@ pub fn predict_neighbours(
         let superseded = observations.iter().enumerate().any(|(other_index, other)| {
             other.agent_id == observation.agent_id
                 && other_index != index
-                && (other.stamp_ns > observation.stamp_ns
-                    || (other.stamp_ns == observation.stamp_ns && other_index > index))
+                && (other.stamp_ns > observation.stamp_ns || (other.stamp_ns == observation.stamp_ns && other_index > index))
         });
         if superseded {
             continue;

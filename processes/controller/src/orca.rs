@@ -164,8 +164,7 @@ fn half_space_internal(own: &Agent, other: &Agent, time_horizon_s: f64, dt_s: f6
                 let distance = distance_sq.sqrt();
                 let sin_half_angle = (combined_radius / distance).clamp(0.0, 1.0);
                 let cos_half_angle = (1.0 - sin_half_angle * sin_half_angle).sqrt();
-                cos_half_angle * odd_perpendicular(&relative_position)
-                    - sin_half_angle * (relative_position / distance)
+                cos_half_angle * odd_perpendicular(&relative_position) - sin_half_angle * (relative_position / distance)
             };
             (unit_w, (combined_radius * t - w_length) * unit_w)
         }
@@ -191,24 +190,13 @@ fn half_space_internal(own: &Agent, other: &Agent, time_horizon_s: f64, dt_s: f6
 }
 
 /// All ORCA half-spaces of `own` with respect to `neighbours` (non-finite neighbours skipped).
-pub fn orca_half_spaces(
-    own: &Agent,
-    neighbours: &[Agent],
-    time_horizon_s: f64,
-    dt_s: f64,
-) -> Vec<HalfSpace> {
+pub fn orca_half_spaces(own: &Agent, neighbours: &[Agent], time_horizon_s: f64, dt_s: f64) -> Vec<HalfSpace> {
     let mut planes = Vec::with_capacity(neighbours.len());
     collect_planes(own, neighbours, time_horizon_s, dt_s, &mut planes);
     planes.iter().map(|p| HalfSpace { point: arr(p.point), normal: arr(p.normal) }).collect()
 }
 
-fn collect_planes(
-    own: &Agent,
-    neighbours: &[Agent],
-    time_horizon_s: f64,
-    dt_s: f64,
-    planes: &mut Vec<Plane>,
-) {
+fn collect_planes(own: &Agent, neighbours: &[Agent], time_horizon_s: f64, dt_s: f64, planes: &mut Vec<Plane>) {
     for other in neighbours.iter().filter(|n| n.is_finite()) {
         let plane = half_space_internal(own, other, time_horizon_s, dt_s);
         if plane.point.iter().chain(plane.normal.iter()).all(|v| v.is_finite()) {
@@ -222,13 +210,7 @@ fn collect_planes(
 /// largest half-space violation.
 ///
 /// Total on any input: non-finite own state or non-positive parameters give zero velocity.
-pub fn orca_velocity(
-    own: &Agent,
-    neighbours: &[Agent],
-    preferred_velocity: [f64; 3],
-    time_horizon_s: f64,
-    dt_s: f64,
-) -> [f64; 3] {
+pub fn orca_velocity(own: &Agent, neighbours: &[Agent], preferred_velocity: [f64; 3], time_horizon_s: f64, dt_s: f64) -> [f64; 3] {
     let mut planes = Vec::with_capacity(neighbours.len());
     orca_velocity_with_buffer(own, neighbours, preferred_velocity, time_horizon_s, dt_s, &mut planes)
 }
@@ -366,21 +348,13 @@ fn linear_program2(
     if direction_optimum {
         let in_plane = optimum - optimum.dot(&this.normal) * this.normal;
         let in_plane_sq = in_plane.norm_squared();
-        *result = if in_plane_sq <= RVO_EPSILON {
-            plane_centre
-        } else {
-            plane_centre + (plane_radius_sq / in_plane_sq).sqrt() * in_plane
-        };
+        *result = if in_plane_sq <= RVO_EPSILON { plane_centre } else { plane_centre + (plane_radius_sq / in_plane_sq).sqrt() * in_plane };
     } else {
         *result = optimum + (this.point - optimum).dot(&this.normal) * this.normal;
         if result.norm_squared() > radius_sq {
             let offset = *result - plane_centre;
             let offset_sq = offset.norm_squared();
-            *result = if offset_sq > 0.0 {
-                plane_centre + (plane_radius_sq / offset_sq).sqrt() * offset
-            } else {
-                plane_centre
-            };
+            *result = if offset_sq > 0.0 { plane_centre + (plane_radius_sq / offset_sq).sqrt() * offset } else { plane_centre };
         }
     }
     for i in 0..plane_index {
@@ -394,9 +368,7 @@ fn linear_program2(
             }
             let direction = cross.normalize();
             let line_normal = direction.cross(&this.normal);
-            let point = this.point
-                + ((earlier.point - this.point).dot(&earlier.normal) / line_normal.dot(&earlier.normal))
-                    * line_normal;
+            let point = this.point + ((earlier.point - this.point).dot(&earlier.normal) / line_normal.dot(&earlier.normal)) * line_normal;
             let line = Line { point, direction };
             if !linear_program1(planes, i, &line, radius, optimum, direction_optimum, result) {
                 return false;
@@ -408,13 +380,7 @@ fn linear_program2(
 
 /// The full 3-D LP. Returns the number of planes satisfied before the first failure
 /// (`planes.len()` on success); `result` holds the best velocity for the satisfied prefix.
-fn linear_program3(
-    planes: &[Plane],
-    radius: f64,
-    optimum: &Vector3<f64>,
-    direction_optimum: bool,
-    result: &mut Vector3<f64>,
-) -> usize {
+fn linear_program3(planes: &[Plane], radius: f64, optimum: &Vector3<f64>, direction_optimum: bool, result: &mut Vector3<f64>) -> usize {
     *result = if direction_optimum {
         // `optimum` is a unit direction here.
         optimum * radius
@@ -457,10 +423,7 @@ fn linear_program4(planes: &[Plane], begin: usize, radius: f64, result: &mut Vec
                     0.5 * (this.point + earlier.point)
                 } else {
                     let line_normal = cross.cross(&this.normal);
-                    this.point
-                        + ((earlier.point - this.point).dot(&earlier.normal)
-                            / line_normal.dot(&earlier.normal))
-                            * line_normal
+                    this.point + ((earlier.point - this.point).dot(&earlier.normal) / line_normal.dot(&earlier.normal)) * line_normal
                 };
                 let normal_difference = earlier.normal - this.normal;
                 let length = normal_difference.norm();
@@ -636,13 +599,11 @@ mod tests {
         let mut min_distance = f64::INFINITY;
         let mut trace = Vec::new();
         for _ in 0..steps {
-            let agents: Vec<Agent> = (0..n)
-                .map(|i| Agent { position: positions[i], velocity: velocities[i], radius_m: radius, max_speed_m_s: 3.5 })
-                .collect();
+            let agents: Vec<Agent> =
+                (0..n).map(|i| Agent { position: positions[i], velocity: velocities[i], radius_m: radius, max_speed_m_s: 3.5 }).collect();
             let mut new_velocities = Vec::with_capacity(n);
             for i in 0..n {
-                let others: Vec<Agent> =
-                    agents.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, a)| *a).collect();
+                let others: Vec<Agent> = agents.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, a)| *a).collect();
                 let to_goal = vec3(goals[i]) - vec3(positions[i]);
                 let preferred = if to_goal.norm() > 3.5 { to_goal.normalize() * 3.5 } else { to_goal };
                 new_velocities.push(orca_velocity(&agents[i], &others, arr(preferred), 5.0, dt));
@@ -660,9 +621,7 @@ mod tests {
                 }
             }
         }
-        let max_goal_error = (0..n)
-            .map(|i| (vec3(positions[i]) - vec3(goals[i])).norm())
-            .fold(0.0, f64::max);
+        let max_goal_error = (0..n).map(|i| (vec3(positions[i]) - vec3(goals[i])).norm()).fold(0.0, f64::max);
         (min_distance, max_goal_error, trace)
     }
 

@@ -96,7 +96,12 @@ pub struct StageConfig {
 
 impl Default for StageConfig {
     fn default() -> Self {
-        Self { control: crate::Config::default(), mavlink: LinkConfig::default(), transport: TransportConfig::default(), system_id_from_agent: true }
+        Self {
+            control: crate::Config::default(),
+            mavlink: LinkConfig::default(),
+            transport: TransportConfig::default(),
+            system_id_from_agent: true,
+        }
     }
 }
 
@@ -201,9 +206,11 @@ fn parse_address(text: &str) -> Result<SocketAddr, StageBuildError> {
 pub fn open_transport(config: &TransportConfig) -> Result<Box<dyn DatagramLink>, StageBuildError> {
     Ok(match config.kind {
         TransportKind::Udp => {
-            let peer = if config.udp_autopilot_address.trim().is_empty() { None } else { Some(parse_address(&config.udp_autopilot_address)?) };
+            let peer =
+                if config.udp_autopilot_address.trim().is_empty() { None } else { Some(parse_address(&config.udp_autopilot_address)?) };
             let local = parse_address(&config.udp_local_address)?;
-            let link = UdpLink::bind(local, peer).map_err(|source| StageBuildError::Bind { address: config.udp_local_address.clone(), source })?;
+            let link =
+                UdpLink::bind(local, peer).map_err(|source| StageBuildError::Bind { address: config.udp_local_address.clone(), source })?;
             tracing::info!(local = ?link.local_addr().ok(), ?peer, "MAVLink over UDP");
             Box::new(link)
         }
@@ -296,7 +303,12 @@ impl ControllerStage {
     }
 
     /// Builds the stage over an injected link (an in-memory one in the in-process host and tests).
-    pub fn new_with_link(config: StageConfig, agent: u32, ports: &mut PortDeclarations, link: Box<dyn DatagramLink>) -> Result<Self, StageBuildError> {
+    pub fn new_with_link(
+        config: StageConfig,
+        agent: u32,
+        ports: &mut PortDeclarations,
+        link: Box<dyn DatagramLink>,
+    ) -> Result<Self, StageBuildError> {
         let validated = validate(config, agent)?;
         Ok(Self::assemble(validated, agent, ports, link))
     }
@@ -373,7 +385,12 @@ impl ControllerStage {
         let neighbours = &mut self.neighbours;
         ctx.take(self.neighbours_in, |m| {
             received += 1;
-            let observation = NeighbourObservation { agent_id: m.header.agent, position: m.position_m, velocity: m.velocity_m_s, stamp_ns: m.header.stamp_ns };
+            let observation = NeighbourObservation {
+                agent_id: m.header.agent,
+                position: m.position_m,
+                velocity: m.velocity_m_s,
+                stamp_ns: m.header.stamp_ns,
+            };
             if let Some(slot) = neighbours.iter_mut().find(|n| n.agent_id == observation.agent_id) {
                 if slot.stamp_ns <= observation.stamp_ns {
                     *slot = observation;
@@ -551,14 +568,20 @@ mod tests {
         assert!(!config.system_id_from_agent);
         let error = runtime::config::parse_config::<StageConfig>(Path::new("c.toml"), "[transport]\nbogus = 1\n").unwrap_err();
         assert!(error.to_string().contains("line 2"), "{error}");
-        assert_eq!(serde_json::from_str::<StageConfig>(&serde_json::to_string(&StageConfig::default()).unwrap()).unwrap(), StageConfig::default());
+        assert_eq!(
+            serde_json::from_str::<StageConfig>(&serde_json::to_string(&StageConfig::default()).unwrap()).unwrap(),
+            StageConfig::default()
+        );
     }
 
     #[test]
     fn system_ids_follow_the_agent_and_the_mode_follows_control() {
         let (link, _other) = crate::transport::memory_link_pair();
         let mut ports = PortDeclarations::new();
-        let config = StageConfig { control: crate::Config { mode: crate::SetpointMode::PositionTarget, ..crate::Config::default() }, ..StageConfig::default() };
+        let config = StageConfig {
+            control: crate::Config { mode: crate::SetpointMode::PositionTarget, ..crate::Config::default() },
+            ..StageConfig::default()
+        };
         let stage = ControllerStage::new_with_link(config, 2, &mut ports, Box::new(link)).unwrap();
         assert_eq!(stage.mavlink.config().target_system, 3);
         assert_eq!(stage.mavlink.config().system_id, 3);
@@ -567,7 +590,10 @@ mod tests {
         assert_eq!(ports.input_names(), vec!["demait/2/trajectory".to_string(), "demait/2/neighbor_state".to_string()]);
         assert!(stage.wake_descriptors().is_empty());
         let (link, _other) = crate::transport::memory_link_pair();
-        assert!(matches!(ControllerStage::new_with_link(StageConfig::default(), 255, &mut PortDeclarations::new(), Box::new(link)), Err(StageBuildError::SystemId(255))));
+        assert!(matches!(
+            ControllerStage::new_with_link(StageConfig::default(), 255, &mut PortDeclarations::new(), Box::new(link)),
+            Err(StageBuildError::SystemId(255))
+        ));
     }
 
     #[test]
@@ -575,8 +601,15 @@ mod tests {
         let transport = TransportConfig { udp_local_address: "127.0.0.1:0".into(), ..TransportConfig::default() };
         let stage = ControllerStage::new(StageConfig { transport, ..StageConfig::default() }, 0, &mut PortDeclarations::new()).unwrap();
         assert_eq!(stage.wake_descriptors().len(), 1);
-        let bad = TransportConfig { udp_local_address: "127.0.0.1:0".into(), udp_autopilot_address: "not an address".into(), ..TransportConfig::default() };
-        assert!(matches!(ControllerStage::new(StageConfig { transport: bad, ..StageConfig::default() }, 0, &mut PortDeclarations::new()), Err(StageBuildError::Address { .. })));
+        let bad = TransportConfig {
+            udp_local_address: "127.0.0.1:0".into(),
+            udp_autopilot_address: "not an address".into(),
+            ..TransportConfig::default()
+        };
+        assert!(matches!(
+            ControllerStage::new(StageConfig { transport: bad, ..StageConfig::default() }, 0, &mut PortDeclarations::new()),
+            Err(StageBuildError::Address { .. })
+        ));
     }
 
     /// The whole config is checked before the transport is opened: an invalid control law on a
@@ -585,8 +618,13 @@ mod tests {
     #[test]
     fn the_config_is_validated_before_the_transport_is_opened() {
         let broken = crate::Config { rate_hz: 0.0, ..crate::Config::default() };
-        let serial = TransportConfig { kind: TransportKind::Serial, serial_path: "/nonexistent/demait-px4".into(), ..TransportConfig::default() };
-        let result = ControllerStage::new(StageConfig { control: broken, transport: serial.clone(), ..StageConfig::default() }, 0, &mut PortDeclarations::new());
+        let serial =
+            TransportConfig { kind: TransportKind::Serial, serial_path: "/nonexistent/demait-px4".into(), ..TransportConfig::default() };
+        let result = ControllerStage::new(
+            StageConfig { control: broken, transport: serial.clone(), ..StageConfig::default() },
+            0,
+            &mut PortDeclarations::new(),
+        );
         assert!(matches!(result, Err(StageBuildError::Config(_))), "{:?}", result.err());
         let bad_mavlink = StageConfig { transport: serial, system_id_from_agent: true, ..StageConfig::default() };
         let result = ControllerStage::new(bad_mavlink, 255, &mut PortDeclarations::new());

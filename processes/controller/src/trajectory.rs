@@ -80,7 +80,9 @@ impl PolynomialTrajectory {
             return Err(TrajectoryError::BadCoefficientCount(message.coefficient_count));
         }
         let mut segments = Vec::with_capacity(segment_count as usize);
-        for (index, (&duration_s, coefficients)) in message.durations_s.iter().zip(message.coefficients.iter()).take(segment_count as usize).enumerate() {
+        for (index, (&duration_s, coefficients)) in
+            message.durations_s.iter().zip(message.coefficients.iter()).take(segment_count as usize).enumerate()
+        {
             if !(duration_s.is_finite() && duration_s > 0.0) {
                 return Err(TrajectoryError::BadDuration(index));
             }
@@ -95,7 +97,13 @@ impl PolynomialTrajectory {
             }
             segments.push(Segment { duration_s, coefficients: used });
         }
-        Ok(Self { stamp_ns: message.header.stamp_ns, origin_ns: message.header.origin_ns, start_ns: message.start_ns, coefficient_count, segments })
+        Ok(Self {
+            stamp_ns: message.header.stamp_ns,
+            origin_ns: message.header.origin_ns,
+            start_ns: message.start_ns,
+            coefficient_count,
+            segments,
+        })
     }
 
     /// Total duration, s.
@@ -169,7 +177,13 @@ mod tests {
     #[test]
     fn evaluates_segments_in_local_time() {
         // Segment 0 (2 s): x = t², y = 1, z = 10 + t³. Segment 1 (1 s): x = 4 + 4t, y = 1 − t, z = 18.
-        let m = message(&[(2.0, [[0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [10.0, 0.0, 0.0, 1.0]]), (1.0, [[4.0, 4.0, 0.0, 0.0], [1.0, -1.0, 0.0, 0.0], [18.0, 0.0, 0.0, 0.0]])], 5 * S);
+        let m = message(
+            &[
+                (2.0, [[0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [10.0, 0.0, 0.0, 1.0]]),
+                (1.0, [[4.0, 4.0, 0.0, 0.0], [1.0, -1.0, 0.0, 0.0], [18.0, 0.0, 0.0, 0.0]]),
+            ],
+            5 * S,
+        );
         let trajectory = PolynomialTrajectory::from_message(&m).unwrap();
         assert_eq!(trajectory.duration_s(), 3.0);
         // t = 1.5 s into segment 0.

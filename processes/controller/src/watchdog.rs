@@ -118,8 +118,7 @@ pub fn evaluate(
     position: [f64; 3],
 ) -> Decision {
     let previous = state.mode;
-    let telemetry_ok = fresh(now_ns, telemetry_stamp_ns, limits.telemetry_max_age_ns)
-        && position.iter().all(|v| v.is_finite());
+    let telemetry_ok = fresh(now_ns, telemetry_stamp_ns, limits.telemetry_max_age_ns) && position.iter().all(|v| v.is_finite());
     let trajectory_ok = fresh(now_ns, trajectory_stamp_ns, limits.trajectory_max_age_ns);
     let mode = if !telemetry_ok {
         SafetyMode::TelemetryLost
@@ -224,7 +223,10 @@ mod tests {
         // Exactly at the limit is still fresh.
         assert_eq!(evaluate(&limits, &mut state, now + 1000 * MS, Some(now + 1000 * MS), Some(now + 500 * MS), [1.0; 3]), Decision::Track);
         // NaN position counts as lost telemetry.
-        assert_eq!(evaluate(&limits, &mut state, now + 1000 * MS, Some(now + 1000 * MS), Some(now + 1000 * MS), [f64::NAN; 3]), Decision::StopCommanding);
+        assert_eq!(
+            evaluate(&limits, &mut state, now + 1000 * MS, Some(now + 1000 * MS), Some(now + 1000 * MS), [f64::NAN; 3]),
+            Decision::StopCommanding
+        );
     }
 
     #[test]

@@ -35,10 +35,20 @@ fn fly(config: Config, duration_s: f64) -> (f64, f64) {
         let t = step as f64 * dt;
         let now_ns = (t * 1e9) as u64;
         let s = *quadrotor.state();
-        let own = VehicleState { position_m: s.position_m, velocity_m_s: s.velocity_m_s, attitude: s.attitude, body_rates_rad_s: s.body_rates_rad_s, stamp_ns: now_ns, armed: true, offboard: true };
+        let own = VehicleState {
+            position_m: s.position_m,
+            velocity_m_s: s.velocity_m_s,
+            attitude: s.attitude,
+            body_rates_rad_s: s.body_rates_rad_s,
+            stamp_ns: now_ns,
+            armed: true,
+            offboard: true,
+        };
         let desired = figure_eight(t, now_ns);
         let command = controller.step(now_ns, Some(&own), Some(&desired), &[]);
-        let Some(Setpoint::RateThrust { body_rates_rad_s, thrust_normalized, .. }) = command else { panic!("expected rates, got {command:?}") };
+        let Some(Setpoint::RateThrust { body_rates_rad_s, thrust_normalized, .. }) = command else {
+            panic!("expected rates, got {command:?}")
+        };
         quadrotor.step(&RateThrustCommand { body_rates_rad_s, thrust_normalized }, dt);
         if step >= settle_steps {
             let p = quadrotor.state().position_m;

@@ -12,7 +12,9 @@ fn pymavlink_decodes_our_stream_and_we_decode_its_telemetry() {
     let probe = Command::new("python3").args(["-c", "import pymavlink"]).output();
     match probe {
         Ok(out) if out.status.success() => {}
-        Ok(out) => panic!("pymavlink is not installed for python3: run `pip install pymavlink` ({})", String::from_utf8_lossy(&out.stderr).trim()),
+        Ok(out) => {
+            panic!("pymavlink is not installed for python3: run `pip install pymavlink` ({})", String::from_utf8_lossy(&out.stderr).trim())
+        }
         Err(error) => panic!("python3 not found ({error}); install Python 3 and `pip install pymavlink`"),
     }
 
@@ -29,7 +31,12 @@ fn pymavlink_decodes_our_stream_and_we_decode_its_telemetry() {
     // One position target from a second link in the configured position mode (no heartbeat yet
     // sent by it is avoided by polling it once first and discarding).
     let mut position_link = MavlinkLink::new(LinkConfig { setpoint_mode: SetpointMode::PositionTarget, ..config.clone() }, 0).unwrap();
-    position_link.set_setpoint(Some(Setpoint::Position { position: [1.5, 2.5, 10.0], velocity: [0.5, -0.25, 1.0], acceleration: [0.125, 0.0, -0.5], yaw_rad: 0.0 }));
+    position_link.set_setpoint(Some(Setpoint::Position {
+        position: [1.5, 2.5, 10.0],
+        velocity: [0.5, -0.25, 1.0],
+        acceleration: [0.125, 0.0, -0.5],
+        yaw_rad: 0.0,
+    }));
     let position_bytes = position_link.poll_outgoing(0);
     // Drop its heartbeat (first frame: 10 + 9 + 2 bytes) so the heartbeat count stays that of `link`.
     let heartbeat_length = 10 + usize::from(position_bytes[1]) + 2;

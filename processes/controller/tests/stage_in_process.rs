@@ -10,10 +10,10 @@
 
 use controller::stage::{ControllerStage, StageConfig};
 use controller::transport::{memory_link_pair, MemoryLink};
-use runtime::link::DatagramLink;
 use controller::SetpointMode;
 use ipc_types::{StageKind, TrajectoryTopic, VehicleStateTopic};
 use rand_chacha::rand_core::SeedableRng;
+use runtime::link::DatagramLink;
 use runtime::memory::InProcess;
 use runtime::{Context, Output, PortDeclarations, Stage, StageError};
 use sim::autopilot::{Autopilot, AutopilotConfig, FlightMode};

@@ -71,8 +71,14 @@ fn process_flies_toward_the_published_target_over_udp_and_exits_cleanly_on_sigte
     let mut trajectory_out = TopicPublisher::<TrajectoryTopic>::new(&node, AGENT).expect("publisher");
     let mut vehicle_states = TopicSubscriber::<VehicleStateTopic>::new(&node, AGENT).expect("subscriber");
 
-    let config = AutopilotConfig { system_id: (AGENT + 1) as u8, navigation_error_horizontal_std_m: 0.0, navigation_error_vertical_std_m: 0.0, ..AutopilotConfig::default() };
-    let mut autopilot = Autopilot::new(config, Quadrotor::new(QuadrotorParams::default(), [0.0, 0.0, 0.0]), rand_chacha::ChaCha8Rng::seed_from_u64(1));
+    let config = AutopilotConfig {
+        system_id: (AGENT + 1) as u8,
+        navigation_error_horizontal_std_m: 0.0,
+        navigation_error_vertical_std_m: 0.0,
+        ..AutopilotConfig::default()
+    };
+    let mut autopilot =
+        Autopilot::new(config, Quadrotor::new(QuadrotorParams::default(), [0.0, 0.0, 0.0]), rand_chacha::ChaCha8Rng::seed_from_u64(1));
     let controller_address = format!("127.0.0.1:{controller_port}");
     let initial_distance = distance(autopilot.estimated_position_m(), TARGET_M);
 
@@ -128,7 +134,10 @@ fn process_flies_toward_the_published_target_over_udp_and_exits_cleanly_on_sigte
     }
     let position = autopilot.estimated_position_m();
     let final_distance = distance(position, TARGET_M);
-    eprintln!("{states} vehicle states; distance {initial_distance:.2} m → {final_distance:.3} m (min {min_distance:.3}); {:?}", autopilot.counters());
+    eprintln!(
+        "{states} vehicle states; distance {initial_distance:.2} m → {final_distance:.3} m (min {min_distance:.3}); {:?}",
+        autopilot.counters()
+    );
     let exit = {
         // SAFETY: sending a signal to our own child.
         unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };

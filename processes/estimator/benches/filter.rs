@@ -34,9 +34,7 @@ fn kmeans(c: &mut Criterion) {
     }
     for threads in [1, 2] {
         let Ok(pool) = rayon::ThreadPoolBuilder::new().num_threads(threads).build() else { return };
-        c.bench_function(&format!("kmeans_10k_to_100_{threads}thread"), |b| {
-            pool.install(|| b.iter(|| filter.clustered_belief()))
-        });
+        c.bench_function(&format!("kmeans_10k_to_100_{threads}thread"), |b| pool.install(|| b.iter(|| filter.clustered_belief())));
         c.bench_function(&format!("kmeans_reference_10k_to_100_{threads}thread"), |b| {
             pool.install(|| b.iter(|| filter.clustered_belief_reference(8)))
         });

@@ -353,7 +353,7 @@ mod tests {
         assert!(evidence > 0);
         assert_eq!(b.filter_state_len as usize, FIXED_STATE_BYTES + 8 + EVIDENCE_OBSERVATION_BYTES * evidence);
         assert_eq!(std::mem::size_of::<EvidenceRecord>(), EVIDENCE_OBSERVATION_BYTES);
-        assert!(MAX_QUEUE_IN_BELIEF >= 64, "{MAX_QUEUE_IN_BELIEF}");
+        const { assert!(MAX_QUEUE_IN_BELIEF >= 64) };
     }
 
     /// Against the library's own snapshot: the restored filter continues bit-identically with

@@ -122,7 +122,7 @@ pub fn time_belief_codec(reps: usize) -> (f64, f64) {
 /// plus the struct itself, and the size of its snapshot message.
 pub fn state_bytes(filter: &ParticleFilter) -> (usize, usize) {
     let n = filter.particles().len();
-    let heap = n * std::mem::size_of::<[f64; 8]>()
+    let heap = std::mem::size_of_val(filter.particles())
         + 2 * n * std::mem::size_of::<f64>()
         + crate::MAX_QUEUED_OBSERVATIONS * std::mem::size_of::<crate::Observation>()
         + crate::MAX_AGENTS * std::mem::size_of::<usize>();

@@ -28,10 +28,7 @@ pub struct PriorRanges {
 
 impl Default for PriorRanges {
     fn default() -> Self {
-        Self {
-            lower: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.01, 0.01],
-            upper: [50.0, 50.0, 3.0, 1000.0, 10.0, std::f64::consts::TAU, 2.5, 2.5],
-        }
+        Self { lower: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.01, 0.01], upper: [50.0, 50.0, 3.0, 1000.0, 10.0, std::f64::consts::TAU, 2.5, 2.5] }
     }
 }
 
@@ -44,9 +41,7 @@ impl PriorRanges {
     /// Whether `alpha` lies inside the support (bounds inclusive; θ any angle when circular).
     pub fn contains(&self, alpha: &[f64; SOURCE_TERM_COUNT]) -> bool {
         let circular = self.wind_direction_is_circular();
-        alpha.iter().enumerate().all(|(i, &v)| {
-            v.is_finite() && ((i == 5 && circular) || (v >= self.lower[i] && v <= self.upper[i]))
-        })
+        alpha.iter().enumerate().all(|(i, &v)| v.is_finite() && ((i == 5 && circular) || (v >= self.lower[i] && v <= self.upper[i])))
     }
 }
 
@@ -142,19 +137,13 @@ pub struct SensorConfig {
 /// The MOX sensor's defaults: sampled at 2 Hz (the sensor-ingest default, issue 7); rise 3 s and
 /// recovery 15 s (the paper: MOX time constants "can reach up to 60 s", recovery slower than rise).
 pub fn default_mox() -> SensorConfig {
-    SensorConfig {
-        sample_rate_hz: 2.0,
-        lag: SensorLag { rise_time_constant_s: 3.0, recovery_time_constant_s: 15.0 },
-    }
+    SensorConfig { sample_rate_hz: 2.0, lag: SensorLag { rise_time_constant_s: 3.0, recovery_time_constant_s: 15.0 } }
 }
 
 /// The MPS sensor's defaults: one reading every 2 s (0.5 Hz) with a 2 s response time (paper
 /// 4.2.9), i.e. a 1 s first-order time constant both ways.
 pub fn default_mps() -> SensorConfig {
-    SensorConfig {
-        sample_rate_hz: 0.5,
-        lag: SensorLag { rise_time_constant_s: 1.0, recovery_time_constant_s: 1.0 },
-    }
+    SensorConfig { sample_rate_hz: 0.5, lag: SensorLag { rise_time_constant_s: 1.0, recovery_time_constant_s: 1.0 } }
 }
 
 /// How the eq 12 Gaussian term on the maximum-observation location χ enters the weights.
@@ -406,10 +395,7 @@ impl Config {
         if !(self.ess_threshold_fraction.is_finite() && (0.0..=1.0).contains(&self.ess_threshold_fraction)) {
             return Err(ConfigError::Parameter("ess_threshold_fraction"));
         }
-        if !(self.height_range_m[0].is_finite()
-            && self.height_range_m[1].is_finite()
-            && self.height_range_m[0] <= self.height_range_m[1])
-        {
+        if !(self.height_range_m[0].is_finite() && self.height_range_m[1].is_finite() && self.height_range_m[0] <= self.height_range_m[1]) {
             return Err(ConfigError::Parameter("height_range_m"));
         }
         if let CountModel::NegativeBinomial { shape } = self.count_model {

@@ -8,13 +8,13 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{Config, ConfigError, LocationTermMode, PriorRanges};
-use gas_model::fastmath;
 use crate::kmeans::{self, ClusteredBelief};
 use crate::likelihood::{self, LagTerm, PreparedObservation};
 use crate::normal;
 use crate::observation::{self, Observation, RejectReason, SeqWindow, REJECT_REASON_COUNT};
 use crate::resample;
 use crate::{MAX_AGENTS, MAX_QUEUED_OBSERVATIONS, SOURCE_COUNT};
+use gas_model::fastmath;
 
 /// Particles per rayon task: small enough to balance two cores, large enough that scheduling
 /// costs nothing next to 512 × |W_k| rate evaluations.
@@ -211,7 +211,7 @@ fn reflect_cold(v: f64, lo: f64, hi: f64) -> f64 {
 #[inline(always)]
 fn wrap_angle_fast(v: f64, lo: f64) -> f64 {
     let d = v - lo;
-    if d >= 0.0 && d < std::f64::consts::TAU {
+    if (0.0..std::f64::consts::TAU).contains(&d) {
         lo + d
     } else {
         wrap_angle_cold(v, lo)
@@ -546,8 +546,7 @@ impl ParticleFilter {
         }
         let log_likelihood = self.log_likelihoods(&prepared, chi_now, chi_previous, &trig);
         let best = log_likelihood.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        let collapsed = !best.is_finite()
-            || best / (prepared.len() as f64) < self.config.collapse_log_likelihood_per_observation;
+        let collapsed = !best.is_finite() || best / (prepared.len() as f64) < self.config.collapse_log_likelihood_per_observation;
         let mut reset = false;
         if collapsed || !self.reweight(&log_likelihood) {
             trig = self.rebuild_from_evidence();
@@ -648,9 +647,8 @@ impl ParticleFilter {
         let std = self.config.max_location_std_m;
         let norm = likelihood::location_normalization(&std);
         let mut out = vec![0.0; particles.len()];
-        out.par_chunks_mut(PARALLEL_CHUNK)
-            .zip(particles.par_chunks(PARALLEL_CHUNK).zip(trig.par_chunks(PARALLEL_CHUNK)))
-            .for_each(|(out, (particles, trig))| {
+        out.par_chunks_mut(PARALLEL_CHUNK).zip(particles.par_chunks(PARALLEL_CHUNK).zip(trig.par_chunks(PARALLEL_CHUNK))).for_each(
+            |(out, (particles, trig))| {
                 let columns = likelihood::ParticleColumns::new(particles, trig);
                 likelihood::count_log_likelihood_columns(&plume, &columns, prepared, count_model, min, ln_min, out);
                 for (o, alpha) in out.iter_mut().zip(particles) {
@@ -663,7 +661,8 @@ impl ParticleFilter {
                     }
                     *o = ll;
                 }
-            });
+            },
+        );
         out
     }
 
@@ -863,7 +862,8 @@ impl ParticleFilter {
         if prior.wind_direction_is_circular() {
             let (s, c) = trig.iter().fold((0.0, 0.0), |(s, c), t| (s + t[0] / n, c + t[1] / n));
             let resultant = (s * s + c * c).sqrt().min(1.0);
-            spread[5] = if resultant > 0.0 { (-2.0 * resultant.ln()).max(0.0).sqrt().min(std::f64::consts::PI) } else { std::f64::consts::PI };
+            spread[5] =
+                if resultant > 0.0 { (-2.0 * resultant.ln()).max(0.0).sqrt().min(std::f64::consts::PI) } else { std::f64::consts::PI };
         }
         for j in 0..SOURCE_TERM_COUNT {
             spread[j] = spread[j].max(1e-6 * (prior.upper[j] - prior.lower[j]));
@@ -954,9 +954,7 @@ impl ParticleFilter {
     fn select_lles(&mut self) {
         let count = MAX_AGENTS.min(self.particles.len());
         let key = |i: usize| (self.weights[i], self.last_log_likelihood[i], i);
-        let less = |a: (f64, f64, usize), b: (f64, f64, usize)| {
-            a.0 < b.0 || (a.0 == b.0 && (a.1 < b.1 || (a.1 == b.1 && a.2 < b.2)))
-        };
+        let less = |a: (f64, f64, usize), b: (f64, f64, usize)| a.0 < b.0 || (a.0 == b.0 && (a.1 < b.1 || (a.1 == b.1 && a.2 < b.2)));
         let mut chosen: Vec<usize> = Vec::with_capacity(count + 1);
         for i in 0..self.particles.len() {
             let k = key(i);
@@ -1088,7 +1086,9 @@ mod tests {
     #[test]
     fn fast_wrap_edge_cases() {
         let tau = std::f64::consts::TAU;
-        for (v, lo) in [(0.0, 0.0), (-0.0, 0.0), (tau, 0.0), (-1e-300, 0.0), (tau - 1e-16, 0.0), (-3.0, -std::f64::consts::PI), (f64::NAN, 0.0)] {
+        for (v, lo) in
+            [(0.0, 0.0), (-0.0, 0.0), (tau, 0.0), (-1e-300, 0.0), (tau - 1e-16, 0.0), (-3.0, -std::f64::consts::PI), (f64::NAN, 0.0)]
+        {
             assert_eq!(wrap_angle_fast(v, lo).to_bits(), wrap_angle(v, lo).to_bits(), "{v} {lo}");
         }
     }
@@ -1113,7 +1113,11 @@ mod tests {
             for (k, sd) in sigma.iter().enumerate() {
                 let j = k + 2;
                 let v = a[j] + sd * z[j];
-                a[j] = if j == 5 && prior.wind_direction_is_circular() { wrap_angle(v, prior.lower[5]) } else { reflect(v, prior.lower[j], prior.upper[j]) };
+                a[j] = if j == 5 && prior.wind_direction_is_circular() {
+                    wrap_angle(v, prior.lower[5])
+                } else {
+                    reflect(v, prior.lower[j], prior.upper[j])
+                };
             }
             let (s, c) = fastmath::sin_cos(a[5]);
             *sc = [s, c];
@@ -1144,7 +1148,13 @@ mod tests {
                     a
                 })
                 .collect();
-            let trig: Vec<[f64; 2]> = particles.iter().map(|a| { let (s, c) = fastmath::sin_cos(a[5]); [s, c] }).collect();
+            let trig: Vec<[f64; 2]> = particles
+                .iter()
+                .map(|a| {
+                    let (s, c) = fastmath::sin_cos(a[5]);
+                    [s, c]
+                })
+                .collect();
             let cosines: Vec<f32> = (0..4 * n).map(|_| rng.gen_range(-6.0f32..6.0)).collect();
             let sines: Vec<f32> = (0..4 * n).map(|_| rng.gen_range(-6.0f32..6.0)).collect();
             // the Q steps (normal 3 of each particle) that leave [0, 1000]: the fold is exercised
@@ -1183,7 +1193,9 @@ mod tests {
             let (s0, c0) = fastmath::sin_cos(x);
             assert_eq!((s.to_bits(), c.to_bits()), (s0.to_bits(), c0.to_bits()), "{x}");
         }
-        for x in [0.0, -0.0, std::f64::consts::FRAC_PI_4, std::f64::consts::FRAC_PI_2, std::f64::consts::PI, -std::f64::consts::PI, 1e5, -1e5] {
+        for x in
+            [0.0, -0.0, std::f64::consts::FRAC_PI_4, std::f64::consts::FRAC_PI_2, std::f64::consts::PI, -std::f64::consts::PI, 1e5, -1e5]
+        {
             let (s, c) = fastmath::sin_cos_in_range(x);
             let (s0, c0) = fastmath::sin_cos(x);
             assert_eq!((s.to_bits(), c.to_bits()), (s0.to_bits(), c0.to_bits()), "{x}");
@@ -1231,7 +1243,9 @@ mod tests {
         want[1][1] = s * s * va + c * c * vc;
         want[0][1] = s * c * (va - vc);
         want[1][0] = want[0][1];
-        for (j, sd) in [rw.height_m, rw.rate, rw.wind_speed_m_s, rw.wind_direction_rad, rw.diffusivity_m2_s, rw.lifetime_s].iter().enumerate() {
+        for (j, sd) in
+            [rw.height_m, rw.rate, rw.wind_speed_m_s, rw.wind_direction_rad, rw.diffusivity_m2_s, rw.lifetime_s].iter().enumerate()
+        {
             want[j + 2][j + 2] = sd * sd;
         }
         let mut sum = [0.0; 8];

@@ -175,12 +175,7 @@ fn gather(columns: &[Vec<f64>; FEATURES], i: usize) -> [f64; FEATURES] {
 
 /// Weighted centre means from an assignment, summed in index order (unchanged centres keep
 /// their position when no weight is assigned to them).
-fn update_centres(
-    columns: &[Vec<f64>; FEATURES],
-    weights: &[f64],
-    assignment: &[u32],
-    centres: &mut [[f64; FEATURES]],
-) -> Vec<usize> {
+fn update_centres(columns: &[Vec<f64>; FEATURES], weights: &[f64], assignment: &[u32], centres: &mut [[f64; FEATURES]]) -> Vec<usize> {
     let k = centres.len();
     let mut sums = vec![[0.0; FEATURES]; k];
     let mut mass = vec![0.0; k];
@@ -595,13 +590,11 @@ pub fn weighted_kmeans_fast<R: Rng>(
         centres.push(centre);
         let centre32 = c32.centre(&centre);
         let index = (centres.len() - 1) as u32;
-        best.par_chunks_mut(CHUNK)
-            .zip(assignment.par_chunks_mut(CHUNK))
-            .zip(chunk_mass.par_iter_mut())
-            .enumerate()
-            .for_each(|(chunk, ((best, assignment), mass))| {
+        best.par_chunks_mut(CHUNK).zip(assignment.par_chunks_mut(CHUNK)).zip(chunk_mass.par_iter_mut()).enumerate().for_each(
+            |(chunk, ((best, assignment), mass))| {
                 *mass = fold32(&c32.columns, weights, chunk * CHUNK, &centre32, index, best, assignment);
-            });
+            },
+        );
         if centres.len() >= k {
             break;
         }
@@ -887,9 +880,8 @@ mod tests {
     fn cloud(n: usize, blobs: usize, seed: u64) -> (Vec<[f64; SOURCE_TERM_COUNT]>, Vec<f64>, PriorRanges) {
         let prior = PriorRanges::default();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let centres: Vec<[f64; SOURCE_TERM_COUNT]> = (0..blobs)
-            .map(|_| std::array::from_fn(|j| prior.lower[j] + rng.gen::<f64>() * (prior.upper[j] - prior.lower[j])))
-            .collect();
+        let centres: Vec<[f64; SOURCE_TERM_COUNT]> =
+            (0..blobs).map(|_| std::array::from_fn(|j| prior.lower[j] + rng.gen::<f64>() * (prior.upper[j] - prior.lower[j]))).collect();
         let mut particles = Vec::with_capacity(n);
         for i in 0..n {
             if i % 7 == 3 && i > 0 {
@@ -931,9 +923,18 @@ mod tests {
         let (particles, weights, prior) = cloud(2000, 12, 42);
         let mut last = f64::INFINITY;
         for iterations in [0, 1, 2, 4, 8] {
-            let c = weighted_kmeans_reference(&particles, &weights, 40, iterations, &prior, ClusterFeatures::AllTerms, &mut ChaCha8Rng::seed_from_u64(5));
+            let c = weighted_kmeans_reference(
+                &particles,
+                &weights,
+                40,
+                iterations,
+                &prior,
+                ClusterFeatures::AllTerms,
+                &mut ChaCha8Rng::seed_from_u64(5),
+            );
             let assignment = assign_to_centroids(&particles, &c.centroids, &prior, ClusterFeatures::AllTerms);
-            let wcss = within_cluster_sum_of_squares(&particles, &weights, &assignment, c.centroids.len(), &prior, ClusterFeatures::AllTerms);
+            let wcss =
+                within_cluster_sum_of_squares(&particles, &weights, &assignment, c.centroids.len(), &prior, ClusterFeatures::AllTerms);
             assert!(wcss <= last * (1.0 + 1e-9), "{iterations} iterations: {wcss} > {last}");
             last = wcss;
         }
@@ -945,7 +946,17 @@ mod tests {
         let (particles, weights, prior) = cloud(3000, 9, 7);
         let run = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
-            pool.install(|| weighted_kmeans_reference(&particles, &weights, 100, 8, &prior, ClusterFeatures::AllTerms, &mut ChaCha8Rng::seed_from_u64(1)))
+            pool.install(|| {
+                weighted_kmeans_reference(
+                    &particles,
+                    &weights,
+                    100,
+                    8,
+                    &prior,
+                    ClusterFeatures::AllTerms,
+                    &mut ChaCha8Rng::seed_from_u64(1),
+                )
+            })
         };
         assert!(same(&run(1), &run(2)));
     }
@@ -1000,8 +1011,25 @@ mod tests {
         for seed in 0..5u64 {
             let (particles, weights, prior) = cloud(3000, 4 + 5 * seed as usize, seed);
             for k in [1, 20, 100] {
-                let fast = weighted_kmeans_fast(&particles, &weights, k, 8, 0.01, &prior, ClusterFeatures::AllTerms, &mut ChaCha8Rng::seed_from_u64(seed));
-                let plain = weighted_kmeans_reference(&particles, &weights, k, 8, &prior, ClusterFeatures::AllTerms, &mut ChaCha8Rng::seed_from_u64(seed));
+                let fast = weighted_kmeans_fast(
+                    &particles,
+                    &weights,
+                    k,
+                    8,
+                    0.01,
+                    &prior,
+                    ClusterFeatures::AllTerms,
+                    &mut ChaCha8Rng::seed_from_u64(seed),
+                );
+                let plain = weighted_kmeans_reference(
+                    &particles,
+                    &weights,
+                    k,
+                    8,
+                    &prior,
+                    ClusterFeatures::AllTerms,
+                    &mut ChaCha8Rng::seed_from_u64(seed),
+                );
                 let (a, b) = (objective(&fast, &particles, &weights, &prior), objective(&plain, &particles, &weights, &prior));
                 assert!(a <= 1.03 * b, "seed {seed}, k {k}: {a} vs reference {b}");
                 assert!((fast.weights.iter().sum::<f64>() - 1.0).abs() < 1e-12);
@@ -1011,7 +1039,18 @@ mod tests {
         let (particles, weights, prior) = cloud(3000, 9, 7);
         let run = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
-            pool.install(|| weighted_kmeans_fast(&particles, &weights, 100, 8, 0.01, &prior, ClusterFeatures::AllTerms, &mut ChaCha8Rng::seed_from_u64(1)))
+            pool.install(|| {
+                weighted_kmeans_fast(
+                    &particles,
+                    &weights,
+                    100,
+                    8,
+                    0.01,
+                    &prior,
+                    ClusterFeatures::AllTerms,
+                    &mut ChaCha8Rng::seed_from_u64(1),
+                )
+            })
         };
         assert!(same(&run(1), &run(2)));
     }

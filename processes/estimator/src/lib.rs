@@ -12,8 +12,8 @@
 //! systematic resampling when ESS ≤ n_p/2, eq 7 prediction, LLEs (eq 6) for belief sharing (eq 14).
 #![warn(missing_docs)]
 
-pub mod bench;
 pub mod belief_state;
+pub mod bench;
 pub mod config;
 pub mod filter;
 pub mod kmeans;

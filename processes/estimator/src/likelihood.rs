@@ -40,11 +40,7 @@ pub struct LagTerm {
 impl LagTerm {
     /// Builds the term from `gas_model::SensorLag` (its switch: rise when input > previous).
     pub fn new(lag: &SensorLag, previous_output: f64, dt_s: f64) -> Self {
-        Self {
-            previous_output,
-            decay_rise: lag.decay(0.0, 1.0, dt_s),
-            decay_recovery: lag.decay(1.0, 0.0, dt_s),
-        }
+        Self { previous_output, decay_rise: lag.decay(0.0, 1.0, dt_s), decay_recovery: lag.decay(1.0, 0.0, dt_s) }
     }
 
     /// Eq 11 in the unity-gain form of `gas_model::SensorLag::step`.
@@ -649,11 +645,25 @@ mod tests {
         let lag = SensorLag { rise_time_constant_s: 3.0, recovery_time_constant_s: 15.0 };
         let particles: Vec<[f64; 8]> = (0..700)
             .map(|_| {
-                [rng.gen_range(0.0..50.0), rng.gen_range(0.0..50.0), rng.gen_range(0.0..3.0), rng.gen_range(0.0..1000.0),
-                 rng.gen_range(0.0..10.0), rng.gen_range(0.0..std::f64::consts::TAU), rng.gen_range(0.01..2.5), rng.gen_range(0.01..2.5)]
+                [
+                    rng.gen_range(0.0..50.0),
+                    rng.gen_range(0.0..50.0),
+                    rng.gen_range(0.0..3.0),
+                    rng.gen_range(0.0..1000.0),
+                    rng.gen_range(0.0..10.0),
+                    rng.gen_range(0.0..std::f64::consts::TAU),
+                    rng.gen_range(0.01..2.5),
+                    rng.gen_range(0.01..2.5),
+                ]
             })
             .collect();
-        let trig: Vec<[f64; 2]> = particles.iter().map(|a| { let (s, c) = a[5].sin_cos(); [s, c] }).collect();
+        let trig: Vec<[f64; 2]> = particles
+            .iter()
+            .map(|a| {
+                let (s, c) = a[5].sin_cos();
+                [s, c]
+            })
+            .collect();
         let columns = ParticleColumns::new(&particles, &trig);
         for batch in 0..20 {
             let observations: Vec<PreparedObservation> = (0..1 + batch % 11)
@@ -687,11 +697,25 @@ mod tests {
         let lag = SensorLag { rise_time_constant_s: 3.0, recovery_time_constant_s: 15.0 };
         let particles: Vec<[f64; 8]> = (0..300)
             .map(|_| {
-                [rng.gen_range(0.0..50.0), rng.gen_range(0.0..50.0), rng.gen_range(0.0..3.0), rng.gen_range(0.0..1000.0),
-                 rng.gen_range(0.0..10.0), rng.gen_range(0.0..std::f64::consts::TAU), rng.gen_range(0.01..2.5), rng.gen_range(0.01..2.5)]
+                [
+                    rng.gen_range(0.0..50.0),
+                    rng.gen_range(0.0..50.0),
+                    rng.gen_range(0.0..3.0),
+                    rng.gen_range(0.0..1000.0),
+                    rng.gen_range(0.0..10.0),
+                    rng.gen_range(0.0..std::f64::consts::TAU),
+                    rng.gen_range(0.01..2.5),
+                    rng.gen_range(0.01..2.5),
+                ]
             })
             .collect();
-        let trig: Vec<[f64; 2]> = particles.iter().map(|a| { let (s, c) = a[5].sin_cos(); [s, c] }).collect();
+        let trig: Vec<[f64; 2]> = particles
+            .iter()
+            .map(|a| {
+                let (s, c) = a[5].sin_cos();
+                [s, c]
+            })
+            .collect();
         let columns = ParticleColumns::new(&particles, &trig);
         for shape in [0.3, 1.0, 7.0] {
             for batch in 0..8 {

@@ -127,8 +127,7 @@ mod tests {
                 + t * (0.374_091_96
                     + t * (0.096_784_18
                         + t * (-0.186_288_06
-                            + t * (0.278_868_07
-                                + t * (-1.135_203_98 + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
+                            + t * (0.278_868_07 + t * (-1.135_203_98 + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
         let ans = t * poly.exp();
         if x >= 0.0 {
             ans
@@ -142,6 +141,7 @@ mod tests {
     }
 
     #[test]
+    #[allow(clippy::excessive_precision)] // the table's values as published
     fn erfc_matches_tabulated_values() {
         // Abramowitz & Stegun table 7.1 / high-precision values
         let table = [

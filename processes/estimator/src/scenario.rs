@@ -9,8 +9,7 @@ use rand_distr::{Distribution, Poisson};
 use crate::observation::{Observation, SensorKind};
 
 /// The paper's ground truth α = [25, 25, 2.5, 500, 2, 270°, 0.35, 0.75] (Table 2(a)).
-pub const PAPER_TRUTH: [f64; SOURCE_TERM_COUNT] =
-    [25.0, 25.0, 2.5, 500.0, 2.0, 1.5 * std::f64::consts::PI, 0.35, 0.75];
+pub const PAPER_TRUTH: [f64; SOURCE_TERM_COUNT] = [25.0, 25.0, 2.5, 500.0, 2.0, 1.5 * std::f64::consts::PI, 0.35, 0.75];
 
 /// A fixed ring of `count` sensors of radius `radius_m` around (x, y) at height `height_m`.
 pub fn ring(center: [f64; 2], radius_m: f64, height_m: f64, count: usize) -> Vec<[f64; 3]> {

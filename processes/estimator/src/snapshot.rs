@@ -7,8 +7,8 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::config::Config;
 use crate::filter::{Counters, ParticleFilter, SourceState};
-use crate::observation::{self, Observation, SensorKind};
 use crate::likelihood::{LagTerm, PreparedObservation};
+use crate::observation::{self, Observation, SensorKind};
 use crate::{MAX_AGENTS, MAX_EVIDENCE_OBSERVATIONS, MAX_PARTICLES, MAX_QUEUED_OBSERVATIONS, SOURCE_COUNT};
 
 /// Layout version of `FilterSnapshot`.
@@ -261,11 +261,10 @@ impl ParticleFilter {
         out.rng_stream = self.rng.get_stream();
         let pos = self.rng.get_word_pos();
         out.rng_word_pos = [pos as u64, (pos >> 64) as u64];
-        (out.max_observation_valid, out.max_observation_value, out.max_observation_position_m) =
-            match self.max_observation {
-                Some((v, p)) => (1, v, p),
-                None => (0, 0.0, [0.0; 3]),
-            };
+        (out.max_observation_valid, out.max_observation_value, out.max_observation_position_m) = match self.max_observation {
+            Some((v, p)) => (1, v, p),
+            None => (0, 0.0, [0.0; 3]),
+        };
         (out.location_term_valid, out.location_term_position_m) = match self.location_term_applied {
             Some(p) => (1, p),
             None => (0, [0.0; 3]),

@@ -20,8 +20,8 @@
 //! sent), which travel in the belief: sequence numbers continue across a restart.
 
 use ipc_types::{
-    BeliefTopic, ClusteredBeliefTopic, EstimateTopic, Measurement, MeasurementTopic, MleInTopic, MleOutTopic,
-    StageKind, TeamMeasurementTopic, SOURCE_TERMS,
+    BeliefTopic, ClusteredBeliefTopic, EstimateTopic, Measurement, MeasurementTopic, MleInTopic, MleOutTopic, StageKind,
+    TeamMeasurementTopic, SOURCE_TERMS,
 };
 use runtime::{Context, Input, Output, PortDeclarations, Stage, StageError};
 use serde::{Deserialize, Serialize};
@@ -214,12 +214,7 @@ impl EstimatorStage {
     }
 
     /// Declares the ports of robot `agent` and draws the prior with `seed` (else the config's).
-    pub fn new(
-        mut config: StageConfig,
-        agent: u32,
-        seed: Option<u64>,
-        ports: &mut PortDeclarations,
-    ) -> Result<Self, StageBuildError> {
+    pub fn new(mut config: StageConfig, agent: u32, seed: Option<u64>, ports: &mut PortDeclarations) -> Result<Self, StageBuildError> {
         if agent as usize >= crate::MAX_AGENTS {
             return Err(StageBuildError::Agent(agent));
         }
@@ -477,11 +472,8 @@ impl Stage for EstimatorStage {
         let at = |pending: bool, last: Option<u64>, interval_s: f64| {
             pending.then(|| last.map_or(0, |l| l.saturating_add(interval_ns(interval_s))))
         };
-        let update_due = (self.filter.queued() > 0).then(|| {
-            self.filter
-                .last_update_stamp_ns()
-                .map_or(0, |l| l.saturating_add(interval_ns(self.config.update_min_interval_s)))
-        });
+        let update_due = (self.filter.queued() > 0)
+            .then(|| self.filter.last_update_stamp_ns().map_or(0, |l| l.saturating_add(interval_ns(self.config.update_min_interval_s))));
         [
             self.restore_window_end_ns(),
             update_due,

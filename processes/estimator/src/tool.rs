@@ -66,10 +66,8 @@ pub fn estimate_from_json(measurements_json: &str, config: Config) -> Result<ser
     }
     let estimate = last.ok_or(ToolError::NoObservations)?;
     let counters = filter.counters();
-    let rejected: serde_json::Map<String, serde_json::Value> = RejectReason::ALL
-        .iter()
-        .map(|r| (format!("{r:?}"), json!(counters.rejected[*r as usize])))
-        .collect();
+    let rejected: serde_json::Map<String, serde_json::Value> =
+        RejectReason::ALL.iter().map(|r| (format!("{r:?}"), json!(counters.rejected[*r as usize]))).collect();
     Ok(json!({
         "mean": estimate.mean,
         "std": estimate.std,

@@ -20,10 +20,7 @@ fn run(filter: &mut ParticleFilter, batches: &[Vec<Observation>]) -> Vec<UpdateO
 }
 
 fn bits(filter: &ParticleFilter) -> (Vec<u64>, Vec<u64>) {
-    (
-        filter.particles().iter().flatten().map(|v| v.to_bits()).collect(),
-        filter.weights().iter().map(|v| v.to_bits()).collect(),
-    )
+    (filter.particles().iter().flatten().map(|v| v.to_bits()).collect(), filter.weights().iter().map(|v| v.to_bits()).collect())
 }
 
 fn ring_batches(steps: usize, lag: Option<SensorLag>, seed: u64) -> Vec<Vec<Observation>> {
@@ -66,10 +63,8 @@ fn first_update_weights_match_direct_eq12() {
         }
     }
     assert!(chi.is_some(), "the ring sees the plume");
-    let reference: Vec<_> = batch
-        .iter()
-        .map(|o| (Observation3 { position_m: o.position_m, value: o.compensated_value, sample_rate_hz: 2.0 }, None))
-        .collect();
+    let reference: Vec<_> =
+        batch.iter().map(|o| (Observation3 { position_m: o.position_m, value: o.compensated_value, sample_rate_hz: 2.0 }, None)).collect();
     let ll: Vec<f64> = before
         .iter()
         .map(|a| reference_log_likelihood_under(config.count_model, &config.plume, a, chi, &config.max_location_std_m, &reference, 1e-12))
@@ -110,11 +105,7 @@ fn converges_on_the_paper_ground_truth_in_both_dynamics_modes() {
         let mut filter = ParticleFilter::new(config, 3).unwrap();
         let input: Vec<Vec<Observation>> = batches
             .iter()
-            .map(|b| {
-                b.iter()
-                    .map(|o| if raw_as_compensated { Observation { compensated_value: o.raw_value, ..*o } } else { *o })
-                    .collect()
-            })
+            .map(|b| b.iter().map(|o| if raw_as_compensated { Observation { compensated_value: o.raw_value, ..*o } } else { *o }).collect())
             .collect();
         let outs = run(&mut filter, &input);
         let first = outs.first().unwrap().estimate;
@@ -320,7 +311,8 @@ fn kmeans_weights_sum_to_one_and_beat_random_assignment() {
     let prior = config.prior;
     let k = clusters.centroids.len();
     let assignment = estimator::kmeans::assign_to_centroids(f.particles(), &clusters.centroids, &prior, f.config().cluster_features);
-    let wcss = estimator::kmeans::within_cluster_sum_of_squares(f.particles(), f.weights(), &assignment, k, &prior, f.config().cluster_features);
+    let wcss =
+        estimator::kmeans::within_cluster_sum_of_squares(f.particles(), f.weights(), &assignment, k, &prior, f.config().cluster_features);
     // random assignment to k groups (a fixed LCG, not the code under test)
     let mut state = 12345u64;
     let random: Vec<usize> = (0..f.particles().len())
@@ -329,7 +321,8 @@ fn kmeans_weights_sum_to_one_and_beat_random_assignment() {
             ((state >> 33) % k as u64) as usize
         })
         .collect();
-    let random_wcss = estimator::kmeans::within_cluster_sum_of_squares(f.particles(), f.weights(), &random, k, &prior, f.config().cluster_features);
+    let random_wcss =
+        estimator::kmeans::within_cluster_sum_of_squares(f.particles(), f.weights(), &random, k, &prior, f.config().cluster_features);
     eprintln!("k-means WCSS {wcss:.4e} vs random {random_wcss:.4e}");
     assert!(wcss < 0.5 * random_wcss, "{wcss} vs {random_wcss}");
 }
@@ -490,7 +483,14 @@ fn stage_kmeans_is_within_six_percent_of_the_reference() {
     let wcss = |f: &ParticleFilter, c: &ClusteredBelief| {
         let prior = f.config().prior;
         let a = estimator::kmeans::assign_to_centroids(f.particles(), &c.centroids, &prior, f.config().cluster_features);
-        estimator::kmeans::within_cluster_sum_of_squares(f.particles(), f.weights(), &a, c.centroids.len(), &prior, f.config().cluster_features)
+        estimator::kmeans::within_cluster_sum_of_squares(
+            f.particles(),
+            f.weights(),
+            &a,
+            c.centroids.len(),
+            &prior,
+            f.config().cluster_features,
+        )
     };
     let mut worst: f64 = 0.0;
     for seed in [1u64, 2, 3] {

@@ -37,10 +37,7 @@ fn measurement(o: &Observation, stamp_ns: u64, m: &mut Measurement) {
 fn batches(steps: usize) -> Vec<Vec<Observation>> {
     let sensors = scenario::ring([25.0, 25.0], 4.0, 2.5, 16);
     let all = scenario::ring_observations(&PAPER_TRUTH, &gas_model::PlumeModel::default(), &sensors, steps, 2.0, None, 21);
-    all.into_iter()
-        .enumerate()
-        .map(|(k, b)| b.into_iter().enumerate().filter(|(i, _)| i % 8 == k % 8).map(|(_, o)| o).collect())
-        .collect()
+    all.into_iter().enumerate().map(|(k, b)| b.into_iter().enumerate().filter(|(i, _)| i % 8 == k % 8).map(|(_, o)| o).collect()).collect()
 }
 
 fn spawn(prefix: &str, origin_ns: u64, config: &std::path::Path) -> Child {
@@ -114,6 +111,8 @@ fn terminate(child: &mut Child) -> Option<i32> {
 /// value), folds every distinct measurement exactly once (also those published while it was
 /// dead), and recognizes the replayed history as duplicates.
 #[test]
+// the first estimator is reaped where it is killed, which clippy cannot follow
+#[allow(clippy::zombie_processes)]
 fn sigkill_restart_continues_without_loss_or_double_counting() {
     let prefix = runtime::iox::unique_prefix("est");
     let node = tool_node("estimator_test", Some(&prefix)).unwrap();

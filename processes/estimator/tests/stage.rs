@@ -35,10 +35,7 @@ pub fn measurement(o: &Observation, m: &mut Measurement) {
 fn batches() -> Vec<Vec<Observation>> {
     let sensors = scenario::ring([25.0, 25.0], 4.0, 2.5, 16);
     let all = scenario::ring_observations(&PAPER_TRUTH, &gas_model::PlumeModel::default(), &sensors, STEPS, 2.0, None, 21);
-    all.into_iter()
-        .enumerate()
-        .map(|(k, b)| b.into_iter().enumerate().filter(|(i, _)| i % 8 == k % 8).map(|(_, o)| o).collect())
-        .collect()
+    all.into_iter().enumerate().map(|(k, b)| b.into_iter().enumerate().filter(|(i, _)| i % 8 == k % 8).map(|(_, o)| o).collect()).collect()
 }
 
 /// Publishes batch k at its stamp: this robot's sensors on `measurement`, the others on
@@ -382,12 +379,8 @@ fn malformed_measurements_are_counted() {
                 return Ok(());
             }
             let o = batches()[0][0];
-            let cases: [fn(&mut Measurement); 4] = [
-                |m| m.sensor_kind = 77,
-                |m| m.value = f64::NAN,
-                |m| m.position_m = [1e5, 0.0, 2.0],
-                |m| m.sample_rate_hz = f64::INFINITY,
-            ];
+            let cases: [fn(&mut Measurement); 4] =
+                [|m| m.sensor_kind = 77, |m| m.value = f64::NAN, |m| m.position_m = [1e5, 0.0, 2.0], |m| m.sample_rate_hz = f64::INFINITY];
             for (i, mutate) in cases.iter().enumerate() {
                 ctx.publish(self.0, |m| {
                     measurement(&o, m);

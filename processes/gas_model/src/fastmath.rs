@@ -138,8 +138,7 @@ pub fn ln(x: f64) -> f64 {
     let big = mantissa > std::f64::consts::SQRT_2;
     let m = if big { mantissa * 0.5 } else { mantissa };
     // exponent as f64 without an integer conversion instruction
-    let e = f64::from_bits(0x4330_0000_0000_0000 | exponent_bits) - (4_503_599_627_370_496.0 + 1023.0)
-        + if big { 1.0 } else { 0.0 };
+    let e = f64::from_bits(0x4330_0000_0000_0000 | exponent_bits) - (4_503_599_627_370_496.0 + 1023.0) + if big { 1.0 } else { 0.0 };
     let f = m - 1.0;
     let s = f / (2.0 + f);
     let z = s * s;

@@ -85,11 +85,7 @@ impl PlumeModel {
     /// Inside the sensor radius (r < a) the rate is held at its value on the sphere r = a along
     /// the same direction, so the gradient there is taken of that clamped expression.
     #[inline]
-    pub fn encounter_rate_and_gradient(
-        &self,
-        position: [f64; 3],
-        alpha: &[f64; SOURCE_TERM_COUNT],
-    ) -> (f64, [f64; 3]) {
+    pub fn encounter_rate_and_gradient(&self, position: [f64; 3], alpha: &[f64; SOURCE_TERM_COUNT]) -> (f64, [f64; 3]) {
         self.prepare(alpha).rate_and_gradient(position)
     }
 
@@ -149,11 +145,7 @@ impl PreparedPlume {
             let rate = a * q / r_true * (-r_true / lambda + downwind * k).exp();
             // d rate / d pos = rate * (-(1/r + 1/λ) ∇r + k ∇d), ∇r = δ/r, ∇d = (c, s, 0)
             let radial = -(1.0 / r_true + 1.0 / lambda) / r_true;
-            let grad = [
-                rate * (radial * dx + k * c),
-                rate * (radial * dy + k * s),
-                rate * (radial * dz),
-            ];
+            let grad = [rate * (radial * dx + k * c), rate * (radial * dy + k * s), rate * (radial * dz)];
             (rate, grad)
         } else {
             // Clamp r to a: the position is projected radially onto the sphere of radius a.
@@ -203,11 +195,7 @@ impl SensorLag {
     /// `e^{−Δ/ε}` with ε chosen by eq 11's switch (rise when `input > previous_output`).
     #[inline]
     pub fn decay(&self, previous_output: f64, input: f64, dt_s: f64) -> f64 {
-        let eps = if input > previous_output {
-            self.rise_time_constant_s
-        } else {
-            self.recovery_time_constant_s
-        };
+        let eps = if input > previous_output { self.rise_time_constant_s } else { self.recovery_time_constant_s };
         if eps <= 0.0 {
             0.0
         } else {
@@ -238,8 +226,7 @@ pub fn ln_factorial(k: u64) -> f64 {
         s
     } else {
         let n = k as f64;
-        n * n.ln() - n + 0.5 * (2.0 * std::f64::consts::PI * n).ln() + 1.0 / (12.0 * n)
-            - 1.0 / (360.0 * n * n * n)
+        n * n.ln() - n + 0.5 * (2.0 * std::f64::consts::PI * n).ln() + 1.0 / (12.0 * n) - 1.0 / (360.0 * n * n * n)
     }
 }
 

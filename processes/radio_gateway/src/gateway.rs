@@ -288,7 +288,7 @@ impl Gateway {
 
     /// The radio's clock tolerance (ns): `max_frame_age_s`, `None` when disabled.
     fn tolerance_ns(&self) -> Option<i128> {
-        (self.config.max_frame_age_s > 0.0).then(|| (self.config.max_frame_age_s * 1e9) as i128)
+        (self.config.max_frame_age_s > 0.0).then_some((self.config.max_frame_age_s * 1e9) as i128)
     }
 
     /// Measurements waiting to be sent.
@@ -521,7 +521,7 @@ impl Gateway {
         let lead_ns = sent_ns - i128::from(now_ns);
         let estimate = self.clocks.entry(frame.sender).or_insert_with(ClockEstimate::new);
         estimate.record(i64::try_from(lead_ns).unwrap_or(if lead_ns < 0 { i64::MIN } else { i64::MAX }));
-        let tolerance_ns = (self.config.max_frame_age_s > 0.0).then(|| (self.config.max_frame_age_s * 1e9) as i128);
+        let tolerance_ns = (self.config.max_frame_age_s > 0.0).then_some((self.config.max_frame_age_s * 1e9) as i128);
         if let Some(tolerance_ns) = tolerance_ns {
             if lead_ns.abs() > tolerance_ns {
                 let offset_ns = estimate.offset_ns();

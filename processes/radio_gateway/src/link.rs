@@ -1,8 +1,7 @@
 //! Transports: the [`Link`] trait and thin UDP and XBee-over-serial adapters.
 
 use crate::xbee::{
-    delivery_status_text, encode_at_command, encode_transmit_request, XbeeCounters, XbeeDecoder, XbeeFrame,
-    DELIVERY_PAYLOAD_TOO_LARGE,
+    delivery_status_text, encode_at_command, encode_transmit_request, XbeeCounters, XbeeDecoder, XbeeFrame, DELIVERY_PAYLOAD_TOO_LARGE,
 };
 use runtime::link::SendFailures;
 use std::collections::VecDeque;
@@ -55,7 +54,9 @@ pub enum LinkError {
     )]
     WrongApiMode(u8),
     /// The configured frame size exceeds what the module sends.
-    #[error("gateway.mtu_bytes = {configured} exceeds the XBee's maximum payload NP = {module} bytes: lower mtu_bytes to {module} or less")]
+    #[error(
+        "gateway.mtu_bytes = {configured} exceeds the XBee's maximum payload NP = {module} bytes: lower mtu_bytes to {module} or less"
+    )]
     PayloadLimit {
         /// The module's `NP`.
         module: usize,
@@ -258,7 +259,9 @@ impl<P: Read + Write> XbeeLink<P> {
                     // a host wired directly to another host (tests, bench) sends requests
                     XbeeFrame::TransmitRequest { rf_data, .. } => self.received.push_back(rf_data),
                     XbeeFrame::TransmitStatus { frame_id, delivery_status, .. } => self.on_transmit_status(frame_id, delivery_status),
-                    XbeeFrame::AtCommandResponse { frame_id, command, status, value } => at_responses.push((frame_id, command, status, value)),
+                    XbeeFrame::AtCommandResponse { frame_id, command, status, value } => {
+                        at_responses.push((frame_id, command, status, value))
+                    }
                     XbeeFrame::Other { .. } => {}
                 }
             }

@@ -40,9 +40,7 @@
 use crate::link::{open_serial_native, Link, LinkError, UdpLink as GatewayUdpLink, XbeeLink};
 use crate::wire::{MeasurementRecord, MleRecord, StateRecord};
 use crate::{Config, Gateway, Received};
-use ipc_types::{
-    MeasurementTopic, MleInTopic, MleOutTopic, NeighborStateTopic, StageKind, TeamMeasurementTopic, VehicleStateTopic,
-};
+use ipc_types::{MeasurementTopic, MleInTopic, MleOutTopic, NeighborStateTopic, StageKind, TeamMeasurementTopic, VehicleStateTopic};
 use runtime::link::DatagramLink;
 use runtime::{Context, Input, Output, PortDeclarations, Stage, StageError};
 use serde::{Deserialize, Serialize};
@@ -245,7 +243,8 @@ pub fn open_link(config: &LinkConfig, agent: u32, mtu_bytes: usize) -> Result<Bo
             use std::os::fd::AsRawFd;
             let port = open_serial_native(device, *baud_rate).map_err(|e| BuildError::Link(e.to_string()))?;
             let fd = port.as_raw_fd();
-            let timeout_ns = if inter_byte_timeout_s.is_finite() && *inter_byte_timeout_s > 0.0 { (inter_byte_timeout_s * 1e9) as u64 } else { 0 };
+            let timeout_ns =
+                if inter_byte_timeout_s.is_finite() && *inter_byte_timeout_s > 0.0 { (inter_byte_timeout_s * 1e9) as u64 } else { 0 };
             let mut link = XbeeLink::new(port, mtu_bytes, timeout_ns);
             link.check_module(crate::link::AT_RESPONSE_TIMEOUT).map_err(|e| BuildError::Link(format!("{device}: {e}")))?;
             Box::new(LinkAdapter::new(link, Some(fd)))

@@ -439,8 +439,8 @@ mod tests {
         let mut out = Vec::new();
         encode_api_frame(&data, &mut out).unwrap();
         let expected = [
-            0x7E, 0x00, 0x16, 0x10, 0x01, 0x00, 0x7D, 0x33, 0xA2, 0x00, 0x40, 0x0A, 0x01, 0x27, 0xFF, 0xFE, 0x00, 0x00, 0x54,
-            0x78, 0x44, 0x61, 0x74, 0x61, 0x30, 0x41, 0x7D, 0x33,
+            0x7E, 0x00, 0x16, 0x10, 0x01, 0x00, 0x7D, 0x33, 0xA2, 0x00, 0x40, 0x0A, 0x01, 0x27, 0xFF, 0xFE, 0x00, 0x00, 0x54, 0x78, 0x44,
+            0x61, 0x74, 0x61, 0x30, 0x41, 0x7D, 0x33,
         ];
         assert_eq!(out, expected);
         // the broadcast request: same fields with 000000000000FFFF; checksum 0x3C (by hand)
@@ -510,7 +510,10 @@ mod tests {
         d.push(&good, 2000, &mut out);
         let c = d.counters();
         assert_eq!(out.len(), 2);
-        assert_eq!(out[0], XbeeFrame::TransmitStatus { frame_id: 1, destination_16: 0xFFFE, retry_count: 0, delivery_status: 0, discovery_status: 0 });
+        assert_eq!(
+            out[0],
+            XbeeFrame::TransmitStatus { frame_id: 1, destination_16: 0xFFFE, retry_count: 0, delivery_status: 0, discovery_status: 0 }
+        );
         assert_eq!((c.frames_ok, c.resyncs, c.checksum_errors, c.timeouts), (2, 1, 1, 1));
         assert!(c.junk_bytes >= 4);
     }
@@ -526,7 +529,8 @@ mod tests {
             let mut stream = Vec::new();
             for _ in 0..rng.gen_range(1..6) {
                 let len = rng.gen_range(0..60);
-                let payload: Vec<u8> = (0..len).map(|_| if rng.gen_bool(0.2) { [START, ESCAPE, XON, XOFF][rng.gen_range(0..4)] } else { rng.gen() }).collect();
+                let payload: Vec<u8> =
+                    (0..len).map(|_| if rng.gen_bool(0.2) { [START, ESCAPE, XON, XOFF][rng.gen_range(0..4)] } else { rng.gen() }).collect();
                 encode_transmit_request(rng.gen(), &payload, &mut stream).unwrap();
                 for _ in 0..rng.gen_range(0..4) {
                     stream.push(if rng.gen_bool(0.3) { [START, ESCAPE][rng.gen_range(0..2)] } else { rng.gen() });

@@ -31,12 +31,23 @@ impl Robot {
 /// A robot whose process started at true time `start_ns` (the true time is UTC minus
 /// `utc_at_zero_ns`), on a host booted `boot_ns` before true time 0, its real-time clock
 /// `clock_error_ns` ahead of UTC; `clock` builds the stage's clock from its start reading.
-fn robot(agent: u8, start_ns: u64, boot_ns: u64, utc_at_zero_ns: u64, clock_error_ns: i64, clock: impl Fn(ClockReading) -> WallClock) -> Robot {
+fn robot(
+    agent: u8,
+    start_ns: u64,
+    boot_ns: u64,
+    utc_at_zero_ns: u64,
+    clock_error_ns: i64,
+    clock: impl Fn(ClockReading) -> WallClock,
+) -> Robot {
     let start = ClockReading {
         monotonic_ns: boot_ns + start_ns,
         realtime_unix_ns: (utc_at_zero_ns + start_ns).checked_add_signed(clock_error_ns).unwrap(),
     };
-    Robot { gateway: Gateway::new(Config { agent_id: agent, ..Config::default() }, KEY), monotonic_at_zero_ns: boot_ns, clock: clock(start) }
+    Robot {
+        gateway: Gateway::new(Config { agent_id: agent, ..Config::default() }, KEY),
+        monotonic_at_zero_ns: boot_ns,
+        clock: clock(start),
+    }
 }
 
 /// Both robots share their state at 5 Hz for 20 s of true time from `from_ns`; returns the

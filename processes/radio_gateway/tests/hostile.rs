@@ -1,10 +1,10 @@
 //! Hostile input: a million random and mutated frames; spoofed, replayed, tampered frames.
 
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use radio_gateway::wire::{encode_frame, Authenticator, FrameError, MeasurementRecord, Record, StateRecord};
 use radio_gateway::xbee::XbeeDecoder;
 use radio_gateway::{bench::sample_records, Config, Gateway};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use sensor_ingest::SensorKind;
 
 const KEY: &[u8] = b"shared team key, 32 bytes long!!";
@@ -69,7 +69,13 @@ fn a_million_random_and_mutated_frames_never_panic_and_never_deliver() {
     assert_eq!(c.measurements_received + c.states_received + c.mle_received, 0);
     assert!(calls >= n - 1000);
     assert_eq!(c.frames_received(), calls, "every frame counted: {c:?}");
-    assert!(c.rejected_bad_tag > 0 && c.rejected_truncated > 0 && c.rejected_malformed > 0 && c.rejected_wrong_version > 0 && c.rejected_oversized > 0);
+    assert!(
+        c.rejected_bad_tag > 0
+            && c.rejected_truncated > 0
+            && c.rejected_malformed > 0
+            && c.rejected_wrong_version > 0
+            && c.rejected_oversized > 0
+    );
 }
 
 #[test]
@@ -139,7 +145,16 @@ fn budget_priorities_and_newest_first_dropping() {
     let mut delivered_meas = Vec::new();
     for k in 0..200u64 {
         let now = 10 * s + k * s / 20; // every 50 ms for 10 s
-        let m = MeasurementRecord { seq: k, stamp_ns: now, flags: 1, sample_rate_hz: 2.0, sensor_kind: SensorKind::Mox, value: k as f64, raw_value: 0.0, position_m: [0.0; 3] };
+        let m = MeasurementRecord {
+            seq: k,
+            stamp_ns: now,
+            flags: 1,
+            sample_rate_hz: 2.0,
+            sensor_kind: SensorKind::Mox,
+            value: k as f64,
+            raw_value: 0.0,
+            position_m: [0.0; 3],
+        };
         let _ = gw.push_own_measurement(m);
         gw.push_own_state(StateRecord { stamp_ns: now, position_m: [k as f64, 0.0, 0.0], velocity_m_s: [0.0; 3] }).unwrap();
         if k % 20 == 0 {

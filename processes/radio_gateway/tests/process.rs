@@ -130,7 +130,11 @@ fn frames_flow_both_ways_and_sigterm_exits_cleanly() {
         });
         std::thread::sleep(Duration::from_millis(50));
     }
-    assert!(out_measurements.len() >= 3 && out_states >= 3, "process → teammate: {} measurements, {out_states} states", out_measurements.len());
+    assert!(
+        out_measurements.len() >= 3 && out_states >= 3,
+        "process → teammate: {} measurements, {out_states} states",
+        out_measurements.len()
+    );
     assert!(out_measurements.iter().all(|&(agent, seq)| agent == AGENT as u8 && seq > 1000), "sender id and own seq on the wire");
     assert!(team_in.len() >= 3 && neighbours_in >= 3, "teammate → process: {} measurements, {neighbours_in} states", team_in.len());
     for m in &team_in {

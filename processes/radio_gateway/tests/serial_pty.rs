@@ -9,7 +9,6 @@ use radio_gateway::{Config, Gateway};
 use sensor_ingest::SensorKind;
 use std::time::{Duration, Instant};
 
-
 #[test]
 fn two_gateways_over_a_pty_pair() {
     let (_socat, path_a, path_b) = pty_pair();
@@ -26,10 +25,23 @@ fn two_gateways_over_a_pty_pair() {
     for k in 0..20u64 {
         now += s / 4;
         // a position with bytes that need escaping in its f32 encoding
-        ga.push_own_state(StateRecord { stamp_ns: now, position_m: [f64::from(f32::from_le_bytes([0x7E, 0x7D, 0x11, 0x13])), k as f64, 2.0], velocity_m_s: [0.0; 3] })
-            .unwrap();
-        ga.push_own_measurement(MeasurementRecord { seq: k, stamp_ns: now, flags: 1, sample_rate_hz: 0.5, sensor_kind: SensorKind::Mps, value: k as f64, raw_value: 1.0, position_m: [0.0; 3] })
-            .unwrap();
+        ga.push_own_state(StateRecord {
+            stamp_ns: now,
+            position_m: [f64::from(f32::from_le_bytes([0x7E, 0x7D, 0x11, 0x13])), k as f64, 2.0],
+            velocity_m_s: [0.0; 3],
+        })
+        .unwrap();
+        ga.push_own_measurement(MeasurementRecord {
+            seq: k,
+            stamp_ns: now,
+            flags: 1,
+            sample_rate_hz: 0.5,
+            sensor_kind: SensorKind::Mps,
+            value: k as f64,
+            raw_value: 1.0,
+            position_m: [0.0; 3],
+        })
+        .unwrap();
         for f in ga.poll_transmit(now) {
             link_a.send(&f).unwrap();
             sent += 1;

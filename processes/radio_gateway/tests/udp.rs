@@ -1,10 +1,10 @@
 //! Two gateways over UDP on 127.0.0.1, without and with 50 % random loss.
 
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use radio_gateway::link::{Link, UdpLink};
 use radio_gateway::wire::{MeasurementRecord, MleRecord, StateRecord};
 use radio_gateway::{Config, Gateway};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use sensor_ingest::SensorKind;
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
@@ -26,8 +26,14 @@ fn run(loss: f64, seed: u64) -> (Totals, Gateway, Gateway) {
     let mut a = UdpLink::unicast(any, vec![]).unwrap();
     let mut b = UdpLink::unicast(any, vec![]).unwrap();
     let (pa, pb) = (a.local_addr().unwrap(), b.local_addr().unwrap());
-    a = { drop(a); UdpLink::unicast(pa, vec![pb]).unwrap() };
-    b = { drop(b); UdpLink::unicast(pb, vec![pa]).unwrap() };
+    a = {
+        drop(a);
+        UdpLink::unicast(pa, vec![pb]).unwrap()
+    };
+    b = {
+        drop(b);
+        UdpLink::unicast(pb, vec![pa]).unwrap()
+    };
     let mut ga = Gateway::new(Config { agent_id: 1, ..Config::default() }, KEY);
     let mut gb = Gateway::new(Config { agent_id: 2, ..Config::default() }, KEY);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -40,7 +46,16 @@ fn run(loss: f64, seed: u64) -> (Totals, Gateway, Gateway) {
             let x = k as f64 * 0.1 + f64::from(id);
             g.push_own_state(StateRecord { stamp_ns: now, position_m: [x, 0.0, 5.0], velocity_m_s: [2.0, 0.0, 0.0] }).unwrap();
             if k % 5 == 0 {
-                let m = MeasurementRecord { seq: now / 10_000_000, stamp_ns: now, flags: 1, sample_rate_hz: 2.0, sensor_kind: SensorKind::Mox, value: x, raw_value: x, position_m: [x, 0.0, 5.0] };
+                let m = MeasurementRecord {
+                    seq: now / 10_000_000,
+                    stamp_ns: now,
+                    flags: 1,
+                    sample_rate_hz: 2.0,
+                    sensor_kind: SensorKind::Mox,
+                    value: x,
+                    raw_value: x,
+                    position_m: [x, 0.0, 5.0],
+                };
                 g.push_own_measurement(m).unwrap();
             }
             if k % 20 == 0 {

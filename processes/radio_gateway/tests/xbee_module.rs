@@ -43,7 +43,14 @@ struct Module {
 
 impl Module {
     fn new(api_mode: u8, max_payload: u16, sends_up_to: usize) -> Self {
-        Self { api_mode, max_payload, sends_up_to, decoder: XbeeDecoder::new(1024, u64::MAX), to_host: VecDeque::new(), transmitted: Vec::new() }
+        Self {
+            api_mode,
+            max_payload,
+            sends_up_to,
+            decoder: XbeeDecoder::new(1024, u64::MAX),
+            to_host: VecDeque::new(),
+            transmitted: Vec::new(),
+        }
     }
 
     fn answer(&mut self, frame_data: &[u8]) {
@@ -61,7 +68,7 @@ impl Module {
         }
     }
 
-    fn from_host(&mut self, bytes: &[u8]) {
+    fn receive_from_host(&mut self, bytes: &[u8]) {
         if self.api_mode == 0 {
             return;
         }
@@ -115,7 +122,7 @@ impl Read for SimulatedPort {
 
 impl Write for SimulatedPort {
     fn write(&mut self, bytes: &[u8]) -> std::io::Result<usize> {
-        self.0.borrow_mut().from_host(bytes);
+        self.0.borrow_mut().receive_from_host(bytes);
         Ok(bytes.len())
     }
     fn flush(&mut self) -> std::io::Result<()> {
@@ -164,7 +171,7 @@ fn open_link_refuses_an_xbee_in_api_mode_1() {
             let mut buffer = [0u8; 256];
             while !stop_module.load(std::sync::atomic::Ordering::Relaxed) {
                 match module_port.read(&mut buffer) {
-                    Ok(n) if n > 0 => module.from_host(&buffer[..n]),
+                    Ok(n) if n > 0 => module.receive_from_host(&buffer[..n]),
                     _ => {}
                 }
                 let answer: Vec<u8> = module.to_host.drain(..).collect();
@@ -262,4 +269,3 @@ fn frames_the_module_refuses_as_too_large_are_counted_and_not_counted_as_sent() 
         assert_eq!(c.get(name), Some(&0), "{name} exported");
     }
 }
-

@@ -87,7 +87,9 @@ impl ClockReading {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum EpochError {
     /// Not an RFC 3339 UTC instant of the accepted form.
-    #[error("mission epoch {0:?} is not an RFC 3339 UTC instant such as \"2025-06-01T00:00:00Z\" (seconds, optional fraction, the Z suffix)")]
+    #[error(
+        "mission epoch {0:?} is not an RFC 3339 UTC instant such as \"2025-06-01T00:00:00Z\" (seconds, optional fraction, the Z suffix)"
+    )]
     Malformed(String),
     /// The epoch is before 1970 or after 2554 (u64 nanoseconds since the Unix epoch).
     #[error("mission epoch {0:?} is outside 1970-01-01 … 2554-07-21")]

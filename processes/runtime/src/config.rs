@@ -37,25 +37,15 @@ pub enum ConfigError {
 /// Parses TOML text into a config, reporting positions relative to `path`.
 pub fn parse_config<T: DeserializeOwned>(path: &Path, text: &str) -> Result<T, ConfigError> {
     toml::from_str(text).map_err(|error| {
-        let (line, column) = error
-            .span()
-            .map(|span| line_column(text, span.start))
-            .unwrap_or((0, 0));
+        let (line, column) = error.span().map(|span| line_column(text, span.start)).unwrap_or((0, 0));
         let snippet = text.lines().nth(line.saturating_sub(1)).unwrap_or("").trim().chars().take(80).collect();
-        ConfigError::Invalid {
-            path: path.to_path_buf(),
-            line,
-            column,
-            message: error.message().trim().to_string(),
-            snippet,
-        }
+        ConfigError::Invalid { path: path.to_path_buf(), line, column, message: error.message().trim().to_string(), snippet }
     })
 }
 
 /// Reads and parses a TOML config file.
 pub fn load_config<T: DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
     parse_config(path, &text)
 }
 

@@ -12,9 +12,7 @@
 //! a transport delay). Each summary says which ([`ipc_types::latency_clock`]).
 
 use hdrhistogram::Histogram;
-use ipc_types::{
-    fixed_name, latency_clock, latency_kind, Health, LatencySummary, NamedCounter, HEALTH_COUNTERS, HEALTH_LATENCIES,
-};
+use ipc_types::{fixed_name, latency_clock, latency_kind, Health, LatencySummary, NamedCounter, HEALTH_COUNTERS, HEALTH_LATENCIES};
 
 /// Every counter a host keeps for a stage (in `Health` before the stage's own): iceoryx2 borrow
 /// limit reached, samples of a superseded publisher epoch dropped, activations that failed to
@@ -273,8 +271,8 @@ mod tests {
     #[test]
     fn every_counter_fits_or_the_overflow_is_reported() {
         const NAMES: [&str; STAGE_COUNTER_CAPACITY + 1] = [
-            "c00", "c01", "c02", "c03", "c04", "c05", "c06", "c07", "c08", "c09", "c10", "c11", "c12", "c13", "c14",
-            "c15", "c16", "c17", "c18", "c19", "c20", "c21", "c22", "c23", "c24", "c25", "c26", "c27", "c28",
+            "c00", "c01", "c02", "c03", "c04", "c05", "c06", "c07", "c08", "c09", "c10", "c11", "c12", "c13", "c14", "c15", "c16", "c17",
+            "c18", "c19", "c20", "c21", "c22", "c23", "c24", "c25", "c26", "c27", "c28",
         ];
         let mut r = HealthRecorder::default();
         for (i, name) in HOST_COUNTERS.iter().enumerate() {
@@ -290,7 +288,10 @@ mod tests {
         assert_eq!((ipc_types::name_str(&last.name), last.value), ("c27", 127));
         // a gateway's publish_failures was the 17th counter with 16 slots: it must now arrive
         assert!(HEALTH_COUNTERS >= HOST_COUNTERS.len() + 25);
-        assert_eq!(check_counters(&stage), Err(CounterError::TooMany { count: STAGE_COUNTER_CAPACITY + 1, capacity: STAGE_COUNTER_CAPACITY }));
+        assert_eq!(
+            check_counters(&stage),
+            Err(CounterError::TooMany { count: STAGE_COUNTER_CAPACITY + 1, capacity: STAGE_COUNTER_CAPACITY })
+        );
         assert_eq!(r.fill(&mut h, &stage), 2);
         let last = h.counters[HEALTH_COUNTERS - 1];
         assert_eq!((ipc_types::name_str(&last.name), last.value), (COUNTERS_DROPPED, 2));
@@ -349,10 +350,8 @@ mod tests {
         r.record_output_age("measurement", 7);
         let h = filled(&r);
         assert_eq!(h.latency_count, 5);
-        let got: Vec<(&str, u32, u32, u64)> = h.latencies[..5]
-            .iter()
-            .map(|s| (ipc_types::name_str(&s.name), s.kind, s.clock, s.count))
-            .collect();
+        let got: Vec<(&str, u32, u32, u64)> =
+            h.latencies[..5].iter().map(|s| (ipc_types::name_str(&s.name), s.kind, s.clock, s.count)).collect();
         use latency_clock::{SIMULATED, WALL};
         use latency_kind::*;
         assert_eq!(
@@ -378,8 +377,8 @@ mod tests {
         assert_eq!(s.latencies[0].max_ns, 1);
         assert!(within_precision(s.latencies[1].max_ns, MAX_TRACKED_NS));
         const NAMES: [&str; HEALTH_LATENCIES + 2] = [
-            "h00", "h01", "h02", "h03", "h04", "h05", "h06", "h07", "h08", "h09", "h10", "h11", "h12", "h13", "h14",
-            "h15", "h16", "h17", "h18", "h19", "h20", "h21", "h22", "h23", "h24", "h25",
+            "h00", "h01", "h02", "h03", "h04", "h05", "h06", "h07", "h08", "h09", "h10", "h11", "h12", "h13", "h14", "h15", "h16", "h17",
+            "h18", "h19", "h20", "h21", "h22", "h23", "h24", "h25",
         ];
         let mut r = HealthRecorder::default();
         for name in NAMES {

@@ -20,8 +20,7 @@ pub fn config(prefix: Option<&str>) -> Result<Config, IoxConfigError> {
     let mut config = Config::default();
     let from_env = std::env::var(PREFIX_ENV).ok();
     if let Some(prefix) = prefix.map(str::to_string).or(from_env) {
-        config.global.prefix = FileName::new(prefix.as_bytes())
-            .map_err(|_| IoxConfigError::InvalidPrefix(prefix.clone()))?;
+        config.global.prefix = FileName::new(prefix.as_bytes()).map_err(|_| IoxConfigError::InvalidPrefix(prefix.clone()))?;
     }
     Ok(config)
 }

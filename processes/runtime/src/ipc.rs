@@ -14,8 +14,8 @@ use iceoryx2::waitset::WaitSetRunResult;
 use iceoryx2_bb_posix::file_descriptor::{FileDescriptor, FileDescriptorBased};
 use iceoryx2_bb_posix::file_descriptor_set::SynchronousMultiplexing;
 use ipc_types::{
-    health_state, open_clock_tick, open_stage_wake, open_tick_ack, ClockTick, Health, Message, OpenServiceError,
-    StageKind, TickAck, Topic, TopicService, NO_WAKEUP,
+    health_state, open_clock_tick, open_stage_wake, open_tick_ack, ClockTick, Health, Message, OpenServiceError, StageKind, TickAck, Topic,
+    TopicService, NO_WAKEUP,
 };
 use std::any::Any;
 use std::marker::PhantomData;
@@ -120,12 +120,7 @@ struct TypedInput<T: Topic> {
 impl<T: Topic> TypedInput<T> {
     fn open(node: &Node<Ipc>, agent: u32) -> Result<Self, HostError> {
         let service = ipc_types::open_topic::<T, Ipc>(node, agent)?;
-        let subscriber = service
-            .data
-            .subscriber_builder()
-            .buffer_size(T::QOS.buffer)
-            .create()
-            .map_err(|e| port_error(&service.name, e))?;
+        let subscriber = service.data.subscriber_builder().buffer_size(T::QOS.buffer).create().map_err(|e| port_error(&service.name, e))?;
         let listener = service.event.listener_builder().create().map_err(|e| port_error(&service.name, e))?;
         Ok(Self { subscriber, listener, pending: Vec::new(), highest_epoch: 0, _service: service })
     }
@@ -224,10 +219,7 @@ fn create_publisher<M: Message>(service: &TopicService<Ipc, M>) -> Result<Publis
 impl<T: Topic> IpcOutput for TypedOutput<T> {
     fn publish(&mut self, sent_ns: u64, epoch: u32, fill: &mut dyn FnMut(&mut dyn Any)) -> Result<u64, PublishError> {
         let name = || self.service.name.clone();
-        let mut uninit = self
-            .publisher
-            .loan_uninit()
-            .map_err(|e| PublishError::Loan { service: name(), reason: format!("{e:?}") })?;
+        let mut uninit = self.publisher.loan_uninit().map_err(|e| PublishError::Loan { service: name(), reason: format!("{e:?}") })?;
         let ptr = uninit.payload_mut().as_mut_ptr();
         // SAFETY: `T::Msg` is plain old data without padding, so any bytes form a valid value;
         // the chunk is shared memory that is always initialised (see ZEROED_PUBLISH_LIMIT_BYTES).
@@ -246,9 +238,7 @@ impl<T: Topic> IpcOutput for TypedOutput<T> {
         header.epoch = epoch;
         let origin_ns = header.origin_ns;
         sample.send().map_err(|e| PublishError::Send { service: name(), reason: format!("{e:?}") })?;
-        self.notifier
-            .notify()
-            .map_err(|e| PublishError::Send { service: name(), reason: format!("notify: {e:?}") })?;
+        self.notifier.notify().map_err(|e| PublishError::Send { service: name(), reason: format!("notify: {e:?}") })?;
         Ok(origin_ns)
     }
 
@@ -447,12 +437,7 @@ impl IpcHost {
 
     /// The service ids of the outputs in `mask` (bit 63 stands for every output from 63 on).
     fn published_service_ids(&self, mask: u64) -> Vec<u64> {
-        self.output_ids
-            .iter()
-            .enumerate()
-            .filter(|(i, _)| mask & (1 << (*i).min(63)) != 0)
-            .map(|(_, &id)| id)
-            .collect()
+        self.output_ids.iter().enumerate().filter(|(i, _)| mask & (1 << (*i).min(63)) != 0).map(|(_, &id)| id).collect()
     }
 
     /// On the real-time base, warns once per step when the system clock has moved away from
@@ -536,9 +521,7 @@ impl IpcHost {
     /// port): then the WaitSet is dropped, detaching the old descriptors while they are still
     /// open, and the caller builds a new one for the new set.
     fn wait_and_activate(&mut self, clock: WallClock, watched: &[i32]) -> Result<WallOutcome, HostError> {
-        let waitset = WaitSetBuilder::new()
-            .create::<Ipc>()
-            .map_err(|e| HostError::WaitSet(format!("{e:?}")))?;
+        let waitset = WaitSetBuilder::new().create::<Ipc>().map_err(|e| HostError::WaitSet(format!("{e:?}")))?;
         let descriptors: Vec<DescriptorAttachment> =
             watched.iter().filter_map(|&fd| FileDescriptor::non_owning_new(fd).map(DescriptorAttachment)).collect();
         // The guards borrow the listeners; the listeners live in `self.inputs`, which the loop
@@ -766,7 +749,8 @@ impl IpcHost {
             if self.stage.finished() || now >= options.end_ns {
                 break;
             }
-            now = next_tick_ns(now, self.stage.next_wakeup_ns(), outcome.next_wakeup_ns, options.max_step_ns).min(options.end_ns.max(now + 1));
+            now = next_tick_ns(now, self.stage.next_wakeup_ns(), outcome.next_wakeup_ns, options.max_step_ns)
+                .min(options.end_ns.max(now + 1));
         }
         let shutdown_at = now + 1;
         // Participants may already be gone after a termination request; do not wait long for them.
@@ -849,11 +833,16 @@ impl<T: Topic> TopicSubscriber<T> {
     /// Calls `f` with every received message (all epochs ≥ the newest seen), in delivery order.
     pub fn drain(&mut self, mut f: impl FnMut(&T::Msg)) {
         let recorder = &mut self.recorder;
-        self.inner.take(0, None, &mut |any| {
-            if let Some(m) = any.downcast_ref::<T::Msg>() {
-                f(m)
-            }
-        }, recorder);
+        self.inner.take(
+            0,
+            None,
+            &mut |any| {
+                if let Some(m) = any.downcast_ref::<T::Msg>() {
+                    f(m)
+                }
+            },
+            recorder,
+        );
     }
 }
 

@@ -40,8 +40,8 @@
 pub mod clock;
 pub mod config;
 pub mod health;
-pub mod ipc;
 pub mod iox;
+pub mod ipc;
 pub mod link;
 pub mod lockstep;
 pub mod logging;

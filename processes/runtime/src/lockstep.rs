@@ -5,8 +5,8 @@ use crate::ipc::{HostError, TopicPublisher, TopicSubscriber};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use ipc_types::{
-    open_stage_wake, stage_wake_service_name, wake_slot, ClockTickTopic, StageKind, TickAck, TickAckTopic, ACK_SERVICES,
-    EVERY_TICK_NO, EVERY_TICK_UNLESS_LINK_REPORTED, JOIN_SEQ, NO_WAKEUP, WAKE_WORDS,
+    open_stage_wake, stage_wake_service_name, wake_slot, ClockTickTopic, StageKind, TickAck, TickAckTopic, ACK_SERVICES, EVERY_TICK_NO,
+    EVERY_TICK_UNLESS_LINK_REPORTED, JOIN_SEQ, NO_WAKEUP, WAKE_WORDS,
 };
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::{Duration, Instant};
@@ -88,14 +88,7 @@ struct Schedule {
 impl Schedule {
     /// Not heard from yet: it runs at the first tick.
     fn new() -> Self {
-        Self {
-            every_tick: true,
-            next_wakeup_ns: 0,
-            soft_wakeup_ns: NO_WAKEUP,
-            has_input: true,
-            inputs: Vec::new(),
-            link_reported: false,
-        }
+        Self { every_tick: true, next_wakeup_ns: 0, soft_wakeup_ns: NO_WAKEUP, has_input: true, inputs: Vec::new(), link_reported: false }
     }
 
     fn runs_at(&self, now_ns: u64) -> bool {
@@ -304,10 +297,8 @@ impl LockstepMaster {
                     return Err(LockstepError::Terminated);
                 }
                 if last_progress.elapsed() > self.stall_timeout {
-                    let missing = expected
-                        .difference(&acked)
-                        .map(|&(a, s)| (a, StageKind::from_code(s).unwrap_or(StageKind::Test)))
-                        .collect();
+                    let missing =
+                        expected.difference(&acked).map(|&(a, s)| (a, StageKind::from_code(s).unwrap_or(StageKind::Test))).collect();
                     return Err(LockstepError::Stalled { seq, now_ns, timeout: self.stall_timeout, missing });
                 }
             }

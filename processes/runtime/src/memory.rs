@@ -313,7 +313,18 @@ impl InProcess {
         let recorder = HealthRecorder::new(ipc_types::latency_clock::SIMULATED);
         let agent = ports.outputs.iter().chain(ports.inputs.iter()).find_map(|p| service_agent(&p.service_name));
         let agent = agent.map_or(-1, i64::from);
-        self.stages.push(Hosted { stage, inputs, outputs, recorder, epoch, agent, activated: false, link_reported: false, link_written: false, cpu_ns: 0 });
+        self.stages.push(Hosted {
+            stage,
+            inputs,
+            outputs,
+            recorder,
+            epoch,
+            agent,
+            activated: false,
+            link_reported: false,
+            link_written: false,
+            cpu_ns: 0,
+        });
     }
 
     /// Activates the stages due at `now_ns` (each sees what was sent before `now_ns`): those
@@ -408,7 +419,13 @@ impl InProcess {
     /// Runs ticks from `start_ns` until `end_ns` or until the first stage (the simulator) reports
     /// `finished()`, advancing time exactly as the process master does
     /// ([`crate::lockstep::next_tick_ns`]). `after_tick` sees the time of each tick.
-    pub fn run(&mut self, start_ns: u64, end_ns: u64, max_step_ns: u64, mut after_tick: impl FnMut(&mut Self, u64) -> bool) -> Result<u64, StageError> {
+    pub fn run(
+        &mut self,
+        start_ns: u64,
+        end_ns: u64,
+        max_step_ns: u64,
+        mut after_tick: impl FnMut(&mut Self, u64) -> bool,
+    ) -> Result<u64, StageError> {
         let mut now = start_ns;
         loop {
             let outcome = self.tick(now)?;

@@ -90,16 +90,12 @@ pub fn init_tracing(process_name: &str, trace: Option<&Path>) -> Result<Option<T
         return Ok(None);
     };
     let file = std::fs::File::create(path)?;
-    let (chrome, flush) = tracing_chrome::ChromeLayerBuilder::new()
-        .writer(std::io::BufWriter::new(file))
-        .include_args(true)
-        .include_locations(false)
-        .build();
+    let (chrome, flush) =
+        tracing_chrome::ChromeLayerBuilder::new().writer(std::io::BufWriter::new(file)).include_args(true).include_locations(false).build();
     let env = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     let fmt = tracing_subscriber::fmt::layer().with_writer(std::io::stderr).with_target(false).with_filter(env);
-    let targets = tracing_subscriber::filter::Targets::new()
-        .with_default(tracing::Level::INFO)
-        .with_target("runtime", tracing::Level::DEBUG);
+    let targets =
+        tracing_subscriber::filter::Targets::new().with_default(tracing::Level::INFO).with_target("runtime", tracing::Level::DEBUG);
     let _ = tracing_subscriber::registry().with(fmt).with(chrome.with_filter(targets)).try_init();
     tracing::debug!(monotonic_ns = crate::clock::monotonic_ns(), process = process_name, "trace_clock");
     Ok(Some(TraceGuard { _flush: flush }))
@@ -199,8 +195,12 @@ where
         match wall_clock(&args, environment, ClockReading::now()) {
             Ok(clock) => {
                 match clock.mission_epoch_unix_ns() {
-                    Some(epoch_unix_ns) => tracing::info!(epoch_unix_ns, mission_time_ns = clock.now_ns(), "time base: CLOCK_REALTIME minus the mission epoch"),
-                    None => tracing::info!("time base: CLOCK_MONOTONIC from a host-local origin (no mission epoch: not shared with other robots)"),
+                    Some(epoch_unix_ns) => {
+                        tracing::info!(epoch_unix_ns, mission_time_ns = clock.now_ns(), "time base: CLOCK_REALTIME minus the mission epoch")
+                    }
+                    None => tracing::info!(
+                        "time base: CLOCK_MONOTONIC from a host-local origin (no mission epoch: not shared with other robots)"
+                    ),
                 }
                 TimeSource::Wall(clock)
             }
@@ -266,7 +266,10 @@ mod tests {
         assert_eq!(by_argument.at_monotonic_ns(10 * S), 5 * S);
         let by_origin = wall_clock(&args(&["--epoch-origin-ns", "4000000000"]), environment, now).unwrap();
         assert_eq!(by_origin.at_monotonic_ns(10 * S), 6 * S);
-        assert_eq!(wall_clock(&args(&["--mission-epoch", "2025-06-01T08:00:05Z", "--epoch-origin-ns", "1"]), |_| None, now), Err(ClockSetupError::TwoBases));
+        assert_eq!(
+            wall_clock(&args(&["--mission-epoch", "2025-06-01T08:00:05Z", "--epoch-origin-ns", "1"]), |_| None, now),
+            Err(ClockSetupError::TwoBases)
+        );
         assert!(matches!(
             wall_clock(&args(&["--mission-epoch", "yesterday"]), |_| None, now),
             Err(ClockSetupError::Epoch { source: EpochError::Malformed(_), .. })

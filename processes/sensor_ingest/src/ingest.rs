@@ -161,7 +161,8 @@ impl SensorIngest {
             channels.push(Channel {
                 kind,
                 config: c.clone(),
-                compensator: HysteresisCompensator::new(c.lag, c.filter_time_constant_s, c.max_gap_s).with_switch_deadband(c.switch_deadband_per_s),
+                compensator: HysteresisCompensator::new(c.lag, c.filter_time_constant_s, c.max_gap_s)
+                    .with_switch_deadband(c.switch_deadband_per_s),
                 clock: SensorClock::new(config.sensor_clock_drift, (config.max_sensor_latency_s.max(0.0) * 1e9) as u64),
                 warm_until_ns: None,
                 next_due_ns: None,

@@ -24,10 +24,10 @@ pub mod bench;
 pub mod calibration;
 pub mod compensation;
 pub mod driver;
+mod ingest;
 pub mod pose;
 pub mod protocol;
 pub mod serial;
-mod ingest;
 pub mod stage;
 
 pub use ingest::{IngestCounters, Measurement, SampleRejected, SensorIngest};

@@ -145,10 +145,7 @@ fn parse_decimal(s: &[u8], max: u64) -> Result<u64, LineError> {
         if !b.is_ascii_digit() {
             return Err(LineError::Garbage);
         }
-        v = v
-            .checked_mul(10)
-            .and_then(|v| v.checked_add(u64::from(b - b'0')))
-            .ok_or(LineError::OutOfRange)?;
+        v = v.checked_mul(10).and_then(|v| v.checked_add(u64::from(b - b'0'))).ok_or(LineError::OutOfRange)?;
     }
     if v > max {
         return Err(LineError::OutOfRange);

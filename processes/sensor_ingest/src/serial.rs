@@ -50,7 +50,11 @@ impl SerialSource {
         match self.port.read(buffer) {
             Ok(0) => Err(std::io::Error::new(std::io::ErrorKind::UnexpectedEof, "serial port closed")),
             Ok(n) => Ok(n),
-            Err(e) if matches!(e.kind(), std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock | std::io::ErrorKind::Interrupted) => Ok(0),
+            Err(e)
+                if matches!(e.kind(), std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock | std::io::ErrorKind::Interrupted) =>
+            {
+                Ok(0)
+            }
             Err(e) => Err(e),
         }
     }

@@ -21,8 +21,8 @@
 //! MPS sampled in the same 10 ms, which they do every 2 s), while bursts faster than 100 Hz
 //! still get distinct numbers.
 
-use crate::ingest::{Measurement, SensorIngest};
 use crate::driver::{DriverCounters, PortDriver};
+use crate::ingest::{Measurement, SensorIngest};
 use crate::protocol::SensorLine;
 use crate::serial::{service_port, SerialSource};
 use crate::{Config, ConfigError, SensorKind, Source};
@@ -144,9 +144,17 @@ impl SensorIngestStage {
                 }
                 if c.serial_port.is_empty() {
                     let name = format!("{kind:?}").to_lowercase();
-                    return Err(ConfigError::Invalid { field: format!("{name}.serial_port"), reason: "empty with source = \"serial\"" }.into());
+                    return Err(
+                        ConfigError::Invalid { field: format!("{name}.serial_port"), reason: "empty with source = \"serial\"" }.into()
+                    );
                 }
-                channels.push(SerialChannel { kind, path: c.serial_port.clone(), baud_rate: c.baud_rate, driver: PortDriver::new(config.driver), port: None });
+                channels.push(SerialChannel {
+                    kind,
+                    path: c.serial_port.clone(),
+                    baud_rate: c.baud_rate,
+                    driver: PortDriver::new(config.driver),
+                    port: None,
+                });
             }
             let mut lines = Vec::new();
             // nothing watches a descriptor yet: a port replaced here may close at once
@@ -298,7 +306,10 @@ impl Stage for SensorIngestStage {
         out("no_position", c.no_position);
         out("clamped_to_zero", c.clamped_to_zero);
         out("out_of_range", c.out_of_range);
-        out("rejected_samples", c.unknown_sensor + c.sensor_fault + c.out_of_range + c.non_finite + c.out_of_order + self.counters.unknown_kind);
+        out(
+            "rejected_samples",
+            c.unknown_sensor + c.sensor_fault + c.out_of_range + c.non_finite + c.out_of_order + self.counters.unknown_kind,
+        );
         out("vehicle_states_rejected", c.vehicle_states_rejected);
         out("sensor_restarts", c.sensor_restarts);
         out("compensator_restarts", c.compensator_restarts);

@@ -68,7 +68,7 @@ fn step_is_recovered_within_10_percent_in_7_s_while_raw_lags() {
     assert!(t_comp <= 7.0, "compensated settles in {t_comp} s");
     assert!((t_raw - 23.0).abs() < 0.6, "raw settles in {t_raw} s");
     // no overshoot beyond 10 %
-    assert!(comp.iter().all(|&v| v <= 1.1 && v >= -0.1));
+    assert!(comp.iter().all(|&v| (-0.1..=1.1).contains(&v)));
 }
 
 #[test]

@@ -63,7 +63,10 @@ fn bad_samples_are_counted_never_published() {
     // beyond the pose history (extrapolation limit 0.2 s after the last state at 400 s)
     assert_eq!(s.on_raw_sample(SensorKind::Mps, 401 * S, 1.0), Err(SampleRejected::NoPosition));
     let c = s.counters();
-    assert_eq!((c.published, c.unknown_sensor, c.sensor_fault, c.out_of_range, c.non_finite, c.out_of_order, c.no_position), (1, 1, 1, 1, 1, 1, 1));
+    assert_eq!(
+        (c.published, c.unknown_sensor, c.sensor_fault, c.out_of_range, c.non_finite, c.out_of_order, c.no_position),
+        (1, 1, 1, 1, 1, 1, 1)
+    );
 }
 
 /// The calibration's physical range: a reading far below clean air (−5 encounters per sample,
@@ -112,6 +115,7 @@ fn config_round_trips_through_toml_and_rejects_unknown_fields() {
     let partial: Config = toml::from_str("[mox]\nsample_rate_hz = 4.0").unwrap();
     assert_eq!(partial.mox.sample_rate_hz, 4.0);
     assert_eq!(partial.mox.warm_up_s, 300.0);
-    let bad = Config { mps: sensor_ingest::SensorConfig { sample_rate_hz: 0.0, ..sensor_ingest::SensorConfig::mps() }, ..Config::default() };
+    let bad =
+        Config { mps: sensor_ingest::SensorConfig { sample_rate_hz: 0.0, ..sensor_ingest::SensorConfig::mps() }, ..Config::default() };
     assert!(SensorIngest::new(&bad).is_err());
 }

@@ -3,7 +3,7 @@ fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
     let v = sim::bench::bench_json(quick);
     match serde_json::to_string_pretty(&v) {
-        Ok(s) => print!("{s}\n"),
-        Err(e) => eprint!("{e}\n"),
+        Ok(s) => println!("{s}"),
+        Err(e) => eprintln!("{e}"),
     }
 }

@@ -4,8 +4,8 @@
 //! What it emulates, as PX4 SITL would behave toward an offboard companion:
 //! * HEARTBEAT at 1 Hz as `MAV_TYPE_QUADROTOR` / `MAV_AUTOPILOT_PX4`, with PX4's custom mode
 //!   (`main_mode << 16 | sub_mode << 24`) and the armed flag.
-//! * Set-points: SET_ATTITUDE_TARGET (body rates + normalized thrust, or an attitude quaternion
-//!   + thrust) and SET_POSITION_TARGET_LOCAL_NED (position / velocity / acceleration feed-forward
+//! * Set-points: SET_ATTITUDE_TARGET (body rates and normalized thrust, or an attitude quaternion
+//!   and thrust) and SET_POSITION_TARGET_LOCAL_NED (position / velocity / acceleration feed-forward
 //!   and yaw, in `MAV_FRAME_LOCAL_NED`) followed by its own position → velocity → attitude →
 //!   rate cascade.
 //! * COMMAND_LONG `MAV_CMD_DO_SET_MODE` (param2 = custom main mode: 6 OFFBOARD, 4 + param3 = 3
@@ -31,8 +31,8 @@ use std::collections::VecDeque;
 use std::io::Read;
 
 use mavlink::dialects::common::{
-    self, AttitudeTargetTypemask, MavAutopilot, MavCmd, MavFrame, MavMessage, MavModeFlag, MavResult, MavState,
-    MavType, PositionTargetTypemask,
+    self, AttitudeTargetTypemask, MavAutopilot, MavCmd, MavFrame, MavMessage, MavModeFlag, MavResult, MavState, MavType,
+    PositionTargetTypemask,
 };
 use mavlink::{MavHeader, MavlinkReader};
 use rand::Rng;
@@ -41,9 +41,7 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::geo::{enu_to_geodetic, Geodetic};
-use crate::quadrotor::{
-    quat_conj, quat_from_matrix, quat_mul, rotate, rotation_matrix, Quadrotor, RateThrustCommand, GRAVITY_M_S2,
-};
+use crate::quadrotor::{quat_conj, quat_from_matrix, quat_mul, rotate, rotation_matrix, Quadrotor, RateThrustCommand, GRAVITY_M_S2};
 
 /// PX4 custom main mode POSCTL.
 pub const PX4_MAIN_MODE_POSCTL: u32 = 3;
@@ -535,8 +533,7 @@ impl Autopilot {
                 let yaw = finite_or_none(d.yaw, has(PositionTargetTypemask::POSITION_TARGET_TYPEMASK_YAW_IGNORE))
                     .map(|y| std::f64::consts::FRAC_PI_2 - y);
                 let yaw_rate =
-                    finite_or_none(d.yaw_rate, has(PositionTargetTypemask::POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE))
-                        .map(|r| -r);
+                    finite_or_none(d.yaw_rate, has(PositionTargetTypemask::POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)).map(|r| -r);
                 let all = pos_ned.iter().chain(&vel_ned).chain(&acc_ned).chain([&yaw, &yaw_rate]);
                 let finite = all.clone().all(|v| v.is_none_or(|x| x.is_finite()));
                 if !finite {
@@ -566,9 +563,7 @@ impl Autopilot {
     }
 
     fn accept_setpoint(&mut self, sp: Setpoint, now_ns: u64) {
-        let continuous = self
-            .last_setpoint_ns
-            .is_some_and(|t| now_ns.saturating_sub(t) <= ns(self.config.setpoint_max_gap_s));
+        let continuous = self.last_setpoint_ns.is_some_and(|t| now_ns.saturating_sub(t) <= ns(self.config.setpoint_max_gap_s));
         if !continuous {
             self.stream_start_ns = Some(now_ns);
         }
@@ -641,11 +636,7 @@ impl Autopilot {
     }
 
     fn send(&mut self, stamp_ns: u64, msg: &MavMessage) {
-        let header = MavHeader {
-            system_id: self.config.system_id as u32,
-            component_id: self.config.component_id,
-            sequence: self.sequence,
-        };
+        let header = MavHeader { system_id: self.config.system_id as u32, component_id: self.config.component_id, sequence: self.sequence };
         self.sequence = self.sequence.wrapping_add(1);
         let mut bytes = Vec::with_capacity(64);
         match mavlink::write_v2_msg(&mut bytes, header, msg) {
@@ -776,10 +767,7 @@ impl Autopilot {
                 c.thrust_normalized = thrust_normalized;
                 c
             }
-            (
-                FlightMode::Offboard,
-                Some(Setpoint::Local { position_m, velocity_m_s, acceleration_m_s2, yaw_rad, yaw_rate_rad_s }),
-            ) => {
+            (FlightMode::Offboard, Some(Setpoint::Local { position_m, velocity_m_s, acceleration_m_s2, yaw_rad, yaw_rate_rad_s })) => {
                 let yaw = yaw_rad.unwrap_or_else(|| yaw_enu(self.quad.state().attitude));
                 self.position_control(position_m, velocity_m_s, acceleration_m_s2, yaw, yaw_rate_rad_s.unwrap_or(0.0))
             }
@@ -862,11 +850,7 @@ impl Autopilot {
         }
         let c = &self.config;
         RateThrustCommand {
-            body_rates_rad_s: [
-                2.0 * c.attitude_gain * e[1],
-                2.0 * c.attitude_gain * e[2],
-                2.0 * c.yaw_gain * e[3] + yaw_rate_ff_rad_s,
-            ],
+            body_rates_rad_s: [2.0 * c.attitude_gain * e[1], 2.0 * c.attitude_gain * e[2], 2.0 * c.yaw_gain * e[3] + yaw_rate_ff_rad_s],
             thrust_normalized: 0.0,
         }
     }
@@ -1036,10 +1020,7 @@ mod tests {
         // A stream of only 0.6 s is still too short.
         stream(&mut ap, [1.0, 1.0, 2.0], 600 * MS, 1200 * MS);
         ap.feed(&encode(&set_mode(1, PX4_MAIN_MODE_OFFBOARD, 0), 1), 1200 * MS);
-        assert_eq!(
-            acks(&ap.poll_outgoing(1200 * MS)),
-            vec![(MavCmd::MAV_CMD_DO_SET_MODE, MavResult::MAV_RESULT_TEMPORARILY_REJECTED)]
-        );
+        assert_eq!(acks(&ap.poll_outgoing(1200 * MS)), vec![(MavCmd::MAV_CMD_DO_SET_MODE, MavResult::MAV_RESULT_TEMPORARILY_REJECTED)]);
         assert_eq!(ap.counters().offboard_refusals, 2);
     }
 
@@ -1080,7 +1061,7 @@ mod tests {
         let hb = decode_all(&ap.poll_outgoing(30_000 * MS))
             .into_iter()
             .filter_map(|m| if let MavMessage::HEARTBEAT(h) = m { Some(h) } else { None })
-            .last();
+            .next_back();
         let hb = hb.expect("heartbeat");
         assert_eq!(hb.autopilot, MavAutopilot::MAV_AUTOPILOT_PX4);
         assert_eq!(hb.custom_mode, (4 << 16) | (3 << 24));

@@ -8,11 +8,11 @@
 //! All randomness comes from seeded `ChaCha8Rng`s, so one seed gives one world.
 #![warn(missing_docs)]
 
-pub mod quadrotor;
-pub mod plume;
 pub mod autopilot;
-pub mod geo;
 pub mod bench;
+pub mod geo;
+pub mod plume;
+pub mod quadrotor;
 pub mod radio;
 pub mod sensors;
 pub mod stage;

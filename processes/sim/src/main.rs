@@ -147,8 +147,8 @@ fn main() -> ExitCode {
         }
     };
     let agents = scenario.agents.len();
-    let links = udp_links(args.mavlink_base_port, agents, "mavlink")
-        .and_then(|m| udp_links(args.radio_base_port, agents, "radio").map(|r| (m, r)));
+    let links =
+        udp_links(args.mavlink_base_port, agents, "mavlink").and_then(|m| udp_links(args.radio_base_port, agents, "radio").map(|r| (m, r)));
     let (mavlink_links, radio_links) = match links {
         Ok(l) => l,
         Err(e) => {

@@ -141,12 +141,7 @@ pub struct WindConfig {
 
 impl Default for WindConfig {
     fn default() -> Self {
-        Self {
-            direction_std_rad: 10f64.to_radians(),
-            direction_time_constant_s: 30.0,
-            speed_std_m_s: 0.3,
-            speed_time_constant_s: 20.0,
-        }
+        Self { direction_std_rad: 10f64.to_radians(), direction_time_constant_s: 30.0, speed_std_m_s: 0.3, speed_time_constant_s: 20.0 }
     }
 }
 
@@ -177,8 +172,7 @@ impl Wind {
             x * a + std * (1.0 - a * a).sqrt() * xi
         }
         let c = self.config;
-        self.direction_offset_rad =
-            ou(self.direction_offset_rad, c.direction_std_rad, c.direction_time_constant_s, dt_s, rng);
+        self.direction_offset_rad = ou(self.direction_offset_rad, c.direction_std_rad, c.direction_time_constant_s, dt_s, rng);
         self.speed_offset_m_s = ou(self.speed_offset_m_s, c.speed_std_m_s, c.speed_time_constant_s, dt_s, rng);
     }
 
@@ -312,10 +306,8 @@ impl FilamentPlume {
         let air_molar_density = config.pressure_pa / (GAS_CONSTANT_J_MOL_K * config.temperature_k.max(1.0));
         let s0 = config.initial_sigma_m.max(1e-4);
         // Centre of a 3-D Gaussian of N moles: N / ((2π)^{3/2} σ³) mol/m³.
-        let moles_per_filament = config.center_concentration_ppm * 1e-6
-            * air_molar_density
-            * (2.0 * std::f64::consts::PI).powf(1.5)
-            * s0 * s0 * s0;
+        let moles_per_filament =
+            config.center_concentration_ppm * 1e-6 * air_molar_density * (2.0 * std::f64::consts::PI).powf(1.5) * s0 * s0 * s0;
         let warmup_ns = (config.warmup_s.max(0.0) * NS_PER_S) as i64;
         let mut plume = Self {
             config,
@@ -454,6 +446,7 @@ impl Plume for FilamentPlume {
 
 /// Either plume, chosen by the scenario.
 #[derive(Debug, Clone)]
+#[allow(clippy::large_enum_variant)] // one per world, built once: boxing would buy nothing
 pub enum AnyPlume {
     /// Eq 8–9 with Poisson encounters.
     Rate(RatePlume),
@@ -502,9 +495,10 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(7);
         // The MOX (f_s = 2 Hz) and MPS (0.5 Hz) windows; points from strong to weak: 2, 4, 6 m
         // downwind (wind toward −y) and 1 m crosswind.
-        for (window, p) in [0.5, 2.0].into_iter().flat_map(|w| {
-            [[25.0, 23.0, 2.5], [25.0, 21.0, 2.5], [25.0, 19.0, 2.5], [26.0, 21.0, 2.5]].map(|p| (w, p))
-        }) {
+        for (window, p) in [0.5, 2.0]
+            .into_iter()
+            .flat_map(|w| [[25.0, 23.0, 2.5], [25.0, 21.0, 2.5], [25.0, 19.0, 2.5], [26.0, 21.0, 2.5]].map(|p| (w, p)))
+        {
             let rate = plume.expected(p);
             assert!(rate > 0.1, "test point too weak: {rate}");
             let n = 20_000;
@@ -518,10 +512,7 @@ mod tests {
             let expected_count = rate * window;
             // Standard error of a Poisson mean: sqrt(μ / n); allow 4 σ.
             let se = (expected_count / n as f64).sqrt();
-            assert!(
-                (mean_count - expected_count).abs() < 4.0 * se,
-                "at {p:?}: mean {mean_count} vs {expected_count} (se {se})"
-            );
+            assert!((mean_count - expected_count).abs() < 4.0 * se, "at {p:?}: mean {mean_count} vs {expected_count} (se {se})");
         }
     }
 
@@ -546,7 +537,15 @@ mod tests {
             wind: WindConfig { direction_std_rad: 0.0, speed_std_m_s: 0.0, ..Default::default() },
             ..Default::default()
         };
-        FilamentPlume::new(config, [25.0, 45.0, 2.5], 2.0, 1.5 * std::f64::consts::PI, [0.0, 0.0], [50.0, 50.0], ChaCha8Rng::seed_from_u64(seed))
+        FilamentPlume::new(
+            config,
+            [25.0, 45.0, 2.5],
+            2.0,
+            1.5 * std::f64::consts::PI,
+            [0.0, 0.0],
+            [50.0, 50.0],
+            ChaCha8Rng::seed_from_u64(seed),
+        )
     }
 
     /// Time-averaged crosswind profile (x offsets) at `downwind_m` from the source, at source height.

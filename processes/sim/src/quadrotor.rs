@@ -92,12 +92,7 @@ pub struct RigidBodyState {
 impl RigidBodyState {
     /// At rest, level, facing east, at `position_m`.
     pub fn at_rest(position_m: [f64; 3]) -> Self {
-        Self {
-            position_m,
-            velocity_m_s: [0.0; 3],
-            attitude: [1.0, 0.0, 0.0, 0.0],
-            body_rates_rad_s: [0.0; 3],
-        }
+        Self { position_m, velocity_m_s: [0.0; 3], attitude: [1.0, 0.0, 0.0, 0.0], body_rates_rad_s: [0.0; 3] }
     }
 }
 
@@ -165,8 +160,7 @@ impl Quadrotor {
         for (r, c) in rates.iter_mut().zip(cmd.body_rates_rad_s) {
             *r = if c.is_finite() { c.clamp(-limit, limit) } else { 0.0 };
         }
-        let thrust_fraction =
-            if cmd.thrust_normalized.is_finite() { cmd.thrust_normalized.clamp(0.0, 1.0) } else { 0.0 };
+        let thrust_fraction = if cmd.thrust_normalized.is_finite() { cmd.thrust_normalized.clamp(0.0, 1.0) } else { 0.0 };
         let thrust_n = thrust_fraction * self.params.max_thrust_n;
         let max_sub = self.params.max_substep_s.max(1e-5);
         let n = (dt_s / max_sub).ceil().max(1.0) as usize;
@@ -195,11 +189,7 @@ impl Quadrotor {
         let qd = quat_mul(q, omega_q);
         let attitude_rate = [0.5 * qd[0], 0.5 * qd[1], 0.5 * qd[2], 0.5 * qd[3]];
         let tau = p.rate_time_constant_s.max(1e-4);
-        let angular_acceleration = [
-            (rates_cmd[0] - w[0]) / tau,
-            (rates_cmd[1] - w[1]) / tau,
-            (rates_cmd[2] - w[2]) / tau,
-        ];
+        let angular_acceleration = [(rates_cmd[0] - w[0]) / tau, (rates_cmd[1] - w[1]) / tau, (rates_cmd[2] - w[2]) / tau];
         Derivative { velocity: s.velocity_m_s, acceleration, attitude_rate, angular_acceleration }
     }
 
@@ -216,8 +206,7 @@ impl Quadrotor {
         let c = h / 6.0;
         for i in 0..3 {
             out.position_m[i] += c * (k1.velocity[i] + 2.0 * k2.velocity[i] + 2.0 * k3.velocity[i] + k4.velocity[i]);
-            out.velocity_m_s[i] += c
-                * (k1.acceleration[i] + 2.0 * k2.acceleration[i] + 2.0 * k3.acceleration[i] + k4.acceleration[i]);
+            out.velocity_m_s[i] += c * (k1.acceleration[i] + 2.0 * k2.acceleration[i] + 2.0 * k3.acceleration[i] + k4.acceleration[i]);
             out.body_rates_rad_s[i] += c
                 * (k1.angular_acceleration[i]
                     + 2.0 * k2.angular_acceleration[i]
@@ -225,8 +214,7 @@ impl Quadrotor {
                     + k4.angular_acceleration[i]);
         }
         for i in 0..4 {
-            out.attitude[i] += c
-                * (k1.attitude_rate[i] + 2.0 * k2.attitude_rate[i] + 2.0 * k3.attitude_rate[i] + k4.attitude_rate[i]);
+            out.attitude[i] += c * (k1.attitude_rate[i] + 2.0 * k2.attitude_rate[i] + 2.0 * k3.attitude_rate[i] + k4.attitude_rate[i]);
         }
         out.attitude = normalize4(out.attitude);
         self.state = out;

@@ -212,10 +212,8 @@ impl Radio {
                 self.counters.copies_lost_range += 1;
                 continue;
             }
-            self.in_flight.insert(
-                (delivered_ns, sequence, to),
-                RadioFrame { from, to, bytes: bytes.to_vec(), sent_ns: now_ns, delivered_ns },
-            );
+            self.in_flight
+                .insert((delivered_ns, sequence, to), RadioFrame { from, to, bytes: bytes.to_vec(), sent_ns: now_ns, delivered_ns });
         }
     }
 

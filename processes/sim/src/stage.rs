@@ -83,11 +83,7 @@ pub fn parse_participants(text: &str, agents: usize) -> Result<Vec<(u32, StageKi
     let mut out = std::collections::BTreeSet::new();
     for entry in text.split(',').map(str::trim).filter(|e| !e.is_empty()) {
         let (agent, stage) = entry.split_once(':').ok_or_else(|| ParticipantsError::Syntax(entry.to_string()))?;
-        let kind = kinds
-            .iter()
-            .copied()
-            .find(|k| k.name() == stage.trim())
-            .ok_or_else(|| ParticipantsError::Stage(entry.to_string()))?;
+        let kind = kinds.iter().copied().find(|k| k.name() == stage.trim()).ok_or_else(|| ParticipantsError::Stage(entry.to_string()))?;
         let agent = agent.trim();
         let chosen: Vec<u32> = if agent == "*" {
             (0..agents as u32).collect()
@@ -437,13 +433,7 @@ impl Stage for SimStage {
         }
         let sensor = self.world.next_step_at_or_after(self.world.next_sensor_sample_ns());
         let radio = self.world.next_radio_delivery_ns().unwrap_or(u64::MAX);
-        let next = self
-            .world
-            .next_telemetry_ns()
-            .min(sensor)
-            .min(radio)
-            .min(self.next_truth_ns)
-            .min(self.duration_ns);
+        let next = self.world.next_telemetry_ns().min(sensor).min(radio).min(self.next_truth_ns).min(self.duration_ns);
         Some(next)
     }
 

@@ -187,11 +187,7 @@ pub fn lower_left_starts(n: usize, area_min_m: [f64; 2]) -> Vec<AgentStart> {
     let columns = (n as f64).sqrt().ceil().max(1.0) as usize;
     (0..n)
         .map(|i| AgentStart {
-            position_m: [
-                area_min_m[0] + 2.0 + 3.0 * (i % columns) as f64,
-                area_min_m[1] + 2.0 + 3.0 * (i / columns) as f64,
-                0.0,
-            ],
+            position_m: [area_min_m[0] + 2.0 + 3.0 * (i % columns) as f64, area_min_m[1] + 2.0 + 3.0 * (i / columns) as f64, 0.0],
         })
         .collect()
 }
@@ -404,8 +400,7 @@ impl World {
     }
 
     fn update_radio_positions(&mut self) {
-        let positions: Vec<[f64; 3]> =
-            self.agents.iter().map(|a| a.autopilot.quadrotor().state().position_m).collect();
+        let positions: Vec<[f64; 3]> = self.agents.iter().map(|a| a.autopilot.quadrotor().state().position_m).collect();
         self.radio.set_positions(&positions);
     }
 
@@ -586,13 +581,12 @@ mod tests {
         }
         // Agent 3 hovers 4 m downwind on the plume axis (x = 25): eq 8 ≈ 11/s there, i.e.
         // ≈ 5.5 encounters per 0.5 s MOX sample window; the lagged MOX reading rises toward it.
-        let mox: Vec<&RawSample> =
-            samples.iter().filter(|s| s.agent == 3 && s.sensor_kind() == Some(SensorKind::Mox)).collect();
+        let mox: Vec<&RawSample> = samples.iter().filter(|s| s.agent == 3 && s.sensor_kind() == Some(SensorKind::Mox)).collect();
         assert_eq!(mox.len(), 80);
         let last = mox.last().map(|s| s.true_lagged).unwrap_or(0.0);
         assert!(last > 2.0, "MOX reading {last}");
         // Agent 0 at x = 22 (3 m off-axis) sees far less.
-        let mox0 = samples.iter().filter(|s| s.agent == 0 && s.sensor_kind() == Some(SensorKind::Mox)).last();
+        let mox0 = samples.iter().rfind(|s| s.agent == 0 && s.sensor_kind() == Some(SensorKind::Mox));
         assert!(mox0.map(|s| s.true_lagged).unwrap_or(1.0) < last);
     }
 
@@ -602,8 +596,7 @@ mod tests {
         let text = s.to_toml_string().unwrap_or_else(|e| panic!("{e}"));
         let back = Scenario::from_toml_str(&text).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(back, s);
-        let partial = Scenario::from_toml_str("plume = \"filament\"\n[source]\nx_m = 10.0\n")
-            .unwrap_or_else(|e| panic!("{e}"));
+        let partial = Scenario::from_toml_str("plume = \"filament\"\n[source]\nx_m = 10.0\n").unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(partial.plume, PlumeKind::Filament);
         assert_eq!(partial.source.x_m, 10.0);
         assert_eq!(partial.source.y_m, 25.0);

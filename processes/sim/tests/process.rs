@@ -71,7 +71,8 @@ fn companion_thread(prefix: String, mavlink: u16) -> std::thread::JoinHandle<Arc
         let mut ports = PortDeclarations::new();
         let companion = ScriptedCompanion::new(links, targets(), &mut ports, true);
         let recording = companion.recording();
-        let options = HostOptions { agent: 0, epoch: 0, iox_prefix: Some(prefix), time: TimeSource::Lockstep, health_period_ns: 1_000_000_000 };
+        let options =
+            HostOptions { agent: 0, epoch: 0, iox_prefix: Some(prefix), time: TimeSource::Lockstep, health_period_ns: 1_000_000_000 };
         let host = IpcHost::new(Box::new(companion), ports, options).unwrap_or_else(|e| panic!("{e}"));
         host.run().unwrap_or_else(|e| panic!("{e}"));
         recording

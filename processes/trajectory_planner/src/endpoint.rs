@@ -197,7 +197,12 @@ mod tests {
                 let s: Vec<f64> = [0.3, 0.8, 1.1, 0.9, 1.3][usize::from(!transition)..].to_vec();
                 let fast = form.solve(&p, &s).unwrap();
                 let reference = qp::solve(&p, &s).unwrap();
-                assert!((fast.cost - reference.cost).abs() <= 1e-8 * reference.cost, "{end:?} {transition}: {} vs {}", fast.cost, reference.cost);
+                assert!(
+                    (fast.cost - reference.cost).abs() <= 1e-8 * reference.cost,
+                    "{end:?} {transition}: {} vs {}",
+                    fast.cost,
+                    reference.cost
+                );
                 let scale = reference.gradient.iter().fold(0.0_f64, |m, g| m.max(g.abs()));
                 for (a, b) in fast.gradient.iter().zip(&reference.gradient) {
                     assert!((a - b).abs() <= 1e-6 * scale, "{end:?} {transition}: gradient {a} vs {b}");
@@ -240,7 +245,8 @@ mod tests {
         let s = [0.4, 0.8, 1.1, 0.9, 1.3];
         let sol = form.solve(&p, &s).unwrap();
         let derivative = |seg: usize, axis: usize, r: usize, tau: f64| -> f64 {
-            poly::derivative_row(DEGREE, r, tau).iter().zip(&sol.coefficients[seg][axis]).map(|(a, b)| a * b).sum::<f64>() / s[seg].powi(r as i32)
+            poly::derivative_row(DEGREE, r, tau).iter().zip(&sol.coefficients[seg][axis]).map(|(a, b)| a * b).sum::<f64>()
+                / s[seg].powi(r as i32)
         };
         for axis in 0..3 {
             for r in 0..PER_KNOT {

@@ -293,11 +293,7 @@ impl Segment {
         poly::add_assign(&mut thrust_sq, &accel_z.iter().map(|c| 2.0 * gravity_m_s2 * c).collect::<Vec<_>>());
         poly::add_assign(&mut thrust_sq, &[gravity_m_s2 * gravity_m_s2]);
         let root = |p: &[f64]| poly::max_on_unit_interval(p).0.max(0.0).sqrt();
-        Extrema {
-            max_speed_m_s: root(&speed_sq),
-            max_thrust_m_s2: root(&thrust_sq),
-            max_acceleration_m_s2: root(&accel_sq),
-        }
+        Extrema { max_speed_m_s: root(&speed_sq), max_thrust_m_s2: root(&thrust_sq), max_acceleration_m_s2: root(&accel_sq) }
     }
 }
 
@@ -493,21 +489,17 @@ impl TrajectoryPlanner {
                 prepared.start[r].map(|c| c * f)
             }
         });
-        let waypoints = prepared
-            .waypoints
-            .iter()
-            .map(|w| std::array::from_fn(|d| (w[d] - prepared.origin[d]) / length_m))
-            .collect();
-        qp::ScaledProblem {
-            degree: self.config.degree,
-            end_condition: self.config.end_condition,
-            start,
-            waypoints,
-            transition: false,
-        }
+        let waypoints = prepared.waypoints.iter().map(|w| std::array::from_fn(|d| (w[d] - prepared.origin[d]) / length_m)).collect();
+        qp::ScaledProblem { degree: self.config.degree, end_condition: self.config.end_condition, start, waypoints, transition: false }
     }
 
-    fn to_trajectory(prepared: &Prepared, solution: &qp::ScaledSolution, times_s: &[f64], length_m: f64, start_ns: u64) -> Result<Trajectory, PlanError> {
+    fn to_trajectory(
+        prepared: &Prepared,
+        solution: &qp::ScaledSolution,
+        times_s: &[f64],
+        length_m: f64,
+        start_ns: u64,
+    ) -> Result<Trajectory, PlanError> {
         let mut segments = Vec::with_capacity(times_s.len());
         for (axes, &duration) in solution.coefficients.iter().zip(times_s) {
             let mut coefficients = [[0.0; MAX_COEFFICIENTS]; 3];
@@ -530,7 +522,13 @@ impl TrajectoryPlanner {
     /// Solves the minimum-snap QP for given segment times only: no waypoint merging, no time
     /// allocation and **no feasibility enforcement** (the extrema are reported in
     /// [`Planned::extrema`]). For offline tools and benchmarks; flight uses [`Self::plan`].
-    pub fn solve_fixed_times(&self, start_state: [[f64; 3]; 5], waypoints: &[[f64; 3]], segment_times_s: &[f64], start_ns: u64) -> Result<Planned, PlanError> {
+    pub fn solve_fixed_times(
+        &self,
+        start_state: [[f64; 3]; 5],
+        waypoints: &[[f64; 3]],
+        segment_times_s: &[f64],
+        start_ns: u64,
+    ) -> Result<Planned, PlanError> {
         let prepared = self.prepare(&start_state, waypoints, false)?;
         if segment_times_s.len() != prepared.waypoints.len() {
             return Err(PlanError::InvalidSegmentTimes(format!(
@@ -672,18 +670,12 @@ impl TrajectoryPlanner {
             // jerk and snap do not scale, so the step is capped at 2× and a round that raises
             // the violation ends the search with a clear error (the old trajectory stays in
             // force). The transition segment is not stretched: its job is to be short.
-            let thrust_factor = if thrust_ok {
-                1.0
-            } else {
-                (extrema.max_acceleration_m_s2 / (limits.thrust_m_s2 - config.gravity_m_s2)).sqrt()
-            };
+            let thrust_factor =
+                if thrust_ok { 1.0 } else { (extrema.max_acceleration_m_s2 / (limits.thrust_m_s2 - config.gravity_m_s2)).sqrt() };
             let mut factor = speed_ratio.max(thrust_factor).max(1.0) * (1.0 + 1e-6) + 1e-6;
             let violation = speed_ratio.max(extrema.max_thrust_m_s2 / limits.thrust_m_s2);
-            let infeasible = || PlanError::Infeasible {
-                rounds,
-                max_speed_m_s: extrema.max_speed_m_s,
-                max_thrust_m_s2: extrema.max_thrust_m_s2,
-            };
+            let infeasible =
+                || PlanError::Infeasible { rounds, max_speed_m_s: extrema.max_speed_m_s, max_thrust_m_s2: extrema.max_thrust_m_s2 };
             if !start_at_rest {
                 if violation > previous_violation || rounds + 1 >= config.max_stretch_rounds {
                     tracing::debug!(rounds, violation, previous_violation, "stretching diverges from this moving start");

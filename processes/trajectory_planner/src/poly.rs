@@ -13,15 +13,7 @@ pub(crate) fn falling_factorial(k: usize, r: usize) -> f64 {
 /// Row of the r-th derivative of the monomial basis 1, τ, …, τ^degree evaluated at τ.
 /// The "mapping matrix" rows of eq 27 in normalised time.
 pub(crate) fn derivative_row(degree: usize, r: usize, tau: f64) -> Vec<f64> {
-    (0..=degree)
-        .map(|k| {
-            if k < r {
-                0.0
-            } else {
-                falling_factorial(k, r) * tau.powi((k - r) as i32)
-            }
-        })
-        .collect()
+    (0..=degree).map(|k| if k < r { 0.0 } else { falling_factorial(k, r) * tau.powi((k - r) as i32) }).collect()
 }
 
 /// Hessian H of the snap cost on the unit interval: ∫₀¹ p⁽⁴⁾(τ)² dτ = aᵀ H a.
@@ -46,12 +38,7 @@ pub(crate) fn evaluate(coefficients: &[f64], x: f64) -> f64 {
 
 /// Coefficients of the derivative.
 pub(crate) fn derivative(coefficients: &[f64]) -> Vec<f64> {
-    coefficients
-        .iter()
-        .enumerate()
-        .skip(1)
-        .map(|(k, c)| k as f64 * c)
-        .collect()
+    coefficients.iter().enumerate().skip(1).map(|(k, c)| k as f64 * c).collect()
 }
 
 /// Product of two polynomials.
@@ -161,11 +148,7 @@ fn monotone_root(p: &[f64], dp: &[f64], mut a: f64, mut b: f64, fa: f64) -> f64 
         }
         let slope = evaluate(dp, x);
         let newton = x - fx / slope;
-        let next = if slope != 0.0 && newton > a && newton < b {
-            newton
-        } else {
-            0.5 * (a + b)
-        };
+        let next = if slope != 0.0 && newton > a && newton < b { newton } else { 0.5 * (a + b) };
         if (next - x).abs() <= 4.0 * f64::EPSILON * x.abs().max(1.0) || b - a <= f64::EPSILON {
             return next;
         }
@@ -225,9 +208,7 @@ mod tests {
             p = multiply(&p, &[-(k as f64) / 10.0, 1.0]);
         }
         let (max, _) = max_on_unit_interval(&p);
-        let sampled = (0..=100_000)
-            .map(|i| evaluate(&p, i as f64 / 100_000.0))
-            .fold(f64::NEG_INFINITY, f64::max);
+        let sampled = (0..=100_000).map(|i| evaluate(&p, i as f64 / 100_000.0)).fold(f64::NEG_INFINITY, f64::max);
         assert!(max >= sampled - 1e-18, "{max} < {sampled}");
         assert!(max - sampled < 1e-9 * sampled.abs().max(1e-12));
     }

@@ -92,19 +92,11 @@ fn build_rows(problem: &ScaledProblem, s: &[f64]) -> Vec<Row> {
     let mut rows = Vec::with_capacity(6 * m + 4);
     let scaled = |row: Vec<f64>, seg: usize, r: usize, sign: f64| -> Vec<(usize, usize, f64)> {
         let factor = sign * s[seg].powi(-(r as i32));
-        row.into_iter()
-            .enumerate()
-            .filter(|(_, v)| *v != 0.0)
-            .map(|(k, v)| (seg, k, v * factor))
-            .collect()
+        row.into_iter().enumerate().filter(|(_, v)| *v != 0.0).map(|(k, v)| (seg, k, v * factor)).collect()
     };
     // start state: derivatives 0..=4 of segment 0 at τ = 0 (the take-over state)
     for r in 0..=CONTINUITY_ORDER {
-        rows.push(Row {
-            entries: scaled(poly::derivative_row(n, r, 0.0), 0, r, 1.0),
-            order: r,
-            rhs: problem.start[r],
-        });
+        rows.push(Row { entries: scaled(poly::derivative_row(n, r, 0.0), 0, r, 1.0), order: r, rhs: problem.start[r] });
     }
     if problem.transition {
         // the transition segment ends on a free knot: position and velocity free and
@@ -123,36 +115,20 @@ fn build_rows(problem: &ScaledProblem, s: &[f64]) -> Vec<Row> {
     for (w, waypoint) in problem.waypoints.iter().enumerate() {
         // segment i ends on waypoint w
         let i = w + offset;
-        rows.push(Row {
-            entries: scaled(poly::derivative_row(n, 0, 1.0), i, 0, 1.0),
-            order: 0,
-            rhs: *waypoint,
-        });
+        rows.push(Row { entries: scaled(poly::derivative_row(n, 0, 1.0), i, 0, 1.0), order: 0, rhs: *waypoint });
         if i + 1 < m {
             // eq 28: the next segment starts on the same waypoint with equal derivatives 1..=4
-            rows.push(Row {
-                entries: scaled(poly::derivative_row(n, 0, 0.0), i + 1, 0, 1.0),
-                order: 0,
-                rhs: *waypoint,
-            });
+            rows.push(Row { entries: scaled(poly::derivative_row(n, 0, 0.0), i + 1, 0, 1.0), order: 0, rhs: *waypoint });
             for r in 1..=CONTINUITY_ORDER {
                 let mut entries = scaled(poly::derivative_row(n, r, 1.0), i, r, 1.0);
                 entries.extend(scaled(poly::derivative_row(n, r, 0.0), i + 1, r, -1.0));
-                rows.push(Row {
-                    entries,
-                    order: r,
-                    rhs: [0.0; 3],
-                });
+                rows.push(Row { entries, order: r, rhs: [0.0; 3] });
             }
         }
     }
     if problem.end_condition == EndCondition::Rest {
         for r in 1..=CONTINUITY_ORDER {
-            rows.push(Row {
-                entries: scaled(poly::derivative_row(n, r, 1.0), m - 1, r, 1.0),
-                order: r,
-                rhs: [0.0; 3],
-            });
+            rows.push(Row { entries: scaled(poly::derivative_row(n, r, 1.0), m - 1, r, 1.0), order: r, rhs: [0.0; 3] });
         }
     }
     rows
@@ -217,8 +193,7 @@ pub(crate) fn solve(problem: &ScaledProblem, s: &[f64]) -> Result<ScaledSolution
         max_iter: 50,
         ..DefaultSettings::default()
     };
-    let mut solver = DefaultSolver::new(&p_matrix, &q, &a_matrix, &b, &cones, settings)
-        .map_err(|e| QpError::Setup(e.to_string()))?;
+    let mut solver = DefaultSolver::new(&p_matrix, &q, &a_matrix, &b, &cones, settings).map_err(|e| QpError::Setup(e.to_string()))?;
     solver.solve();
     match solver.solution.status {
         SolverStatus::Solved | SolverStatus::AlmostSolved => {}
@@ -296,12 +271,7 @@ pub(crate) fn solve(problem: &ScaledProblem, s: &[f64]) -> Result<ScaledSolution
     if !cost.is_finite() || gradient.iter().any(|g| !g.is_finite()) {
         return Err(QpError::NonFinite);
     }
-    Ok(ScaledSolution {
-        coefficients,
-        cost,
-        gradient,
-        residual,
-    })
+    Ok(ScaledSolution { coefficients, cost, gradient, residual })
 }
 
 #[cfg(test)]
@@ -334,10 +304,7 @@ mod tests {
                 minus[i] -= h;
                 let fd = (solve(&p, &plus).unwrap().cost - solve(&p, &minus).unwrap().cost) / (2.0 * h);
                 let g = sol.gradient[i];
-                assert!(
-                    (g - fd).abs() <= 1e-5 * fd.abs().max(sol.cost),
-                    "{end:?} segment {i}: analytic {g} vs finite difference {fd}"
-                );
+                assert!((g - fd).abs() <= 1e-5 * fd.abs().max(sol.cost), "{end:?} segment {i}: analytic {g} vs finite difference {fd}");
             }
             assert!(sol.residual < 1e-10, "residual {}", sol.residual);
         }

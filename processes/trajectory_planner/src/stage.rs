@@ -296,7 +296,11 @@ impl TrajectoryPlannerStage {
         // isolation, the planner's costliest step): checking them again here would repeat it
         let e = planned.extrema;
         if !crate::within_planned_limits(config, &e) {
-            return Err(PlanError::Infeasible { rounds: planned.stretch_rounds, max_speed_m_s: e.max_speed_m_s, max_thrust_m_s2: e.max_thrust_m_s2 });
+            return Err(PlanError::Infeasible {
+                rounds: planned.stretch_rounds,
+                max_speed_m_s: e.max_speed_m_s,
+                max_thrust_m_s2: e.max_thrust_m_s2,
+            });
         }
         Ok(planned)
     }
@@ -389,7 +393,9 @@ impl Stage for TrajectoryPlannerStage {
             m.coefficient_count = coefficient_count as u32;
             m.durations_s = [0.0; ipc_types::MAX_SEGMENTS];
             m.coefficients = [[[0.0; MAX_POLY_COEFFS]; 3]; ipc_types::MAX_SEGMENTS];
-            for ((segment, duration), coefficients) in trajectory.segments.iter().zip(m.durations_s.iter_mut()).zip(m.coefficients.iter_mut()) {
+            for ((segment, duration), coefficients) in
+                trajectory.segments.iter().zip(m.durations_s.iter_mut()).zip(m.coefficients.iter_mut())
+            {
                 *duration = segment.duration_s;
                 for (axis, row) in coefficients.iter_mut().enumerate() {
                     for (k, value) in row.iter_mut().enumerate().take(coefficient_count) {

@@ -88,7 +88,11 @@ fn rest_to_rest_single_segment_matches_analytic_polynomial() {
         let displacement = (0..3).map(|d| (goal[d] - start[d]).powi(2)).sum::<f64>().sqrt();
         for axis in 0..3 {
             for k in 10..MAX_COEFFICIENTS {
-                assert!(segment.coefficients[axis][k].abs() * t.powi(k as i32) < 1e-6 * displacement, "degree {degree} c{k} = {}", segment.coefficients[axis][k] * t.powi(k as i32));
+                assert!(
+                    segment.coefficients[axis][k].abs() * t.powi(k as i32) < 1e-6 * displacement,
+                    "degree {degree} c{k} = {}",
+                    segment.coefficients[axis][k] * t.powi(k as i32)
+                );
             }
         }
         // J = |Δ|²/T⁷ ∫₀¹ (smoothstep⁽⁴⁾)², the integral by quadrature
@@ -148,12 +152,7 @@ fn time_scaling_law_j_scales_as_alpha_to_minus_seven() {
 #[test]
 fn optimal_times_satisfy_seven_j_equals_kt_sum_t() {
     for end_condition in [EndCondition::Rest, EndCondition::Free] {
-        let config = Config {
-            end_condition,
-            max_speed_m_s: 1e3,
-            max_thrust_m_s2: 1e3,
-            ..Config::default()
-        };
+        let config = Config { end_condition, max_speed_m_s: 1e3, max_thrust_m_s2: 1e3, ..Config::default() };
         let p = planner(config.clone());
         let planned = p.plan(REST, &example_waypoints(), 0).unwrap();
         assert_eq!(planned.stretch_rounds, 0);
@@ -380,7 +379,6 @@ proptest! {
     }
 }
 
-
 /// How often a replan from a moving state (random take-over point of a random plan) ends in
 /// `Infeasible` rather than a trajectory: measured, and bounded so a regression shows.
 #[test]
@@ -415,7 +413,6 @@ fn replan_success_rate_from_moving_states() {
     // the moving-start bound κ = 2 and the scan (Config docs): guard at 85 %
     assert!(ok * 100 >= total * 85, "only {ok}/{total} replans feasible");
 }
-
 
 /// A replan that takes over a trajectory flown at v_max starts at v_max, give or take rounding
 /// (plans of 3.5000001 m/s occur in missions): no stretch can lower the start speed, so a

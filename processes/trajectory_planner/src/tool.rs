@@ -36,9 +36,7 @@ fn parse(waypoints_json: &str) -> Result<([[f64; 3]; 5], Vec<[f64; 3]>), ToolErr
     let mut start = [[0.0; 3]; 5];
     if value.is_array() {
         let points: Vec<[f64; 3]> = serde_json::from_value(value)?;
-        let (first, rest) = points
-            .split_first()
-            .ok_or_else(|| ToolError::Format("need a start point and at least one waypoint".into()))?;
+        let (first, rest) = points.split_first().ok_or_else(|| ToolError::Format("need a start point and at least one waypoint".into()))?;
         start[0] = *first;
         return Ok((start, rest.to_vec()));
     }
@@ -60,7 +58,12 @@ fn parse(waypoints_json: &str) -> Result<([[f64; 3]; 5], Vec<[f64; 3]>), ToolErr
 /// samples of position, velocity and acceleration at `sample_times` (s from the start; default
 /// 21 evenly spaced). With `times` given the trajectory is the raw QP at those times (feasibility
 /// reported, not enforced); without, it is [`TrajectoryPlanner::plan`] with the default config.
-pub fn minsnap_json(waypoints_json: &str, times: Option<Vec<f64>>, degree: Option<usize>, sample_times: Option<Vec<f64>>) -> Result<Value, ToolError> {
+pub fn minsnap_json(
+    waypoints_json: &str,
+    times: Option<Vec<f64>>,
+    degree: Option<usize>,
+    sample_times: Option<Vec<f64>>,
+) -> Result<Value, ToolError> {
     let (start, waypoints) = parse(waypoints_json)?;
     let mut config = Config::default();
     if let Some(degree) = degree {

@@ -15,9 +15,16 @@ const AGENT: u32 = 3;
 
 #[derive(Debug, Clone)]
 enum Event {
-    Vehicle { position_m: [f64; 3], velocity_m_s: [f64; 3] },
+    Vehicle {
+        position_m: [f64; 3],
+        velocity_m_s: [f64; 3],
+    },
     /// Rows as (agent, waypoints); `stamp_ns` = planning start, plus its compute time.
-    Waypoints { stamp_ns: u64, compute_time_ns: u64, rows: Vec<(u32, Vec<[f64; 3]>)> },
+    Waypoints {
+        stamp_ns: u64,
+        compute_time_ns: u64,
+        rows: Vec<(u32, Vec<[f64; 3]>)>,
+    },
     /// A trajectory message as found in the topic's history after a restart.
     Trajectory(Box<ipc_types::Trajectory>),
 }
@@ -273,7 +280,11 @@ fn waypoints_without_own_row_are_ignored_and_nan_never_published() {
     let vehicle = (MS, Event::Vehicle { position_m: [0.0, 0.0, 2.0], velocity_m_s: [0.0; 3] });
     let not_ours = (
         20 * MS,
-        Event::Waypoints { stamp_ns: 10 * MS, compute_time_ns: 10 * MS, rows: vec![(1, vec![[5.0, 0.0, 2.0]]), (2, vec![[0.0, 5.0, 2.0]])] },
+        Event::Waypoints {
+            stamp_ns: 10 * MS,
+            compute_time_ns: 10 * MS,
+            rows: vec![(1, vec![[5.0, 0.0, 2.0]]), (2, vec![[0.0, 5.0, 2.0]])],
+        },
     );
     let nan = waypoints_event(100 * MS, 10 * MS, vec![[5.0, f64::NAN, 2.0]]);
     let r = run(vec![vehicle, not_ours, nan], S, false);

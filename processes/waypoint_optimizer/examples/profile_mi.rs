@@ -6,14 +6,15 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let n: usize = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(100);
     let iters: usize = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(20000);
-    let grad = args.get(3).map_or(true, |s| s != "0");
+    let grad = args.get(3).is_none_or(|s| s != "0");
     let belief = synthetic_belief(n, 42);
     let pos = synthetic_positions(25, 42);
     let sensor = SensorModel::default();
     if args.get(3).is_some_and(|s| s == "opt") {
         // full eq 23 solves instead of single evaluations
         let team: Vec<(u32, [f64; 3])> = (0..5).map(|i| (i, [5.0 + 10.0 * i as f64, 2.0, 2.0])).collect();
-        let opt = waypoint_optimizer::WaypointOptimizer::new(waypoint_optimizer::Config { max_time_s: 10.0, ..Default::default() }).unwrap();
+        let opt =
+            waypoint_optimizer::WaypointOptimizer::new(waypoint_optimizer::Config { max_time_s: 10.0, ..Default::default() }).unwrap();
         let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
         let t = std::time::Instant::now();
         let mut evals = 0;

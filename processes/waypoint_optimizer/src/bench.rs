@@ -187,9 +187,10 @@ pub fn bench_json(quick: bool) -> Value {
             out.insert(format!("{key}.status"), json!(p.status));
         }
     }
-    out.insert("conditions".into(), json!(format!(
-        "chemical sensor, seeded synthetic belief, {reps} reps (solve {solve_reps}), medians; shared 2-core machine"
-    )));
+    out.insert(
+        "conditions".into(),
+        json!(format!("chemical sensor, seeded synthetic belief, {reps} reps (solve {solve_reps}), medians; shared 2-core machine")),
+    );
     Value::Object(out)
 }
 
@@ -236,10 +237,16 @@ mod sweep {
                 let p = opt.plan(&belief, &team, 0).unwrap();
                 #[allow(clippy::print_stdout)]
                 {
-                    println!("{algorithm:?} {max_evaluations} evals={} {:.1} ms init={:.3} obj={:.3} mi={:.3}", p.evaluations, t.elapsed().as_secs_f64() * 1e3, p.initial_objective, p.objective, p.mutual_information_nats);
+                    println!(
+                        "{algorithm:?} {max_evaluations} evals={} {:.1} ms init={:.3} obj={:.3} mi={:.3}",
+                        p.evaluations,
+                        t.elapsed().as_secs_f64() * 1e3,
+                        p.initial_objective,
+                        p.objective,
+                        p.mutual_information_nats
+                    );
                 }
             }
         }
     }
 }
-

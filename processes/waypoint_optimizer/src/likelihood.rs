@@ -97,13 +97,7 @@ pub trait Likelihood: Sync {
     fn premetric(&self, mean_i: f64, mean_j: f64) -> f64;
 
     /// `∂D(p(μ_i) ‖ p(μ_j))/∂χ` for one channel, given ∂μ_i/∂χ and ∂μ_j/∂χ (eq 20 / eq 21).
-    fn premetric_gradient(
-        &self,
-        mean_i: f64,
-        mean_j: f64,
-        gradient_i: [f64; 3],
-        gradient_j: [f64; 3],
-    ) -> [f64; 3];
+    fn premetric_gradient(&self, mean_i: f64, mean_j: f64, gradient_i: [f64; 3], gradient_j: [f64; 3]) -> [f64; 3];
 }
 
 /// Number of value blocks per cluster row of [`Likelihood::column_terms`].
@@ -289,7 +283,7 @@ impl Likelihood for PoissonChemical {
         for k in 0..k_cols {
             let check = row[db + k];
             row[db + k] = 1.0;
-            if !(check >= 0.0 && check < f64::INFINITY) {
+            if !(0.0..f64::INFINITY).contains(&check) {
                 let (rate, gradient) = prepared.rate_and_gradient(columns.positions[k]);
                 let pred = self.prediction(rate, gradient, self.period_s(), floor);
                 write_column(self, pred.mean[0], pred.gradient[0], k, k_cols, row);
@@ -321,8 +315,8 @@ impl Likelihood for PoissonChemical {
 /// bits as the SSE2 one because no operation is contracted or reordered).
 mod chemical_kernel {
     use super::{term_block, Columns};
-    use gas_model::PreparedPlume;
     use gas_model::fastmath;
+    use gas_model::PreparedPlume;
 
     #[inline(always)]
     fn body(p: &PreparedPlume, period: f64, floor: f64, columns: &Columns, row: &mut [f64]) {
@@ -340,7 +334,8 @@ mod chemical_kernel {
         let (gy, gz) = rest.split_at_mut(k_cols);
         let gz = &mut gz[..k_cols];
         debug_assert_eq!(term_block::GRADIENT, 8);
-        let (radius, q, inv_lambda, s, c, kk) = (p.sensor_radius_m, p.release_rate, 1.0 / p.plume_length_m, p.wind_sin, p.wind_cos, p.downwind_gain_per_m);
+        let (radius, q, inv_lambda, s, c, kk) =
+            (p.sensor_radius_m, p.release_rate, 1.0 / p.plume_length_m, p.wind_sin, p.wind_cos, p.downwind_gain_per_m);
         let aq = radius * q;
         let flush = |v: f64| if v.abs() < 1e-200 { 0.0 } else { v };
         // two loops (eq 8 and its gradient, then the logarithmic terms): each has half the
@@ -618,7 +613,11 @@ mod tests {
     fn predict_row_is_bit_identical_to_predict() {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-        let models = [SensorModel::Chemical(PoissonChemical::default()), SensorModel::Range(GaussianRange::default()), SensorModel::Bearing(GaussianBearing::default())];
+        let models = [
+            SensorModel::Chemical(PoissonChemical::default()),
+            SensorModel::Range(GaussianRange::default()),
+            SensorModel::Bearing(GaussianBearing::default()),
+        ];
         for case in 0..300 {
             let mut alpha = random_source_terms(&mut rng);
             if case % 10 == 0 {
@@ -626,7 +625,8 @@ mod tests {
                 alpha[7] = -1.0; // τ below the floor
                 alpha[3] = -5.0; // negative Q clamps to 0
             }
-            let mut positions: Vec<[f64; 3]> = (0..40).map(|_| [rng.gen_range(-20.0..70.0), rng.gen_range(-20.0..70.0), rng.gen_range(0.0..5.0)]).collect();
+            let mut positions: Vec<[f64; 3]> =
+                (0..40).map(|_| [rng.gen_range(-20.0..70.0), rng.gen_range(-20.0..70.0), rng.gen_range(0.0..5.0)]).collect();
             positions.push([alpha[0], alpha[1], alpha[2]]);
             positions.push([alpha[0] + 0.3, alpha[1] - 0.2, alpha[2] + 0.1]);
             positions.push([alpha[0] + 1e4, alpha[1], alpha[2]]);
@@ -663,7 +663,8 @@ mod tests {
                 1 => alpha[3] = 1e300,
                 _ => {}
             }
-            let mut positions: Vec<[f64; 3]> = (0..37).map(|_| [rng.gen_range(-20.0..70.0), rng.gen_range(-20.0..70.0), rng.gen_range(0.0..5.0)]).collect();
+            let mut positions: Vec<[f64; 3]> =
+                (0..37).map(|_| [rng.gen_range(-20.0..70.0), rng.gen_range(-20.0..70.0), rng.gen_range(0.0..5.0)]).collect();
             positions.push([alpha[0], alpha[1], alpha[2]]);
             positions.push([alpha[0] + 0.03, alpha[1] - 0.02, alpha[2] + 0.01]);
             positions.push([alpha[0] + 1e4, alpha[1], alpha[2]]);
@@ -698,7 +699,10 @@ mod tests {
                             // ln μ near μ = 1 is ~0: its error is that of μ (relative ≤ |exponent|·ε
                             // from eq 8's exp), so compare it absolutely
                             term_block::G | term_block::DA => want.abs() + 1.0,
-                            q if q >= term_block::GRADIENT => (0..3).map(|a| reference[(term_block::GRADIENT + a) * k + c].abs()).sum::<f64>() + (mean - model.mean_floor) * alpha[4] / (2.0 * alpha[6].max(gas_model::MIN_POSITIVE_TERM)),
+                            q if q >= term_block::GRADIENT => {
+                                (0..3).map(|a| reference[(term_block::GRADIENT + a) * k + c].abs()).sum::<f64>()
+                                    + (mean - model.mean_floor) * alpha[4] / (2.0 * alpha[6].max(gas_model::MIN_POSITIVE_TERM))
+                            }
                             _ => want.abs(),
                         };
                         let err = (got - want).abs() / scale.max(1e-300);

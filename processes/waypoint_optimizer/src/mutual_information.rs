@@ -28,8 +28,8 @@
 //! and `0 ≤ MI ≤ H(w)`. Non-finite intermediate values (which the likelihoods should not
 //! produce) are replaced by 0, and a non-finite total gives MI = 0 with a zero gradient.
 
-use gas_model::fastmath;
 use crate::likelihood::{default_column_terms, term_block as tb, Columns, Likelihood, SourceTerms, MAX_CHANNELS, TERM_BLOCKS};
+use gas_model::fastmath;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -373,30 +373,27 @@ impl Workspace {
         // j-side coefficients c_j b′_j − g′_j ∘ (Pᵀ F)_j.
         self.coef_b.resize(n * k_cols, 0.0);
         let p = &self.p;
-        self.coef_b
-            .par_chunks_mut(rows * k_cols)
-            .enumerate()
-            .for_each(|(blk, coef_blk)| {
-                let j0 = blk * rows;
-                let len = coef_blk.len() / k_cols;
-                // (Pᵀ)[j0.., :] (len × n): element (jj, i) = P[i, j0 + jj] at i·n + j0 + jj
-                gemm_strided((&p[j0..j0 + (n - 1) * n + len], len, n, 1, n), f_all, coef_blk, k_cols);
-                // column sums c_j, i ascending (rows of P are contiguous: vectorizable)
-                let mut c = [0.0f64; BLOCK_ROWS];
-                let c = &mut c[..len];
-                for i in 0..n {
-                    for (cj, pij) in c.iter_mut().zip(&p[i * n + j0..i * n + j0 + len]) {
-                        *cj += pij;
-                    }
+        self.coef_b.par_chunks_mut(rows * k_cols).enumerate().for_each(|(blk, coef_blk)| {
+            let j0 = blk * rows;
+            let len = coef_blk.len() / k_cols;
+            // (Pᵀ)[j0.., :] (len × n): element (jj, i) = P[i, j0 + jj] at i·n + j0 + jj
+            gemm_strided((&p[j0..j0 + (n - 1) * n + len], len, n, 1, n), f_all, coef_blk, k_cols);
+            // column sums c_j, i ascending (rows of P are contiguous: vectorizable)
+            let mut c = [0.0f64; BLOCK_ROWS];
+            let c = &mut c[..len];
+            for i in 0..n {
+                for (cj, pij) in c.iter_mut().zip(&p[i * n + j0..i * n + j0 + len]) {
+                    *cj += pij;
                 }
-                for (lj, coef) in coef_blk.chunks_exact_mut(k_cols).enumerate() {
-                    let j = j0 + lj;
-                    let (db, dg) = (q_row(j, tb::DB), q_row(j, tb::DG));
-                    for k in 0..k_cols {
-                        coef[k] = c[lj] * db[k] - dg[k] * coef[k];
-                    }
+            }
+            for (lj, coef) in coef_blk.chunks_exact_mut(k_cols).enumerate() {
+                let j = j0 + lj;
+                let (db, dg) = (q_row(j, tb::DB), q_row(j, tb::DG));
+                for k in 0..k_cols {
+                    coef[k] = c[lj] * db[k] - dg[k] * coef[k];
                 }
-            });
+            }
+        });
 
         // Chain rule to positions: per column Σ_i, rows in index order, then the channels of
         // each position.
@@ -427,11 +424,7 @@ impl Workspace {
 
 /// Eq 17: the approximate mutual information (nats) between the observations at `positions`
 /// (all T·R sensing positions of the team) and the source terms.
-pub fn mutual_information<L: Likelihood + ?Sized>(
-    belief: &ClusterBelief,
-    positions: &[[f64; 3]],
-    likelihood: &L,
-) -> f64 {
+pub fn mutual_information<L: Likelihood + ?Sized>(belief: &ClusterBelief, positions: &[[f64; 3]], likelihood: &L) -> f64 {
     Workspace::new().evaluate(belief, positions, likelihood, None)
 }
 
@@ -460,10 +453,7 @@ pub fn mutual_information_reference<L: Likelihood + ?Sized>(
     if n < 2 {
         return (0.0, grad);
     }
-    let pred: Vec<Vec<_>> = idx
-        .iter()
-        .map(|&i| positions.iter().map(|&p| likelihood.predict(p, &belief.centroids[i])).collect())
-        .collect();
+    let pred: Vec<Vec<_>> = idx.iter().map(|&i| positions.iter().map(|&p| likelihood.predict(p, &belief.centroids[i])).collect()).collect();
     let mut mi = 0.0;
     for i in 0..n {
         let mut z = 0.0;

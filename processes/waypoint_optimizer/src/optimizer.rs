@@ -167,10 +167,7 @@ impl Config {
     }
 
     fn bounds_corners(&self) -> ([f64; 3], [f64; 3]) {
-        (
-            [self.area_min_m[0], self.area_min_m[1], self.altitude_min_m],
-            [self.area_max_m[0], self.area_max_m[1], self.altitude_max_m],
-        )
+        ([self.area_min_m[0], self.area_min_m[1], self.altitude_min_m], [self.area_max_m[0], self.area_max_m[1], self.altitude_max_m])
     }
 }
 
@@ -271,12 +268,7 @@ impl Solve<'_> {
         self.positions.extend(x.chunks_exact(3).map(|c| [c[0], c[1], c[2]]));
         self.gradient.resize(self.positions.len(), [0.0; 3]);
         let want = grad.is_some();
-        let mi = self.workspace.evaluate(
-            self.belief,
-            &self.positions,
-            self.likelihood,
-            if want { Some(&mut self.gradient) } else { None },
-        );
+        let mi = self.workspace.evaluate(self.belief, &self.positions, self.likelihood, if want { Some(&mut self.gradient) } else { None });
         let (d, dgrad) = path_length(&self.positions, self.starts, self.horizon, self.delta, want);
         let objective = mi - self.lambda * d;
         if let Some(g) = grad {
@@ -338,18 +330,15 @@ fn clamp3(p: [f64; 3], lo: [f64; 3], hi: [f64; 3]) -> [f64; 3] {
 }
 
 /// The initial guess of the module docs, robot-major.
-pub fn initial_guess(
-    belief: &ClusterBelief,
-    starts: &[[f64; 3]],
-    horizon: usize,
-    lower: [f64; 3],
-    upper: [f64; 3],
-) -> Vec<[f64; 3]> {
+pub fn initial_guess(belief: &ClusterBelief, starts: &[[f64; 3]], horizon: usize, lower: [f64; 3], upper: [f64; 3]) -> Vec<[f64; 3]> {
     let (idx, _) = belief.usable();
-    let sources: Vec<[f64; 3]> = idx.iter().map(|&i| {
-        let a = &belief.centroids[i];
-        [a[0], a[1], a[2]]
-    }).collect();
+    let sources: Vec<[f64; 3]> = idx
+        .iter()
+        .map(|&i| {
+            let a = &belief.centroids[i];
+            [a[0], a[1], a[2]]
+        })
+        .collect();
     let mut out = Vec::with_capacity(starts.len() * horizon);
     for start in starts {
         let mut used = vec![false; sources.len()];
@@ -424,12 +413,7 @@ impl WaypointOptimizer {
 
     /// The team R at `now_ns`: the own robot plus every teammate heard within the timeout
     /// (`heard_ns` in the future counts as just heard).
-    pub fn select_team(
-        &self,
-        own: (AgentId, [f64; 3]),
-        teammates: &[Teammate],
-        now_ns: u64,
-    ) -> Vec<(AgentId, [f64; 3])> {
+    pub fn select_team(&self, own: (AgentId, [f64; 3]), teammates: &[Teammate], now_ns: u64) -> Vec<(AgentId, [f64; 3])> {
         let timeout_ns = (self.config.teammate_timeout_s * 1e9) as u64;
         let mut team = vec![own];
         for m in teammates {
@@ -442,12 +426,7 @@ impl WaypointOptimizer {
 
     /// Solve eq 23 for the team (`team_positions` includes the own robot; duplicates of an
     /// agent id keep the first entry).
-    pub fn plan(
-        &self,
-        belief: &ClusterBelief,
-        team_positions: &[(AgentId, [f64; 3])],
-        own_agent: AgentId,
-    ) -> Result<Plan, PlanError> {
+    pub fn plan(&self, belief: &ClusterBelief, team_positions: &[(AgentId, [f64; 3])], own_agent: AgentId) -> Result<Plan, PlanError> {
         let cfg = &self.config;
         cfg.validate()?;
         if belief.len() > MAX_CLUSTERS {
@@ -545,13 +524,8 @@ impl WaypointOptimizer {
             let (o, m, d) = solve.evaluate(&x0, None);
             (objective, mi, distance, chosen) = (o, m, d, x0);
         }
-        let waypoints = chosen
-            .chunks_exact(3)
-            .map(|c| [c[0], c[1], c[2]])
-            .collect::<Vec<_>>()
-            .chunks(horizon)
-            .map(<[[f64; 3]]>::to_vec)
-            .collect();
+        let waypoints =
+            chosen.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect::<Vec<_>>().chunks(horizon).map(<[[f64; 3]]>::to_vec).collect();
         Ok(Plan {
             agents: team.iter().map(|(a, _)| *a).collect(),
             waypoints,

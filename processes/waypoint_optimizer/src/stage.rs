@@ -136,10 +136,7 @@ impl core::fmt::Debug for WaypointOptimizerStage {
 /// Converts a `ClusteredBelief` message (the valid prefix); `None` if its count exceeds the capacity.
 pub fn cluster_belief_from(message: &ClusteredBelief) -> Option<ClusterBelief> {
     let count = usize::try_from(message.cluster_count).ok().filter(|&n| n <= MAX_CLUSTERS)?;
-    Some(ClusterBelief {
-        centroids: message.centroids.get(..count)?.to_vec(),
-        weights: message.weights.get(..count)?.to_vec(),
-    })
+    Some(ClusterBelief { centroids: message.centroids.get(..count)?.to_vec(), weights: message.weights.get(..count)?.to_vec() })
 }
 
 fn finite3(p: [f64; 3]) -> bool {

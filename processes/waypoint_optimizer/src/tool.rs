@@ -49,14 +49,9 @@ struct RobotEntry {
 }
 
 fn parse_belief(belief_json: &str) -> Result<ClusterBelief, ToolError> {
-    let b: ClusterBelief =
-        serde_json::from_str(belief_json).map_err(|e| ToolError::Json { what: "belief", message: e.to_string() })?;
+    let b: ClusterBelief = serde_json::from_str(belief_json).map_err(|e| ToolError::Json { what: "belief", message: e.to_string() })?;
     if b.centroids.len() != b.weights.len() {
-        return Err(ToolError::Input(format!(
-            "{} centroids but {} weights",
-            b.centroids.len(),
-            b.weights.len()
-        )));
+        return Err(ToolError::Input(format!("{} centroids but {} weights", b.centroids.len(), b.weights.len())));
     }
     if b.usable().0.is_empty() {
         return Err(ToolError::Input("no cluster with finite source terms and positive weight".into()));
@@ -71,25 +66,16 @@ pub fn mi_json(belief_json: &str, robots_json: &str, horizon: usize) -> Result<s
 }
 
 /// [`mi_json`] with any sensor model.
-pub fn mi_json_with(
-    belief_json: &str,
-    robots_json: &str,
-    horizon: usize,
-    sensor: &SensorModel,
-) -> Result<serde_json::Value, ToolError> {
+pub fn mi_json_with(belief_json: &str, robots_json: &str, horizon: usize, sensor: &SensorModel) -> Result<serde_json::Value, ToolError> {
     let belief = parse_belief(belief_json)?;
-    let robots: RobotsFile =
-        serde_json::from_str(robots_json).map_err(|e| ToolError::Json { what: "robots", message: e.to_string() })?;
+    let robots: RobotsFile = serde_json::from_str(robots_json).map_err(|e| ToolError::Json { what: "robots", message: e.to_string() })?;
     if horizon == 0 {
         return Err(ToolError::Input("horizon must be ≥ 1".into()));
     }
     let mut positions = Vec::new();
     for (r, robot) in robots.robots.iter().enumerate() {
         if robot.waypoints.len() < horizon {
-            return Err(ToolError::Input(format!(
-                "robot {r} has {} waypoints, horizon is {horizon}",
-                robot.waypoints.len()
-            )));
+            return Err(ToolError::Input(format!("robot {r} has {} waypoints, horizon is {horizon}", robot.waypoints.len())));
         }
         let wps = &robot.waypoints[..horizon];
         if !wps.iter().flatten().all(|v| v.is_finite()) {
@@ -431,11 +417,13 @@ pub fn infomap_svg(belief_json: &str, sensor: SensorKind, options: &InfomapOptio
 mod tests {
     use super::*;
 
-    const TWO: &str = r#"{"centroids": [[30, 50, 2, 500, 2, 0, 0.35, 0.75], [70, 50, 2, 500, 2, 3.14159, 0.35, 0.75]], "weights": [0.5, 0.5]}"#;
+    const TWO: &str =
+        r#"{"centroids": [[30, 50, 2, 500, 2, 0, 0.35, 0.75], [70, 50, 2, 500, 2, 3.14159, 0.35, 0.75]], "weights": [0.5, 0.5]}"#;
 
     #[test]
     fn mi_json_reports_mi_and_gradient_per_robot() {
-        let robots = r#"{"robots": [{"agent": 4, "waypoints": [[50, 40, 2], [50, 45, 2], [1, 1, 1]]}, {"waypoints": [[35, 50, 2], [60, 50, 2]]}]}"#;
+        let robots =
+            r#"{"robots": [{"agent": 4, "waypoints": [[50, 40, 2], [50, 45, 2], [1, 1, 1]]}, {"waypoints": [[35, 50, 2], [60, 50, 2]]}]}"#;
         let v = mi_json_with(TWO, robots, 2, &SensorKind::Range.model()).unwrap();
         let mi = v["mutual_information_nats"].as_f64().unwrap();
         assert!(mi > 0.0 && mi <= 2f64.ln());
@@ -488,7 +476,8 @@ mod pictures {
     #[ignore]
     fn write_fig4_maps() {
         let Ok(dir) = std::env::var("INFOMAP_DIR") else { return };
-        let two = r#"{"centroids": [[35, 60, 2, 500, 2, 4.712, 0.35, 0.75], [65, 40, 2, 500, 2, 4.712, 0.35, 0.75]], "weights": [0.5, 0.5]}"#;
+        let two =
+            r#"{"centroids": [[35, 60, 2, 500, 2, 4.712, 0.35, 0.75], [65, 40, 2, 500, 2, 4.712, 0.35, 0.75]], "weights": [0.5, 0.5]}"#;
         let opts = super::InfomapOptions { area_min_m: Some([0.0, 0.0]), area_max_m: Some([100.0, 100.0]), ..Default::default() };
         for s in ["bearing", "range", "chemical"] {
             let svg = super::infomap_svg(two, s.parse().unwrap(), &opts).unwrap();

@@ -2,9 +2,7 @@
 //! `VehicleState` and `NeighborState` whose every message is a known function of time, so each
 //! published `Waypoints` can be checked against the optimizer library called directly.
 
-use ipc_types::{
-    ClusteredBeliefTopic, NeighborStateTopic, StageKind, VehicleStateTopic, Waypoints, WaypointsTopic,
-};
+use ipc_types::{ClusteredBeliefTopic, NeighborStateTopic, StageKind, VehicleStateTopic, Waypoints, WaypointsTopic};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use runtime::memory::InProcess;
@@ -62,7 +60,8 @@ fn belief(index: u64) -> ClusterBelief {
 
 /// The belief index published at `t`, if any.
 fn belief_at(t_ns: u64) -> Option<u64> {
-    (t_ns >= BELIEF_START_NS && (t_ns - BELIEF_START_NS).is_multiple_of(BELIEF_PERIOD_NS)).then(|| (t_ns - BELIEF_START_NS) / BELIEF_PERIOD_NS)
+    (t_ns >= BELIEF_START_NS && (t_ns - BELIEF_START_NS).is_multiple_of(BELIEF_PERIOD_NS))
+        .then(|| (t_ns - BELIEF_START_NS) / BELIEF_PERIOD_NS)
 }
 
 fn belief_origin_ns(t_ns: u64) -> u64 {

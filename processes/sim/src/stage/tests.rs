@@ -97,9 +97,8 @@ fn vehicles_take_off_and_samples_come_at_the_sensor_rates() {
     // at its sample time, seq 1, 2, … per agent.
     for a in 0..2u32 {
         let mine: Vec<&RawSensorSample> = run.samples.iter().filter(|s| s.header.agent == a).collect();
-        let stamps = |kind: SensorKind| -> Vec<u64> {
-            mine.iter().filter(|s| s.sensor_kind == kind.code()).map(|s| s.header.stamp_ns).collect()
-        };
+        let stamps =
+            |kind: SensorKind| -> Vec<u64> { mine.iter().filter(|s| s.sensor_kind == kind.code()).map(|s| s.header.stamp_ns).collect() };
         assert_eq!(stamps(SensorKind::Mox), (1..=40).map(|k| k * 500_000_000).collect::<Vec<_>>());
         assert_eq!(stamps(SensorKind::Mps), (1..=10).map(|k| k * 2_000_000_000).collect::<Vec<_>>());
         assert_eq!(mine.iter().map(|s| s.header.seq).collect::<Vec<_>>(), (1..=50).collect::<Vec<u64>>());
@@ -183,8 +182,8 @@ fn participant_lists() {
     assert_eq!(all_participants(1)[0], (0, StageKind::SensorIngest));
     assert!(parse_participants("", 3).unwrap_or_else(|e| panic!("{e}")).is_empty());
     assert!(parse_participants(" , ", 3).unwrap_or_else(|e| panic!("{e}")).is_empty());
-    let p = parse_participants("1:estimator, 0:sensor_ingest,*:controller,0:test,0:estimator,1:estimator", 2)
-        .unwrap_or_else(|e| panic!("{e}"));
+    let p =
+        parse_participants("1:estimator, 0:sensor_ingest,*:controller,0:test,0:estimator,1:estimator", 2).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(
         p,
         vec![
