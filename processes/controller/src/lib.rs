@@ -25,7 +25,7 @@ pub use neighbours::NeighbourObservation;
 
 use flight::FlightGains;
 use guidance::{GuidanceGains, GuidanceOutput};
-use orca::{Agent, OrcaSolver};
+use orca::{Agent, OrcaSolver, VerticalLimit};
 use serde::{Deserialize, Serialize};
 use watchdog::{Decision, SafetyMode, WatchdogLimits, WatchdogState};
 
@@ -71,6 +71,13 @@ pub struct Config {
     /// ORCA time horizon η, s. 5.0: at a 7 m/s closing speed avoidance starts 35 m out, well
     /// before the 5 m diameter; the circle-swap tests pass with it for 2, 5 and 10 robots.
     pub orca_time_horizon_s: f64,
+    /// Largest |v_z| ORCA commands while it avoids a neighbour, m/s. 1.5: well inside the
+    /// 3.5 m/s speed sphere, a gentle climb or descent next to teammates (`orca::VerticalLimit`).
+    pub orca_max_vertical_speed_m_s: f64,
+    /// Largest change ORCA makes to the preferred v_z while it avoids, m/s. 0.5: the paper's team
+    /// flies at one altitude, so avoidance is resolved horizontally, with a small vertical share
+    /// left for encounters that are not planar.
+    pub orca_max_vertical_deviation_m_s: f64,
     /// Neighbour states older than this are ignored, s. 2.0: about four missed radio updates at
     /// the gateway's 2 Hz; older states extrapolated at constant velocity drift by metres.
     pub neighbour_max_age_s: f64,
@@ -110,6 +117,8 @@ impl Default for Config {
             radius_m: 2.5,
             max_speed_m_s: 3.5,
             orca_time_horizon_s: 5.0,
+            orca_max_vertical_speed_m_s: 1.5,
+            orca_max_vertical_deviation_m_s: 0.5,
             neighbour_max_age_s: 2.0,
             trajectory_max_age_s: 6.0,
             telemetry_max_age_s: 0.5,
@@ -146,6 +155,8 @@ impl Config {
             ("radius_m", self.radius_m),
             ("max_speed_m_s", self.max_speed_m_s),
             ("orca_time_horizon_s", self.orca_time_horizon_s),
+            ("orca_max_vertical_speed_m_s", self.orca_max_vertical_speed_m_s),
+            ("orca_max_vertical_deviation_m_s", self.orca_max_vertical_deviation_m_s),
             ("neighbour_max_age_s", self.neighbour_max_age_s),
             ("trajectory_max_age_s", self.trajectory_max_age_s),
             ("telemetry_max_age_s", self.telemetry_max_age_s),
@@ -275,9 +286,13 @@ impl Controller {
     /// A controller; fails on an invalid configuration.
     pub fn new(config: Config) -> Result<Self, ConfigError> {
         config.validate()?;
+        let vertical = VerticalLimit {
+            max_vertical_speed_m_s: config.orca_max_vertical_speed_m_s,
+            max_vertical_deviation_m_s: config.orca_max_vertical_deviation_m_s,
+        };
         Ok(Self {
             config,
-            solver: OrcaSolver::with_capacity(16),
+            solver: OrcaSolver::with_capacity(16).with_vertical_limit(vertical),
             watchdog: WatchdogState::default(),
             neighbour_agents: Vec::with_capacity(16),
             counters: ControllerCounters::default(),

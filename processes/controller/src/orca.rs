@@ -13,6 +13,20 @@
 //!   opposite directions and the avoidance stays reciprocal;
 //! - agents already overlapping (including exactly coincident positions);
 //! - non-finite inputs (a neighbour with a NaN field is skipped; a non-finite own state gives zero).
+//!
+//! # Vertical speed
+//!
+//! When the half-spaces have no common point, `linear_program4` optimizes along a direction
+//! that is horizontal for a team at one altitude (every ORCA normal is), and the LP on the
+//! vertical intersection line of two such planes then lands on the speed sphere: full-speed
+//! climbs and dives out of a planar encounter. A [`VerticalLimit`]
+//! ([`OrcaSolver::with_vertical_limit`]) adds, whenever a neighbour's half-space excludes the
+//! preferred velocity, the slab `|v_z − c| ≤ max_vertical_deviation_m_s` around `c`, the
+//! preferred `v_z` clamped to `±max_vertical_speed_m_s`, widened to include `v_z = 0` (a climb
+//! or descent may always be stopped) and kept within `±max_vertical_speed_m_s`, as two hard
+//! constraints that every LP level keeps, the infeasible
+//! case included: the avoidance is then resolved horizontally, as in the paper's planar
+//! setting. When ORCA need not act the velocity is the preferred one, unbounded.
 
 use nalgebra::Vector3;
 
@@ -43,6 +57,37 @@ impl Agent {
         self.position.iter().chain(self.velocity.iter()).all(|v| v.is_finite())
             && self.radius_m.is_finite()
             && self.max_speed_m_s.is_finite()
+    }
+}
+
+/// Bounds on the vertical component of the ORCA velocity (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VerticalLimit {
+    /// Largest |v_z| ORCA commands while avoiding, m/s.
+    pub max_vertical_speed_m_s: f64,
+    /// Largest change ORCA makes to the preferred v_z, m/s.
+    pub max_vertical_deviation_m_s: f64,
+}
+
+impl VerticalLimit {
+    /// The slab's hard planes for preferred vertical velocity `preferred_vz` inside the speed
+    /// sphere of radius `radius`: a bound the sphere already enforces is left out. Nothing for
+    /// a limit that is not finite and positive.
+    fn planes(&self, preferred_vz: f64, radius: f64, out: &mut Vec<Plane>) {
+        let (speed, deviation) = (self.max_vertical_speed_m_s, self.max_vertical_deviation_m_s);
+        if !(speed.is_finite() && speed > 0.0 && deviation.is_finite() && deviation > 0.0) {
+            return;
+        }
+        let centre = preferred_vz.clamp(-speed, speed);
+        // stopping the climb or descent is always allowed (a teammate above or below)
+        let upper = (centre + deviation).max(0.0).min(speed);
+        let lower = (centre - deviation).min(0.0).max(-speed);
+        if upper < radius {
+            out.push(Plane { point: Vector3::new(0.0, 0.0, upper), normal: -Vector3::z() });
+        }
+        if lower > -radius {
+            out.push(Plane { point: Vector3::new(0.0, 0.0, lower), normal: Vector3::z() });
+        }
     }
 }
 
@@ -230,16 +275,18 @@ pub fn orca_velocity(
     dt_s: f64,
 ) -> [f64; 3] {
     let mut planes = Vec::with_capacity(neighbours.len());
-    orca_velocity_with_buffer(own, neighbours, preferred_velocity, time_horizon_s, dt_s, &mut planes)
+    orca_velocity_with_buffer(own, neighbours, preferred_velocity, time_horizon_s, dt_s, None, &mut planes)
 }
 
-/// Like [`orca_velocity`] but reuses `planes_buffer` (no allocation in a steady loop).
+/// Like [`orca_velocity`], within `vertical` when given, reusing `planes` (no allocation in a
+/// steady loop).
 fn orca_velocity_with_buffer(
     own: &Agent,
     neighbours: &[Agent],
     preferred_velocity: [f64; 3],
     time_horizon_s: f64,
     dt_s: f64,
+    vertical: Option<&VerticalLimit>,
     planes: &mut Vec<Plane>,
 ) -> [f64; 3] {
     let parameters_ok = own.is_finite()
@@ -253,12 +300,31 @@ fn orca_velocity_with_buffer(
         return [0.0; 3];
     }
     planes.clear();
-    collect_planes(own, neighbours, time_horizon_s, dt_s, planes);
     let radius = own.max_speed_m_s;
+    // the vertical slab first: hard constraints of every LP level, only when avoiding
+    let mut hard = 0;
+    if let Some(limit) = vertical {
+        if neighbours.iter().any(Agent::is_finite) {
+            limit.planes(preferred_velocity[2], radius, planes);
+            hard = planes.len();
+        }
+    }
+    collect_planes(own, neighbours, time_horizon_s, dt_s, planes);
+    if hard > 0 {
+        // ORCA changes nothing when the preferred velocity (within the speed sphere) is
+        // permitted: the slab then stays out, and the preferred velocity is kept as it is
+        let preferred = vec3(preferred_velocity);
+        let start = if preferred.norm_squared() > radius * radius { preferred.normalize() * radius } else { preferred };
+        let avoiding = planes.iter().skip(hard).any(|p| p.normal.dot(&(p.point - start)) > 0.0);
+        if !avoiding {
+            planes.drain(..hard);
+            hard = 0;
+        }
+    }
     let mut result = Vector3::zeros();
     let fail = linear_program3(planes, radius, &vec3(preferred_velocity), false, &mut result);
     if fail < planes.len() {
-        linear_program4(planes, fail, radius, &mut result);
+        linear_program4(planes, fail.max(hard), hard, radius, &mut result);
     }
     if result.iter().all(|v| v.is_finite()) {
         arr(result)
@@ -271,15 +337,24 @@ fn orca_velocity_with_buffer(
 #[derive(Debug, Default, Clone)]
 pub struct OrcaSolver {
     planes: Vec<Plane>,
+    vertical: Option<VerticalLimit>,
 }
 
 impl OrcaSolver {
     /// A solver with room for `capacity` neighbours before it allocates.
     pub fn with_capacity(capacity: usize) -> Self {
-        Self { planes: Vec::with_capacity(capacity) }
+        Self { planes: Vec::with_capacity(capacity + 2), vertical: None }
     }
 
-    /// Same as [`orca_velocity`], without allocating once warmed up.
+    /// The same solver keeping the vertical velocity within `limit` while it avoids (see the
+    /// module docs).
+    pub fn with_vertical_limit(mut self, limit: VerticalLimit) -> Self {
+        self.vertical = Some(limit);
+        self
+    }
+
+    /// Same as [`orca_velocity`] (within the vertical limit, if set), without allocating once
+    /// warmed up.
     pub fn velocity(
         &mut self,
         own: &Agent,
@@ -288,7 +363,7 @@ impl OrcaSolver {
         time_horizon_s: f64,
         dt_s: f64,
     ) -> [f64; 3] {
-        orca_velocity_with_buffer(own, neighbours, preferred_velocity, time_horizon_s, dt_s, &mut self.planes)
+        orca_velocity_with_buffer(own, neighbours, preferred_velocity, time_horizon_s, dt_s, self.vertical.as_ref(), &mut self.planes)
     }
 }
 
@@ -436,17 +511,19 @@ fn linear_program3(
 }
 
 /// Infeasible case: minimize the largest violation over planes `begin..` (those before `begin`
-/// are kept satisfied, the LP already found a point for them).
-fn linear_program4(planes: &[Plane], begin: usize, radius: f64, result: &mut Vector3<f64>) {
+/// are kept satisfied, the LP already found a point for them). The first `hard` planes (the
+/// vertical slab) are constraints of every re-optimization, never traded against a violation.
+fn linear_program4(planes: &[Plane], begin: usize, hard: usize, radius: f64, result: &mut Vector3<f64>) {
     let mut distance = 0.0;
     let mut projected: Vec<Plane> = Vec::with_capacity(planes.len());
     for i in begin..planes.len() {
         let Some(this) = planes.get(i).copied() else { return };
         if this.normal.dot(&(this.point - *result)) > distance {
             // The result violates plane i by more than the current worst: re-optimize in the space
-            // of planes equidistant from plane i and each earlier plane.
+            // of planes equidistant from plane i and each earlier plane, within the hard ones.
             projected.clear();
-            for earlier in planes.iter().take(i) {
+            projected.extend(planes.iter().take(hard.min(i)).copied());
+            for earlier in planes.iter().take(i).skip(hard) {
                 let cross = earlier.normal.cross(&this.normal);
                 let point = if cross.norm_squared() <= RVO_EPSILON {
                     if this.normal.dot(&earlier.normal) > 0.0 {
@@ -729,6 +806,88 @@ mod tests {
     #[test]
     fn circle_swap_10() {
         circle_swap(10);
+    }
+
+    /// `n` agents on a circle of radius `circle_radius_m` at one altitude (10 m) swap sides
+    /// through its centre, each stepping ORCA with `solver`. Returns the smallest centre
+    /// distance, the largest final distance to goal and the largest |v_z| commanded.
+    fn planar_crowd(n: usize, circle_radius_m: f64, vertical: Option<VerticalLimit>) -> (f64, f64, f64) {
+        let (radius, dt, steps) = (2.5, 0.05, 2400);
+        let mut positions: Vec<[f64; 3]> = (0..n)
+            .map(|i| {
+                let angle = 2.0 * std::f64::consts::PI * i as f64 / n as f64;
+                [circle_radius_m * angle.cos(), circle_radius_m * angle.sin(), 10.0]
+            })
+            .collect();
+        let goals: Vec<[f64; 3]> = positions.iter().map(|p| [-p[0], -p[1], p[2]]).collect();
+        let preferred = |position: [f64; 3], goal: [f64; 3]| {
+            let to_goal = vec3(goal) - vec3(position);
+            arr(if to_goal.norm() > 3.5 { to_goal.normalize() * 3.5 } else { to_goal })
+        };
+        let mut velocities: Vec<[f64; 3]> = (0..n).map(|i| preferred(positions[i], goals[i])).collect();
+        let mut solvers: Vec<OrcaSolver> = (0..n)
+            .map(|_| match vertical {
+                Some(limit) => OrcaSolver::with_capacity(n).with_vertical_limit(limit),
+                None => OrcaSolver::with_capacity(n),
+            })
+            .collect();
+        let (mut min_distance, mut max_vz) = (f64::INFINITY, 0.0f64);
+        for _ in 0..steps {
+            let agents: Vec<Agent> = (0..n)
+                .map(|i| Agent { position: positions[i], velocity: velocities[i], radius_m: radius, max_speed_m_s: 3.5 })
+                .collect();
+            for i in 0..n {
+                let others: Vec<Agent> = agents.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, a)| *a).collect();
+                velocities[i] = solvers[i].velocity(&agents[i], &others, preferred(positions[i], goals[i]), 5.0, dt);
+                max_vz = max_vz.max(velocities[i][2].abs());
+            }
+            for i in 0..n {
+                for k in 0..3 {
+                    positions[i][k] += velocities[i][k] * dt;
+                }
+            }
+            for i in 0..n {
+                for j in (i + 1)..n {
+                    min_distance = min_distance.min((vec3(positions[i]) - vec3(positions[j])).norm());
+                }
+            }
+        }
+        let goal_error = (0..n).map(|i| (vec3(positions[i]) - vec3(goals[i])).norm()).fold(0.0, f64::max);
+        (min_distance, goal_error, max_vz)
+    }
+
+    /// Dense planar crowds (8 robots on a 12 m circle, 12 on a 20 m one, each 6.3-9.4 m from
+    /// its neighbours, all at one altitude) swapping sides: the unbounded 3-D solver commands
+    /// climbs and dives near full speed out of the infeasible case; with the vertical limit no
+    /// |v_z| exceeds it, nobody collides and everybody arrives.
+    #[test]
+    fn dense_planar_crowds_are_resolved_horizontally_within_the_vertical_limit() {
+        let limit = VerticalLimit { max_vertical_speed_m_s: 1.5, max_vertical_deviation_m_s: 0.5 };
+        for (n, circle_radius_m) in [(8, 12.0), (12, 20.0)] {
+            let (_, _, unbounded_vz) = planar_crowd(n, circle_radius_m, None);
+            assert!(unbounded_vz > 1.5, "n={n}: the unbounded solver's largest |vz| {unbounded_vz}");
+            let (min_distance, goal_error, max_vz) = planar_crowd(n, circle_radius_m, Some(limit));
+            // the preferred vz is 0: the slab is ±0.5 m/s
+            assert!(max_vz <= 0.5 + 1e-9, "n={n}: |vz| up to {max_vz}");
+            assert!(min_distance >= 5.0 - 0.05, "n={n}: min distance {min_distance}");
+            assert!(goal_error < 0.5, "n={n}: goal error {goal_error}");
+        }
+    }
+
+    #[test]
+    fn the_vertical_limit_changes_nothing_when_orca_need_not_act() {
+        let limit = VerticalLimit { max_vertical_speed_m_s: 1.5, max_vertical_deviation_m_s: 0.5 };
+        let mut solver = OrcaSolver::default().with_vertical_limit(limit);
+        let own = Agent { position: [0.0; 3], velocity: [0.0, 0.0, 3.0], radius_m: 2.5, max_speed_m_s: 3.5 };
+        let far = Agent { position: [40.0, 0.0, 0.0], velocity: [0.0; 3], radius_m: 2.5, max_speed_m_s: 3.5 };
+        // a 3 m/s climb with a teammate far away, and with none: the preferred velocity itself
+        assert_eq!(solver.velocity(&own, &[far], [0.0, 0.0, 3.0], 5.0, 0.02), [0.0, 0.0, 3.0]);
+        assert_eq!(solver.velocity(&own, &[], [0.0, 0.0, 3.0], 5.0, 0.02), [0.0, 0.0, 3.0]);
+        // a teammate straight above in the way of the climb: ORCA acts within [0, 1.5] m/s,
+        // slowing the climb (the slab may stop it) and never diving
+        let above = Agent { position: [0.0, 0.0, 6.0], velocity: [0.0; 3], radius_m: 2.5, max_speed_m_s: 3.5 };
+        let v = solver.velocity(&own, &[above], [0.0, 0.0, 3.0], 5.0, 0.02);
+        assert!((-1e-9..=1.5 + 1e-9).contains(&v[2]), "{v:?}");
     }
 
     fn finite_vec(range: f64) -> impl Strategy<Value = [f64; 3]> {
