@@ -798,9 +798,8 @@ mod tests {
         let mut solvers: Vec<OrcaSolver> = (0..n).map(|_| OrcaSolver::with_capacity(n).with_vertical_limit(vertical)).collect();
         let (mut min_distance, mut max_vz) = (f64::INFINITY, 0.0f64);
         for _ in 0..steps {
-            let agents: Vec<Agent> = (0..n)
-                .map(|i| Agent { position: positions[i], velocity: velocities[i], radius_m: radius, max_speed_m_s: 3.5 })
-                .collect();
+            let agents: Vec<Agent> =
+                (0..n).map(|i| Agent { position: positions[i], velocity: velocities[i], radius_m: radius, max_speed_m_s: 3.5 }).collect();
             for i in 0..n {
                 let others: Vec<Agent> = agents.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, a)| *a).collect();
                 velocities[i] = solvers[i].velocity(&agents[i], &others, preferred(positions[i], goals[i]), 5.0, dt);
